@@ -1,0 +1,56 @@
+"""Input checks shared by every operator family.
+
+Each check reads tensor metadata only (never values, so no GPU→CPU sync) and raises
+``ValueError`` naming the argument, what was expected and what was given.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+__all__ = ["check_floating", "check_ndim", "check_same_device", "check_shape", "check_positive_int"]
+
+
+def check_ndim(name: str, t: object, ndim: int, layout: str) -> torch.Tensor:
+    """``t`` is a tensor with ``ndim`` dims; ``layout`` names them, e.g. ``"(B, heads, N, d)"``."""
+    if not isinstance(t, torch.Tensor):
+        raise ValueError(f"{name} must be a tensor of shape {layout}, got {type(t).__name__}")
+    if t.dim() != ndim:
+        raise ValueError(
+            f"{name} must have {ndim} dims {layout}, got {t.dim()} dims with shape {tuple(t.shape)}"
+        )
+    return t
+
+
+def check_floating(name: str, t: torch.Tensor) -> None:
+    if not t.is_floating_point():
+        raise ValueError(
+            f"{name} must be a floating-point tensor (float16/bfloat16/float32/float64), got {t.dtype}"
+        )
+
+
+def check_same_device(**tensors: torch.Tensor | None) -> None:
+    """All given tensors live on one device."""
+    given = {k: v for k, v in tensors.items() if isinstance(v, torch.Tensor)}
+    devices = {v.device for v in given.values()}
+    if len(devices) > 1:
+        detail = ", ".join(f"{k} on {v.device}" for k, v in given.items())
+        raise ValueError(f"all inputs must be on one device, got {detail}")
+
+
+def check_shape(name: str, t: torch.Tensor, expected: Sequence[int | None], layout: str) -> None:
+    """``t.shape`` equals ``expected`` where an entry is not None."""
+    ok = t.dim() == len(expected) and all(e is None or e == s for e, s in zip(expected, t.shape))
+    if not ok:
+        want = "(" + ", ".join("*" if e is None else str(e) for e in expected) + ")"
+        raise ValueError(
+            f"{name} must have shape {layout} = {want}, got {tuple(t.shape)}"
+        )
+
+
+def check_positive_int(name: str, value: object) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise ValueError(f"{name} must be a positive int, got {value!r}")
+    return value

@@ -1,0 +1,3 @@
+"""deformable operator family (being built)."""
+
+__all__: list[str] = []

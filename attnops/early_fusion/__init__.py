@@ -1,0 +1,3 @@
+"""early_fusion operator family (being built)."""
+
+__all__: list[str] = []

@@ -1,0 +1,3 @@
+"""global_attention operator family (being built)."""
+
+__all__: list[str] = []

@@ -1,0 +1,3 @@
+"""shifted_window operator family (being built)."""
+
+__all__: list[str] = []
