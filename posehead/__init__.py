@@ -1,3 +1,33 @@
-"""posehead: a YOLOPose-like multi-object 6D pose model built from attnops operators."""
+"""posehead: a YOLOPose-like multi-object 6D pose model built from attnops operators.
 
-__all__: list[str] = []
+::
+
+    import posehead
+    model = posehead.build_model("model_b", num_classes=21, aggregation=3, refine=True)
+    out = model(images, K)             # images (B, 3, H, W) in [0, 1], K (B, 3, 3)
+    out["pred_rotation"]               # (B, N, 3, 3)
+    loss = posehead.HungarianPoseLoss(21, model_points, symmetric)(out, targets)["loss"]
+"""
+
+from . import geometry, metrics
+from .heads import QueryAggregation
+from .losses import HungarianPoseLoss, LossWeights, SetCriterion
+from .matcher import HungarianMatcher
+from .model import PoseHeadConfig, PoseHeadModel, build_from_config
+from .presets import build_model, get_config, list_presets
+
+__all__ = [
+    "HungarianMatcher",
+    "HungarianPoseLoss",
+    "LossWeights",
+    "PoseHeadConfig",
+    "PoseHeadModel",
+    "QueryAggregation",
+    "SetCriterion",
+    "build_from_config",
+    "build_model",
+    "geometry",
+    "get_config",
+    "list_presets",
+    "metrics",
+]

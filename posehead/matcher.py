@@ -1,0 +1,110 @@
+"""Hungarian matching of predicted objects to ground-truth instances (DETR's convention).
+
+The cost is computed batched over all ``B×N`` predictions and all targets of the batch at
+once, then split per image and solved with :func:`scipy.optimize.linear_sum_assignment`.
+Matching uses class and box only, as in YOLOPose; the pose terms enter the loss, not the cost.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import torch
+from scipy.optimize import linear_sum_assignment
+from torch import Tensor, nn
+
+from .geometry import box_cxcywh_to_xyxy, generalized_box_iou
+
+__all__ = ["HungarianMatcher", "check_detection_outputs", "check_targets"]
+
+
+def check_detection_outputs(outputs: Mapping[str, Tensor]) -> tuple[int, int, int]:
+    """``outputs`` has ``pred_logits (B, N, C+1)`` and ``pred_boxes (B, N, 4)``; returns (B, N, C+1)."""
+    for key in ("pred_logits", "pred_boxes"):
+        if key not in outputs:
+            raise ValueError(f"outputs must contain {key!r}; got keys {sorted(outputs)}")
+    logits, boxes = outputs["pred_logits"], outputs["pred_boxes"]
+    if logits.dim() != 3:
+        raise ValueError(f"pred_logits must have shape (B, N, C+1), got {tuple(logits.shape)}")
+    B, N, C1 = logits.shape
+    if tuple(boxes.shape) != (B, N, 4):
+        raise ValueError(f"pred_boxes must have shape (B, N, 4) = {(B, N, 4)}, got {tuple(boxes.shape)}")
+    return B, N, C1
+
+
+def check_targets(targets: Sequence[Mapping[str, Tensor]], batch_size: int, keys: Sequence[str]) -> None:
+    """One dict per image with the given keys, each with the same leading ``n_i``."""
+    if len(targets) != batch_size:
+        raise ValueError(f"expected one target dict per image ({batch_size}), got {len(targets)}")
+    trailing = {"labels": (), "boxes": (4,), "keypoints": (32, 2), "rotation": (3, 3), "translation": (3,)}
+    for i, t in enumerate(targets):
+        missing = [k for k in keys if k not in t]
+        if missing:
+            raise ValueError(f"targets[{i}] is missing {missing}; it has {sorted(t)}, needs {list(keys)}")
+        n = t[keys[0]].shape[0] if t[keys[0]].dim() > 0 else -1
+        for k in keys:
+            want = (n, *trailing.get(k, tuple(t[k].shape[1:])))
+            if tuple(t[k].shape) != want:
+                layout = "(n_i" + "".join(f", {d}" for d in trailing.get(k, ())) + ")"
+                raise ValueError(f"targets[{i}][{k!r}] must have shape {layout} = {want}, got {tuple(t[k].shape)}")
+
+
+class HungarianMatcher(nn.Module):
+    """One-to-one assignment between predictions and targets, per image.
+
+    Cost = ``cost_class · (−p(target class)) + cost_bbox · L1(boxes) + cost_giou · (−GIoU)``,
+    with boxes in normalised ``(cx, cy, w, h)``; the probability (not the log) is used for the
+    class term, as in DETR, so that it is commensurate with the box terms.
+
+    Args:
+        cost_class, cost_bbox, cost_giou: weights of the three terms (DETR: 1, 5, 2).
+    """
+
+    def __init__(self, cost_class: float = 1.0, cost_bbox: float = 5.0, cost_giou: float = 2.0) -> None:
+        super().__init__()
+        if cost_class == 0 and cost_bbox == 0 and cost_giou == 0:
+            raise ValueError("all matcher costs are 0; at least one of cost_class, cost_bbox, cost_giou must be non-zero")
+        self.cost_class = cost_class
+        self.cost_bbox = cost_bbox
+        self.cost_giou = cost_giou
+
+    @torch.no_grad()
+    def forward(
+        self, outputs: Mapping[str, Tensor], targets: Sequence[Mapping[str, Tensor]]
+    ) -> list[tuple[Tensor, Tensor]]:
+        """Match.
+
+        Args:
+            outputs: ``pred_logits (B, N, C+1)`` (last class = no object) and
+                ``pred_boxes (B, N, 4)`` normalised cxcywh; other keys are ignored.
+            targets: ``B`` dicts with ``labels (n_i,)`` int64 in ``[0, C)`` and
+                ``boxes (n_i, 4)`` normalised cxcywh; ``n_i`` may be 0.
+
+        Returns:
+            ``B`` pairs ``(index_i, index_j)`` of int64 CPU tensors of length
+            ``min(N, n_i)``: prediction ``index_i[k]`` is matched to target ``index_j[k]``
+            (``index_i`` is sorted ascending).
+        """
+        B, N, _ = check_detection_outputs(outputs)
+        check_targets(targets, B, ("labels", "boxes"))
+
+        prob = outputs["pred_logits"].flatten(0, 1).float().softmax(-1)  # [B*N, C+1]
+        out_bbox = outputs["pred_boxes"].flatten(0, 1).float()  # [B*N, 4]
+        tgt_ids = torch.cat([t["labels"] for t in targets]).to(prob.device).long()  # [T]
+        tgt_bbox = torch.cat([t["boxes"] for t in targets]).to(out_bbox).float()  # [T, 4]
+
+        cost_class = -prob[:, tgt_ids]  # [B*N, T]
+        cost_bbox = torch.cdist(out_bbox, tgt_bbox, p=1)  # [B*N, T]
+        cost_giou = -generalized_box_iou(box_cxcywh_to_xyxy(out_bbox), box_cxcywh_to_xyxy(tgt_bbox))
+        C = self.cost_bbox * cost_bbox + self.cost_class * cost_class + self.cost_giou * cost_giou
+        C = C.view(B, N, -1).cpu()  # [B, N, T]
+
+        sizes = [len(t["boxes"]) for t in targets]
+        indices = [linear_sum_assignment(c[i].numpy()) for i, c in enumerate(C.split(sizes, -1))]
+        return [
+            (torch.as_tensor(i, dtype=torch.int64), torch.as_tensor(j, dtype=torch.int64))
+            for i, j in indices
+        ]
+
+    def extra_repr(self) -> str:
+        return f"cost_class={self.cost_class}, cost_bbox={self.cost_bbox}, cost_giou={self.cost_giou}"
