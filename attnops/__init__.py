@@ -9,7 +9,12 @@ reached through one registry::
     out = attnops.ms_deform_attn(value, shapes, starts, locs, weights, impl="auto")
 """
 
-from . import deformable, early_fusion, global_attention, shifted_window
+# The packages are bound under private names: `attnops.global_attention` is the function
+# (the package of the same name would otherwise be shadowed half-way through this file).
+from . import deformable as _deformable_pkg
+from . import early_fusion as _early_fusion_pkg
+from . import global_attention as _global_attention_pkg
+from . import shifted_window as _shifted_window_pkg
 from .deformable import *  # noqa: F401,F403
 from .early_fusion import *  # noqa: F401,F403
 from .global_attention import *  # noqa: F401,F403
@@ -44,8 +49,8 @@ __all__ = [
     "register_operator",
     "registry",
     "select",
-    *deformable.__all__,
-    *early_fusion.__all__,
-    *global_attention.__all__,
-    *shifted_window.__all__,
+    *_deformable_pkg.__all__,
+    *_early_fusion_pkg.__all__,
+    *_global_attention_pkg.__all__,
+    *_shifted_window_pkg.__all__,
 ]
