@@ -1,0 +1,59 @@
+"""``ms_deform_attn``: the deformable family's functional core, dispatched through the registry."""
+
+from __future__ import annotations
+
+import torch
+
+from ..registry import select
+from .validate import SpatialShapes, check_ms_deform_inputs, level_start_index_from_shapes
+
+__all__ = ["ms_deform_attn"]
+
+
+def ms_deform_attn(
+    value: torch.Tensor,
+    spatial_shapes: SpatialShapes,
+    level_start_index: torch.Tensor | None,
+    sampling_locations: torch.Tensor,
+    attention_weights: torch.Tensor,
+    impl: str = "auto",
+) -> torch.Tensor:
+    """Multi-scale deformable attention (Deformable DETR's ``MSDeformAttnFunction``).
+
+    Args:
+        value: ``(B, S, M, D)``: S tokens of all levels, M heads of D channels.
+        spatial_shapes: ``(L, 2)`` integer tensor of (H, W) per level, or a list of
+            (H, W) pairs (reads nothing back from the device).
+        level_start_index: ``(L,)`` integer tensor of each level's first token, or None
+            (computed from ``spatial_shapes``).
+        sampling_locations: ``(B, Q, M, L, P, 2)``, (x, y) in [0, 1] per query, head,
+            level and point; outside [0, 1] samples zero padding.
+        attention_weights: ``(B, Q, M, L, P)``, usually softmax-normalised over (L, P).
+        impl: ``"auto"`` (the fastest implementation that supports the inputs) or a name
+            from ``attnops.list_implementations("deformable")``.
+
+    Returns:
+        ``(B, Q, M * D)`` in ``value``'s dtype: bilinear samples (``align_corners=False``,
+        zero padding) weighted by ``attention_weights`` and summed over levels and points.
+
+    Raises:
+        ValueError: inputs that don't fit together (the message names the argument), or an
+            implementation that cannot run them (the message lists why).
+    """
+    check_ms_deform_inputs(
+        value, spatial_shapes, level_start_index, sampling_locations, attention_weights
+    )
+    if not isinstance(spatial_shapes, torch.Tensor):
+        # a validated, hashable form: ((H_0, W_0), ...) of Python ints
+        spatial_shapes = tuple((int(h), int(w)) for h, w in spatial_shapes)
+    if level_start_index is None:
+        level_start_index = level_start_index_from_shapes(spatial_shapes, value.device)
+    inputs = {
+        "value": value,
+        "sampling_locations": sampling_locations,
+        "attention_weights": attention_weights,
+        "spatial_shapes": spatial_shapes,
+        "level_start_index": level_start_index,
+    }
+    chosen = select("deformable", impl, inputs)
+    return chosen.fn(value, spatial_shapes, level_start_index, sampling_locations, attention_weights)

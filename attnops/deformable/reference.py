@@ -1,0 +1,63 @@
+"""Reference multi-scale deformable attention: Deformable DETR's ``ms_deform_attn_core_pytorch``.
+
+One ``grid_sample`` per level (bilinear, zero padding, ``align_corners=False``), then a
+weighted sum over levels and points. Written to be read; it is the ground truth the other
+implementations are tested against.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from .validate import SpatialShapes, shapes_as_list
+
+__all__ = ["ms_deform_attn_reference"]
+
+
+def ms_deform_attn_reference(
+    value: torch.Tensor,
+    spatial_shapes: SpatialShapes,
+    level_start_index: torch.Tensor | None,
+    sampling_locations: torch.Tensor,
+    attention_weights: torch.Tensor,
+) -> torch.Tensor:
+    """Multi-scale deformable attention, the ``grid_sample`` formulation.
+
+    Args:
+        value: ``(B, S, M, D)``, S = sum of H_l * W_l, levels stacked row-major in order.
+        spatial_shapes: ``(L, 2)`` integer tensor or list of (H, W) per level.
+        level_start_index: ``(L,)``; unused, the levels are split by their sizes.
+        sampling_locations: ``(B, Q, M, L, P, 2)``, (x, y) in [0, 1]; (0, 0) is the top-left
+            corner of the top-left pixel, so pixel centres sit at (i + 0.5) / W.
+        attention_weights: ``(B, Q, M, L, P)``.
+
+    Returns:
+        ``(B, Q, M * D)`` in ``value``'s dtype. If the locations or weights have a wider
+        dtype (fp32 locations with a bf16 value), the sum is computed in the wider dtype.
+    """
+    B, S, M, D = value.shape
+    _, Q, _, L, P, _ = sampling_locations.shape
+    shapes = shapes_as_list(spatial_shapes)  # a CUDA tensor is read back here (a sync)
+    compute = torch.promote_types(
+        torch.promote_types(value.dtype, sampling_locations.dtype), attention_weights.dtype
+    )
+
+    value_per_level = value.to(compute).split([h * w for h, w in shapes], dim=1)
+    grids = 2 * sampling_locations.to(compute) - 1  # grid_sample wants [-1, 1]
+    samples = []
+    for level, (h, w) in enumerate(shapes):
+        # (B, H*W, M, D) -> (B, H*W, M*D) -> (B, M*D, H*W) -> (B*M, D, H, W)
+        v = value_per_level[level].flatten(2).transpose(1, 2).reshape(B * M, D, h, w)
+        # (B, Q, M, P, 2) -> (B, M, Q, P, 2) -> (B*M, Q, P, 2)
+        g = grids[:, :, :, level].transpose(1, 2).flatten(0, 1)
+        # (B*M, D, Q, P)
+        samples.append(
+            F.grid_sample(v, g, mode="bilinear", padding_mode="zeros", align_corners=False)
+        )
+    # (B, Q, M, L, P) -> (B, M, Q, L, P) -> (B*M, 1, Q, L*P)
+    weights = attention_weights.to(compute).transpose(1, 2).reshape(B * M, 1, Q, L * P)
+    # (B*M, D, Q, L, P) -> (B*M, D, Q, L*P) -> sum -> (B*M, D, Q)
+    out = (torch.stack(samples, dim=-2).flatten(-2) * weights).sum(-1)
+    # (B, M*D, Q) -> (B, Q, M*D)
+    return out.view(B, M * D, Q).transpose(1, 2).contiguous().to(value.dtype)

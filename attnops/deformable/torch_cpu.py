@@ -1,0 +1,413 @@
+"""Fast multi-scale deformable attention in plain PyTorch (implementation ``"torch"``).
+
+Bilinear sampling of P points at L levels is a sparse matrix product: every output row
+``(b, q, m)`` is a weighted sum of ``4 * L * P`` rows of a value table. So the forward is
+one ``embedding_bag`` (a gather-and-weighted-sum that never materialises the gathered
+rows), and the backward is
+
+* d(loss)/d(corner weight) = <grad_out row, value row>: ``torch.sparse.sampled_addmm``,
+  one dot product per (row, corner), again without materialising the rows;
+* d(loss)/d(value), the transposed product: the points are grouped by the table row of
+  their top-left corner with one stable sort (so the sums run in a fixed order: the
+  result is deterministic) and each corner's weighted gradient rows are summed by one
+  more ``embedding_bag``, then shifted onto that corner's rows;
+* the chain rule to locations and attention weights: a few elementwise ops.
+
+The value table is zero-padded by two pixels around every level and a sampling location is
+clamped into the padded grid, so every corner index is valid without bounds masks: a corner
+outside the image reads a zero row, as ``grid_sample``'s zero padding does, and a point
+entirely outside reads only zero rows, so its gradients are zero too. A NaN location gives
+NaN, as with ``grid_sample``.
+
+Nothing of size ``B*Q*M*L*P*4*D`` is ever held: the largest tensors are the
+``B*Q*M*L*P*4`` corner indices and weights (kept for the backward only when it will run)
+and the ``(rows, D)`` tables. The index arithmetic runs in pieces of about 2**21 corners,
+so its temporaries stay small enough to be reused rather than page-faulted in anew.
+
+Precision: float32 and float64 are computed in their own dtype. float16 and bfloat16 are
+computed in float32 (the table is upcast, a copy the size of ``value``) and rounded once at
+the end, so they are *more* accurate than the reference's half-precision ``grid_sample``.
+Locations or weights in a wider dtype than ``value`` widen the computation the same way.
+
+The spatial shapes are needed as Python ints (to pad the table): a CUDA ``spatial_shapes``
+tensor is read back once per call (a sync); pass a list of (H, W) pairs to avoid it.
+Indices are int32 while the padded table's rows and the B*Q*M*L*P*4 corners stay below
+2**31, else int64.
+Double backward is not supported (the backward is written by hand). Under ``torch.compile``
+this implementation runs eagerly (one graph break); the ``"triton"`` one is compilable.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import warnings
+
+import torch
+import torch.nn.functional as F
+
+from .validate import SpatialShapes, to_device_without_sync, shapes_as_list
+
+__all__ = ["ms_deform_attn_torch", "TOLERANCES"]
+
+#: (atol, rtol) against the float64 reference, per dtype of ``value``; used by the tests.
+TOLERANCES = {
+    torch.float64: (1e-10, 1e-8),
+    torch.float32: (2e-5, 1e-4),
+    torch.float16: (2e-3, 2e-2),   # computed in float32, one rounding to float16 at the end
+    torch.bfloat16: (1e-2, 2e-2),  # computed in float32, one rounding to bfloat16 at the end
+}
+
+_PAD = 2  # zero pixels around every level: a clamped location's corners are all padding
+_INT32_LIMIT = 2**31 - 1  # past this many rows or corners, indices are int64
+_CHUNK_ENTRIES = 2**21  # corners per piece of the index arithmetic: temporaries of ~8 MB
+
+
+@dataclasses.dataclass(frozen=True)
+class _Geometry:
+    """Index arithmetic for one (levels, B, M, P, device, dtype): small constant tensors."""
+
+    rows: int                 # rows of the padded table, B * M * sum((H+4) * (W+4))
+    index_dtype: torch.dtype  # int32 where it fits
+    scale: torch.Tensor       # (L*P, 2) (W, H) per point: location -> pixel
+    shift: torch.Tensor       # (L*P, 2) 1.5: pixel centre i sits at padded coordinate i + 2.5
+    lower: torch.Tensor       # (L*P, 2) zeros, the smallest padded coordinate
+    upper: torch.Tensor       # (L*P, 2) the largest, (W+2, H+2)
+    row_stride: torch.Tensor  # (L*P,) padded width W+4: one step in y
+    base: torch.Tensor        # (B, 1, M, L*P) table row of padded pixel (0, 0) per (b, m, level)
+    corner: torch.Tensor      # (4, L*P) row offsets of the corners (y0x0, y0x1, y1x0, y1x1)
+    level_starts: tuple[int, ...]  # first padded row of each level inside one (b, m) block
+    level_sizes: tuple[int, ...]   # padded rows of each level, (H+4) * (W+4)
+    corner_shifts: tuple[tuple[int, ...], ...]  # [c][level] = corner[c] of that level
+
+
+@functools.lru_cache(maxsize=64)
+def _geometry(
+    shapes: tuple[tuple[int, int], ...],
+    B: int,
+    M: int,
+    P: int,
+    device: torch.device,
+    dtype: torch.dtype,
+    entries: int,
+) -> _Geometry:
+    """``entries``: number of (output row, corner) pairs; int32 indices need it < 2**31."""
+    padded = [(h + 2 * _PAD, w + 2 * _PAD) for h, w in shapes]
+    sizes = [hp * wp for hp, wp in padded]
+    level_starts = tuple(sum(sizes[:i]) for i in range(len(sizes)))
+    per_block = sum(sizes)
+    rows = B * M * per_block
+    index_dtype = torch.int32 if max(rows, entries) < _INT32_LIMIT else torch.int64
+
+    def per_point(values: list[float | int], dt: torch.dtype) -> torch.Tensor:
+        # one value per level, repeated for each of the P points of that level -> (L*P,)
+        return torch.tensor(values, dtype=dt).repeat_interleave(P)
+
+    wh = [[w for _, w in shapes], [h for h, _ in shapes]]
+    scale = torch.stack([per_point(v, dtype) for v in wh], dim=-1)
+    upper = scale + _PAD
+    wp = per_point([wp for _, wp in padded], index_dtype)
+    block = torch.arange(B * M, dtype=torch.int64).view(B, 1, M, 1) * per_block
+    base = (block + per_point(list(level_starts), torch.int64)).to(index_dtype)
+    corner = torch.stack([torch.zeros_like(wp), torch.ones_like(wp), wp, wp + 1])
+    def to(t: torch.Tensor) -> torch.Tensor:
+        return to_device_without_sync(t, device)
+
+    return _Geometry(
+        rows=rows,
+        index_dtype=index_dtype,
+        scale=to(scale),
+        shift=to(torch.full_like(scale, _PAD - 0.5)),
+        lower=to(torch.zeros_like(scale)),
+        upper=to(upper),
+        row_stride=to(wp),
+        base=to(base),
+        corner=to(corner),
+        level_starts=level_starts,
+        level_sizes=tuple(sizes),
+        corner_shifts=tuple(tuple(int(o) for o in corner[c, ::P]) for c in range(4)),
+    )
+
+
+def _level_views(table: torch.Tensor, shapes, geo: _Geometry, B: int, M: int):
+    """Per level, the (B, M, H, W, D) view of the data pixels inside the padded table."""
+    D = table.shape[-1]
+    per_block = geo.rows // (B * M)
+    blocks = table.view(B, M, per_block, D)
+    for (h, w), start in zip(shapes, geo.level_starts):
+        hp, wp = h + 2 * _PAD, w + 2 * _PAD
+        grid = blocks[:, :, start : start + hp * wp].view(B, M, hp, wp, D)
+        yield grid[:, :, _PAD : _PAD + h, _PAD : _PAD + w]
+
+
+def _pad_value(value: torch.Tensor, shapes, geo: _Geometry) -> torch.Tensor:
+    """(B, S, M, D) -> zero-padded table (rows, D), rows ordered (b, m, level, y, x)."""
+    B, S, M, D = value.shape
+    table = value.new_zeros(geo.rows, D)
+    start = 0
+    for (h, w), inside in zip(shapes, _level_views(table, shapes, geo, B, M)):
+        inside.copy_(value[:, start : start + h * w].view(B, h, w, M, D).permute(0, 3, 1, 2, 4))
+        start += h * w
+    return table
+
+
+def _unpad_grad(grad_table: torch.Tensor, shapes, geo: _Geometry, B: int, S: int, M: int):
+    """Inverse of :func:`_pad_value` for gradients: (rows, D) -> (B, S, M, D)."""
+    D = grad_table.shape[-1]
+    grad = grad_table.new_empty(B, S, M, D)
+    start = 0
+    for (h, w), inside in zip(shapes, _level_views(grad_table, shapes, geo, B, M)):
+        grad[:, start : start + h * w].view(B, h, w, M, D).copy_(inside.permute(0, 2, 3, 1, 4))
+        start += h * w
+    return grad
+
+
+@dataclasses.dataclass
+class _Corners:
+    """Corner rows and weights of n = (batches x queries x M) output rows' points."""
+
+    idx00: torch.Tensor  # (n, L*P) table row of each point's top-left corner
+    frac: torch.Tensor   # (n, L*P, 2) (fx, fy), the point's position inside its pixel cell
+    idx: torch.Tensor    # (n, 4, L*P) rows of the corners (y0x0, y0x1, y1x0, y1x1)
+    cw: torch.Tensor     # (n, 4, L*P) their weights, bilinear x attention
+
+    @classmethod
+    def empty(cls, n: int, LP: int, geo: _Geometry, dtype: torch.dtype, device: torch.device):
+        ints, floats = dict(dtype=geo.index_dtype, device=device), dict(dtype=dtype, device=device)
+        return cls(
+            torch.empty(n, LP, **ints),
+            torch.empty(n, LP, 2, **floats),
+            torch.empty(n, 4, LP, **ints),
+            torch.empty(n, 4, LP, **floats),
+        )
+
+    def rows(self, start: int, stop: int) -> "_Corners":
+        # (not dataclasses.astuple: it deep-copies, and these must be views)
+        return _Corners(*(t[start:stop] for t in (self.idx00, self.frac, self.idx, self.cw)))
+
+
+def _corners(
+    locations: torch.Tensor, weights: torch.Tensor, base: torch.Tensor, geo: _Geometry, out: _Corners
+) -> None:
+    """Fill ``out`` with the corners of every sampling point.
+
+    Args:
+        locations: (b, q, M, L*P, 2) sampling locations, in the compute dtype.
+        weights: (b, q, M, L*P) attention weights.
+        base: (b, 1, M, L*P) table row of padded pixel (0, 0) per (batch, head, level).
+        out: n = b*q*M rows to write.
+    """
+    n, LP = out.idx00.shape
+    # Padded pixel coordinate x * W + 1.5: pixel i's centre sits at i + 0.5 + _PAD.
+    pix = torch.addcmul(geo.shift, locations.reshape(n, LP, 2), geo.scale, out=out.frac)
+    pix.clamp_(geo.lower, geo.upper)  # keeps NaN, as grid_sample does
+    cell = pix.floor()
+    frac = pix.sub_(cell)  # NaN for a NaN location, so the output is NaN there
+    corner0 = cell.nan_to_num_(0.0).to(geo.index_dtype)  # ... but the row must be valid
+    idx00 = out.idx00.view(weights.shape)
+    torch.addcmul(base, corner0[..., 1].view(weights.shape), geo.row_stride, out=idx00)
+    out.idx00.add_(corner0[..., 0])
+    torch.add(out.idx00.unsqueeze(1), geo.corner, out=out.idx)
+    weights = weights.reshape(n, LP)
+    fx, fy = frac[..., 0], frac[..., 1]
+    weight_y1 = weights * fy
+    wy = (weights - weight_y1, weight_y1)  # attention x bilinear weight in y
+    wx = (1.0 - fx, fx)
+    cw = out.cw.view(n, 2, 2, LP)
+    for cy in range(2):
+        for cx in range(2):
+            torch.mul(wy[cy], wx[cx], out=cw[:, cy, cx])
+
+
+def _chunks(B: int, Q: int, M: int, LP: int):
+    """(batch slice, query slice) pieces of about _CHUNK_ENTRIES corners each.
+
+    The elementwise index arithmetic then runs on bounded temporaries (at P=16, whole-size
+    ones cost a quarter of the forward in page faults); a piece splits a batch element
+    only when it has more queries than fit in one piece.
+    """
+    queries = max(1, _CHUNK_ENTRIES // (M * 4 * LP))
+    if B == 0 or Q == 0:
+        return
+    if Q >= queries:
+        for b in range(B):
+            for q in range(0, Q, queries):
+                yield slice(b, b + 1), slice(q, min(Q, q + queries))
+    else:
+        batches = queries // Q
+        for b in range(0, B, batches):
+            yield slice(b, min(B, b + batches)), slice(0, Q)
+
+
+def _corner_dots(grad_rows: torch.Tensor, table: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """<grad_rows[i], table[idx[i, k]]> for every (i, k), as an (n, K) tensor, not (n, K, D)."""
+    n, K = idx.shape
+    crow = torch.arange(0, n * K + 1, K, dtype=idx.dtype, device=idx.device)
+    with warnings.catch_warnings():  # "sparse CSR support is in beta": the pattern is ours
+        warnings.simplefilter("ignore", UserWarning)
+        pattern = torch.sparse_csr_tensor(
+            crow,
+            idx.reshape(-1),
+            # zeros, not empty: sampled_addmm computes beta * values even for beta=0
+            torch.zeros(n * K, dtype=table.dtype, device=table.device),
+            size=(n, table.shape[0]),
+            check_invariants=False,
+        )
+        dots = torch.sparse.sampled_addmm(pattern, grad_rows, table.t(), beta=0.0)
+    return dots.values().view(n, K)
+
+
+def _transposed_product(
+    grad_rows: torch.Tensor, idx00: torch.Tensor, cw: torch.Tensor, geo: _Geometry
+) -> torch.Tensor:
+    """grad_table[r] = sum over (i, k) with idx[i, k] == r of cw[i, k] * grad_rows[i].
+
+    The points are grouped by their top-left row with one stable sort (the sums then run
+    in a fixed order: deterministic). One ``embedding_bag`` per corner sums, for every
+    top-left row k, the weighted gradient rows of its points; corner c of a point at k is
+    row k + offset_c, offset_c constant within a level, so each corner's sums are added to
+    the table shifted by its offset, level by level.
+    """
+    n, LP = idx00.shape
+    keys = idx00.view(-1)
+    _, order = torch.sort(keys, stable=True)
+    # output row (b, q, m) of each sorted point, gathered (int64 division is slow)
+    bag_of_point = torch.arange(n, dtype=idx00.dtype, device=idx00.device).view(n, 1).expand(n, LP)
+    source = bag_of_point.reshape(-1).index_select(0, order)
+    # offsets[k] = number of points with top-left row < k: where bag k starts (no sync on CUDA)
+    counts = torch.zeros(geo.rows + 1, dtype=idx00.dtype, device=idx00.device)
+    counts[1:].index_add_(0, keys, torch.ones(1, dtype=idx00.dtype, device=idx00.device).expand_as(keys))
+    offsets = counts.cumsum(0, dtype=idx00.dtype)[:-1]
+    corner_weights = cw.transpose(0, 1).reshape(4, n * LP)  # corner-major for 1-D gathers
+    B, _, M, _ = geo.base.shape
+    grad_table = None
+    for c in range(4):
+        weights_c = corner_weights[c].index_select(0, order)
+        sums = F.embedding_bag(source, grad_rows, offsets, mode="sum", per_sample_weights=weights_c)
+        if grad_table is None:  # corner 0 is the top-left one itself
+            grad_table = sums
+            continue
+        table_blocks = grad_table.view(B * M, -1, grad_rows.shape[1])
+        sums_blocks = sums.view_as(table_blocks)
+        for start, size, shift in zip(geo.level_starts, geo.level_sizes, geo.corner_shifts[c]):
+            # a top-left row's corner stays inside its level, so nothing shifts out
+            table_blocks[:, start + shift : start + size] += sums_blocks[:, start : start + size - shift]
+    return grad_table
+
+
+def _compute_dtype(*dtypes: torch.dtype) -> torch.dtype:
+    dtype = functools.reduce(torch.promote_types, dtypes)
+    return torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype
+
+
+def _forward(value, shapes, sampling_locations, attention_weights, keep: bool):
+    """The forward pass; ``keep``: also return what the backward needs (every corner)."""
+    B, S, M, D = value.shape
+    _, Q, _, L, P, _ = sampling_locations.shape
+    dtype = _compute_dtype(value.dtype, sampling_locations.dtype, attention_weights.dtype)
+    n, LP = B * Q * M, L * P
+    wide = n * 4 * LP >= _INT32_LIMIT  # all the geometry cache needs to know
+    geo = _geometry(shapes, B, M, P, value.device, dtype, _INT32_LIMIT if wide else 0)
+    table = _pad_value(value.to(dtype), shapes, geo)
+    locations = sampling_locations.to(dtype).reshape(B, Q, M, LP, 2)
+    weights = attention_weights.to(dtype).reshape(B, Q, M, LP)
+    kept = _Corners.empty(n, LP, geo, dtype, value.device) if keep else None
+    out = table.new_empty(B, Q, M, D)
+    for bs, qs in _chunks(B, Q, M, LP):
+        rows = (bs.stop - bs.start) * (qs.stop - qs.start) * M
+        first = (bs.start * Q + qs.start) * M
+        piece = kept.rows(first, first + rows) if keep else _Corners.empty(rows, LP, geo, dtype, value.device)
+        _corners(locations[bs, qs], weights[bs, qs], geo.base[bs], geo, piece)
+        out[bs, qs] = F.embedding_bag(
+            piece.idx.view(rows, 4 * LP), table, per_sample_weights=piece.cw.view(rows, 4 * LP), mode="sum"
+        ).view(-1, qs.stop - qs.start, M, D)
+    out = out.view(B, Q, M * D).to(value.dtype)
+    return out, (geo, table, weights, kept)
+
+
+class _MSDeformAttnTorch(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, value, shapes, sampling_locations, attention_weights):
+        out, (geo, table, weights, kept) = _forward(
+            value, shapes, sampling_locations, attention_weights, keep=True
+        )
+        ctx.save_for_backward(table, weights, kept.idx00, kept.frac, kept.idx, kept.cw)
+        ctx.meta = (shapes, geo, value.dtype, sampling_locations.dtype, attention_weights.dtype)
+        ctx.sizes = (*value.shape, *sampling_locations.shape[1:2], *sampling_locations.shape[3:5])
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out):
+        table, weights, idx00, frac, idx, cw = ctx.saved_tensors
+        shapes, geo, value_dtype, loc_dtype, weight_dtype = ctx.meta
+        B, S, M, D, Q, L, P = ctx.sizes
+        n, LP = B * Q * M, L * P
+        grad_rows = grad_out.reshape(n, D).to(table.dtype).contiguous()
+        need_value, _, need_loc, need_weight = ctx.needs_input_grad
+        grad_value = grad_loc = grad_weight = None
+
+        if need_loc or need_weight:
+            grad_pix = torch.empty_like(frac)  # d loss / d (fx, fy), per point
+            grad_weight = torch.empty_like(weights).view(n, LP)
+            for bs, qs in _chunks(B, Q, M, LP):
+                first = (bs.start * Q + qs.start) * M
+                r = slice(first, first + (bs.stop - bs.start) * (qs.stop - qs.start) * M)
+                _point_grads(grad_rows[r], table, idx[r], frac[r], weights.view(n, LP)[r], grad_pix[r], grad_weight[r])
+            grad_weight = grad_weight.view(B, Q, M, L, P).to(weight_dtype)
+            # pix = location * (W, H) + const, so d pix / d location = (W, H)
+            grad_loc = grad_pix.mul_(geo.scale).view(B, Q, M, L, P, 2).to(loc_dtype)
+
+        if need_value:
+            grad_table = _transposed_product(grad_rows, idx00, cw, geo)
+            grad_value = _unpad_grad(grad_table, shapes, geo, B, S, M).to(value_dtype)
+        return grad_value, None, grad_loc, grad_weight
+
+
+def _point_grads(grad_rows, table, idx, frac, weights, grad_pix, grad_weight) -> None:
+    """d loss / d (fx, fy) and d loss / d attention weight of n output rows' points.
+
+    Args:
+        grad_rows: (n, D); table: (rows, D); idx: (n, 4, L*P); frac: (n, L*P, 2);
+        weights: (n, L*P). Writes grad_pix (n, L*P, 2) and grad_weight (n, L*P).
+    """
+    n, _, LP = idx.shape
+    # d[:, cy, cx] = <grad_out row, value at corner (cy, cx)>
+    d = _corner_dots(grad_rows, table, idx.view(n, 4 * LP)).view(n, 2, 2, LP)
+    fx, fy = frac[..., 0], frac[..., 1]
+    dx = d[:, :, 1] - d[:, :, 0]  # (n, 2, LP) x-difference in rows y0 and y1
+    along_x = torch.addcmul(d[:, :, 0], fx.unsqueeze(1), dx)  # interpolated in x
+    dy = along_x[:, 1] - along_x[:, 0]
+    torch.addcmul(along_x[:, 0], fy, dy, out=grad_weight)
+    torch.addcmul(dx[:, 0], fy, dx[:, 1] - dx[:, 0], out=grad_pix[..., 0]).mul_(weights)
+    torch.mul(dy, weights, out=grad_pix[..., 1])
+
+
+# Opaque to torch.compile (one graph break): the index arithmetic uses out= views and
+# host-side caches that dynamo would otherwise split into many graphs.
+@torch.compiler.disable
+def ms_deform_attn_torch(
+    value: torch.Tensor,
+    spatial_shapes: SpatialShapes,
+    level_start_index: torch.Tensor | None,
+    sampling_locations: torch.Tensor,
+    attention_weights: torch.Tensor,
+) -> torch.Tensor:
+    """Multi-scale deformable attention via ``embedding_bag``; same contract as the reference.
+
+    Args:
+        value: ``(B, S, M, D)``.
+        spatial_shapes: ``(L, 2)`` integer tensor or list of (H, W) per level.
+        level_start_index: ``(L,)``; unused, the offsets follow from ``spatial_shapes``.
+        sampling_locations: ``(B, Q, M, L, P, 2)``, (x, y) in [0, 1].
+        attention_weights: ``(B, Q, M, L, P)``.
+
+    Returns:
+        ``(B, Q, M * D)`` in ``value``'s dtype.
+    """
+    shapes = shapes_as_list(spatial_shapes)
+    inputs = (value, sampling_locations, attention_weights)
+    if torch.is_grad_enabled() and any(t.requires_grad for t in inputs):
+        return _MSDeformAttnTorch.apply(value, shapes, sampling_locations, attention_weights)
+    # inference: nothing kept for a backward, the corners live one cache-sized piece at a time
+    return _forward(value, shapes, sampling_locations, attention_weights, keep=False)[0]

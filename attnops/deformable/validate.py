@@ -1,0 +1,202 @@
+"""Input checks and spatial-shape helpers for multi-scale deformable attention.
+
+The functional core keeps Deformable DETR's ``MSDeformAttnFunction`` tensor semantics::
+
+    value               (B, S, M, D)        S = sum over levels of H_l * W_l
+    spatial_shapes      (L, 2) integer      (H_l, W_l) per level; or a list of (H, W) pairs
+    level_start_index   (L,)   integer      offset of each level in S; or None
+    sampling_locations  (B, Q, M, L, P, 2)  (x, y) in [0, 1] (outside = zero padding)
+    attention_weights   (B, Q, M, L, P)
+    output              (B, Q, M * D)       in value's dtype
+
+``spatial_shapes`` may be a tensor (as in Deformable DETR) or a Python list/tuple of
+``(H, W)`` pairs (as Hugging Face's ``value_spatial_shapes_list``): a list lets every
+implementation avoid reading a device tensor back to the host.
+
+Every check here reads metadata only, never tensor values on an accelerator: there is no
+``.item()`` and no GPU→CPU sync. The one value check, ``sum(H * W) == S``, runs only where it
+is free: for a list, or for a CPU tensor. For ``spatial_shapes`` on CUDA it is skipped.
+``level_start_index`` values are never read: every implementation in this package derives
+the level offsets from ``spatial_shapes`` (as ``ms_deform_attn_core_pytorch`` does), so the
+index is only checked for shape, dtype and device.
+"""
+
+from __future__ import annotations
+
+import operator
+from collections.abc import Sequence
+
+import torch
+
+from ..checks import check_floating, check_ndim, check_same_device, check_shape
+
+__all__ = [
+    "SpatialShapes",
+    "to_device_without_sync",
+    "check_ms_deform_inputs",
+    "level_start_index_from_shapes",
+    "shapes_as_list",
+    "shapes_as_tensor",
+]
+
+#: What ``spatial_shapes`` may be: an ``(L, 2)`` integer tensor or a sequence of (H, W) pairs.
+SpatialShapes = torch.Tensor | Sequence[Sequence[int]]
+
+_INT_DTYPES = (torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64)
+
+
+def _check_integer_tensor(name: str, t: torch.Tensor) -> None:
+    if t.dtype not in _INT_DTYPES:
+        raise ValueError(
+            f"{name} must be an integer tensor (int64 or int32), got {t.dtype}; "
+            f"convert it with .long()"
+        )
+
+
+def _shapes_from_sequence(spatial_shapes: Sequence[Sequence[int]]) -> tuple[tuple[int, int], ...]:
+    """Validate a list of (H, W) pairs and return it as a tuple of int pairs."""
+    pairs = []
+    for level, pair in enumerate(spatial_shapes):
+        if isinstance(pair, torch.Tensor) or not isinstance(pair, Sequence) or len(pair) != 2:
+            raise ValueError(
+                f"spatial_shapes[{level}] must be an (H, W) pair of ints, got {pair!r}"
+            )
+        try:
+            if any(isinstance(v, (bool, float)) for v in pair):
+                raise TypeError
+            h, w = (operator.index(v) for v in pair)
+        except TypeError:
+            raise ValueError(
+                f"spatial_shapes[{level}] must be an (H, W) pair of ints, got {pair!r}"
+            ) from None
+        if h <= 0 or w <= 0:
+            raise ValueError(f"spatial_shapes[{level}] must be positive (H, W), got ({h}, {w})")
+        pairs.append((h, w))
+    if not pairs:
+        raise ValueError("spatial_shapes must list at least one (H, W) level, got an empty list")
+    return tuple(pairs)
+
+
+def shapes_as_list(spatial_shapes: SpatialShapes) -> tuple[tuple[int, int], ...]:
+    """``((H_0, W_0), ...)`` as Python ints. Reads a CUDA tensor back (a sync): avoid on hot paths."""
+    if isinstance(spatial_shapes, torch.Tensor):
+        return tuple((int(h), int(w)) for h, w in spatial_shapes.tolist())
+    return _shapes_from_sequence(spatial_shapes)
+
+
+def to_device_without_sync(t: torch.Tensor, device: torch.device) -> torch.Tensor:
+    """Copy a small host tensor to ``device`` without waiting for the device's queue."""
+    if device.type == "cpu":
+        return t
+    if device.type == "cuda":
+        # A pageable copy would synchronise the stream; a pinned, non-blocking one does not.
+        return t.pin_memory().to(device, non_blocking=True)
+    return t.to(device)
+
+
+def shapes_as_tensor(spatial_shapes: SpatialShapes, device: torch.device) -> torch.Tensor:
+    """``spatial_shapes`` as an ``(L, 2)`` int64 tensor on ``device`` (no sync for a list)."""
+    if isinstance(spatial_shapes, torch.Tensor):
+        return spatial_shapes.to(device=device, dtype=torch.int64)
+    pairs = torch.tensor(_shapes_from_sequence(spatial_shapes), dtype=torch.int64)
+    return to_device_without_sync(pairs, device)
+
+
+def level_start_index_from_shapes(spatial_shapes: SpatialShapes, device: torch.device) -> torch.Tensor:
+    """``[0, H_0*W_0, H_0*W_0 + H_1*W_1, ...]`` as an ``(L,)`` int64 tensor on ``device``."""
+    if isinstance(spatial_shapes, torch.Tensor):
+        areas = spatial_shapes[:, 0].long() * spatial_shapes[:, 1].long()
+        return torch.cat([areas.new_zeros(1), areas.cumsum(0)[:-1]]).to(device)
+    starts, offset = [], 0
+    for h, w in _shapes_from_sequence(spatial_shapes):
+        starts.append(offset)
+        offset += h * w
+    return to_device_without_sync(torch.tensor(starts, dtype=torch.int64), device)
+
+
+def check_ms_deform_inputs(
+    value: torch.Tensor,
+    spatial_shapes: SpatialShapes,
+    level_start_index: torch.Tensor | None,
+    sampling_locations: torch.Tensor,
+    attention_weights: torch.Tensor,
+) -> None:
+    """Raise ``ValueError`` naming the argument if the inputs don't fit together.
+
+    Reads metadata only (see the module docstring for the one value check and when it
+    runs). ``sampling_locations`` and ``attention_weights`` may have another floating
+    dtype than ``value`` (fp32 locations with a bf16 value, as autocast produces); the
+    output then has ``value``'s dtype.
+    """
+    check_ndim("value", value, 4, "(B, S, M, D)")
+    check_ndim("sampling_locations", sampling_locations, 6, "(B, Q, M, L, P, 2)")
+    check_ndim("attention_weights", attention_weights, 5, "(B, Q, M, L, P)")
+    check_floating("value", value)
+    check_floating("sampling_locations", sampling_locations)
+    check_floating("attention_weights", attention_weights)
+    check_same_device(
+        value=value, sampling_locations=sampling_locations, attention_weights=attention_weights
+    )
+    B, S, M, D = value.shape
+
+    if isinstance(spatial_shapes, torch.Tensor):
+        check_ndim("spatial_shapes", spatial_shapes, 2, "(L, 2) as (H, W) per level")
+        _check_integer_tensor("spatial_shapes", spatial_shapes)
+        if spatial_shapes.shape[1] != 2:
+            raise ValueError(
+                f"spatial_shapes must have shape (L, 2) as (H, W) per level, "
+                f"got {tuple(spatial_shapes.shape)}"
+            )
+        if spatial_shapes.device != value.device:
+            raise ValueError(
+                f"spatial_shapes must be on value's device ({value.device}), got it on "
+                f"{spatial_shapes.device}; move it, or pass a list of (H, W) pairs"
+            )
+        L = spatial_shapes.shape[0]
+        if L == 0:
+            raise ValueError("spatial_shapes must have at least one level, got shape (0, 2)")
+        total = None  # on CUDA, summing H*W would be a sync: skipped there
+        if spatial_shapes.device.type == "cpu":
+            if bool((spatial_shapes <= 0).any()):
+                raise ValueError(
+                    f"spatial_shapes must be positive (H, W), got {spatial_shapes.tolist()}"
+                )
+            total = int((spatial_shapes[:, 0].long() * spatial_shapes[:, 1].long()).sum())
+    elif isinstance(spatial_shapes, Sequence) and not isinstance(spatial_shapes, (str, bytes)):
+        pairs = _shapes_from_sequence(spatial_shapes)
+        L = len(pairs)
+        total = sum(h * w for h, w in pairs)
+    else:
+        raise ValueError(
+            "spatial_shapes must be an (L, 2) integer tensor or a list of (H, W) pairs, "
+            f"got {type(spatial_shapes).__name__}"
+        )
+    if total is not None and total != S:
+        raise ValueError(
+            f"spatial_shapes must cover value's S={S} tokens (value.shape[1]) with "
+            f"sum(H*W) == S, got sum(H*W)={total}"
+        )
+
+    if level_start_index is not None:
+        check_ndim("level_start_index", level_start_index, 1, "(L,)")
+        _check_integer_tensor("level_start_index", level_start_index)
+        check_shape("level_start_index", level_start_index, (L,), "(L,) with L = len(spatial_shapes)")
+        if level_start_index.device != value.device:
+            raise ValueError(
+                f"level_start_index must be on value's device ({value.device}), got it on "
+                f"{level_start_index.device}"
+            )
+
+    Q, P = sampling_locations.shape[1], sampling_locations.shape[4]
+    check_shape(
+        "sampling_locations",
+        sampling_locations,
+        (B, None, M, L, None, 2),
+        "(B, Q, M, L, P, 2) with B, M from value (B, S, M, D) and L from spatial_shapes",
+    )
+    check_shape(
+        "attention_weights",
+        attention_weights,
+        (B, Q, M, L, P),
+        "(B, Q, M, L, P) matching sampling_locations (B, Q, M, L, P, 2)",
+    )
