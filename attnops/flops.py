@@ -1,0 +1,34 @@
+"""FLOP formulas for the custom operators (the counts ``FlopCounterMode`` reports).
+
+Convention, as ``torch.utils.flop_counter`` uses for matmul and convolution: one
+multiply-add (MAC) is 2 FLOPs; only work proportional to the channel dimension is counted
+(per-point scalar arithmetic such as coordinates and bilinear weights is O(1/D) of it and
+left out, as elementwise ops are); the backward of a MAC ``y += u * v`` is two MACs
+(``du += g * v`` and ``dv += g * u``), so a backward pass counts twice its forward.
+"""
+
+from __future__ import annotations
+
+__all__ = ["MS_DEFORM_ATTN_MACS_PER_POINT_CHANNEL", "ms_deform_attn_flops"]
+
+#: Forward MACs per (sampling point, channel): bilinear interpolation of the four corners
+#: (4 MACs) + weighting the interpolated value by the attention weight (1 MAC).
+MS_DEFORM_ATTN_MACS_PER_POINT_CHANNEL = 5
+
+
+def ms_deform_attn_flops(
+    B: int, Q: int, M: int, L: int, P: int, D: int, backward: bool = False
+) -> int:
+    """FLOPs of multi-scale deformable attention, forward or backward.
+
+    Args:
+        B, Q, M, L, P, D: batch, queries, heads, levels, points per level, channels per head.
+        backward: count the backward pass (gradients of value, sampling locations and
+            attention weights) instead of the forward.
+
+    Returns:
+        forward ``10 * B*Q*M*L*P*D`` (5 MACs per point and channel), backward twice that,
+        ``20 * B*Q*M*L*P*D``.
+    """
+    macs = B * Q * M * L * P * D * MS_DEFORM_ATTN_MACS_PER_POINT_CHANNEL
+    return 2 * macs * (2 if backward else 1)

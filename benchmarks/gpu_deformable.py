@@ -1,0 +1,467 @@
+"""Deformable attention on one GPU: correctness of every variant, then timings.
+
+Run on the GPU machine: ``python benchmarks/gpu_deformable.py`` (about 5 minutes on an
+H100). Steps, each variant guarded (a failure is printed and the rest goes on):
+
+1. measured device-to-device copy bandwidth (the DRAM roofline used below);
+2. correctness: every implementation x dtype, forward and the three gradients against the
+   fp64 reference (relative norm error), Triton outputs pre-filled with NaN (every element
+   must be written), on a reduced batch of each shape plus an odd one;
+3. timings (median of CUDA-event timings after warm-up, ``triton.testing.do_bench``, L2
+   flushed before each run) of the forward and forward+backward of ``reference``
+   (grid_sample), ``torch`` and ``triton`` (deterministic fixed-point and float-atomic
+   grad_value), fp32/fp16/bf16; speed-up over the reference and, for the forward, the
+   DRAM floor (value, locations and weights read once, output written once, at the copy
+   bandwidth);
+4. a sweep of Triton blockings (queries x samples per program, warps).
+
+Sampling locations are encoder-like (each query a pixel, its points a few pixels around
+it, as a trained Deformable DETR's are), plus one uniform-random case for contrast. The
+compact markdown tables come last; the full results go to ``$OUT/gpu_deformable.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import sys
+import time
+import traceback
+
+#: ``BENCH_DRY_RUN=1``: smoke-test this script on a CPU (Triton interpreter, tiny shapes,
+#: fp32 only, plain wall-clock timing). Numbers are meaningless; the code paths are not.
+DRY_RUN = os.environ.get("BENCH_DRY_RUN") == "1"
+if DRY_RUN:
+    os.environ["TRITON_INTERPRET"] = "1"
+
+import torch  # noqa: E402
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import triton  # noqa: E402
+from triton.testing import do_bench as _triton_do_bench  # noqa: E402
+
+import attnops  # noqa: E402
+from attnops.deformable import op  # noqa: E402,F401
+from attnops.deformable import triton as kernels  # noqa: E402
+from attnops.deformable.reference import ms_deform_attn_reference  # noqa: E402
+
+DEVICE = "cpu" if DRY_RUN else "cuda"
+T0 = time.time()
+BUDGET_S = 7 * 60  # stop optional work past this
+F64 = torch.float64
+DTYPES = {"fp32": torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16}
+REL_TOL = {"fp32": 1e-5, "fp16": 2e-3, "bf16": 1e-2}
+YCBV = [(60, 80), (30, 40), (15, 20), (8, 10)]
+COCO = [(100, 167), (50, 84), (25, 42), (13, 21)]
+SHAPES = {
+    # name: (levels, batch, queries (None = one per pixel), heads, head dim, points, locations)
+    "ycbv-enc b8 P4": (YCBV, 8, None, 8, 32, 4, "encoder"),
+    "ycbv-enc b8 P16": (YCBV, 8, None, 8, 32, 16, "encoder"),
+    "coco-enc b2 P4": (COCO, 2, None, 8, 32, 4, "encoder"),
+    "ycbv-dec b8 Q60": (YCBV, 8, 60, 8, 32, 4, "decoder"),
+    "ycbv-enc b8 P4 uniform": (YCBV, 8, None, 8, 32, 4, "uniform"),
+}
+if DRY_RUN:
+    DTYPES = {"fp32": torch.float32}
+    YCBV, COCO = [(3, 4), (1, 2)], [(2, 5), (1, 3)]
+    SHAPES = {name: (YCBV if "ycbv" in name else COCO, 1, spec[2] and 3, 2, 4, min(spec[5], 2), spec[6])
+              for name, spec in SHAPES.items()}
+RESULTS: dict = {"correctness": [], "timings": [], "sweep": [], "errors": []}
+
+
+def do_bench(fn, warmup=25, rep=100, return_mode="median"):
+    if DRY_RUN:
+        start = time.perf_counter()
+        fn()
+        return (time.perf_counter() - start) * 1e3
+    return _triton_do_bench(fn, warmup=warmup, rep=rep, return_mode=return_mode)
+
+
+def empty_cache() -> None:
+    if torch.cuda.is_available():
+        torch.cuda.empty_cache()
+
+
+def device_name() -> str:
+    return "CPU (dry run)" if DRY_RUN else torch.cuda.get_device_name()
+
+
+def log(msg: str) -> None:
+    print(f"[{time.time() - T0:6.1f}s] {msg}", flush=True)
+
+
+def guarded(label: str, fn, *args, **kwargs):
+    try:
+        return fn(*args, **kwargs)
+    except Exception as exc:  # one variant failing must not stop the others
+        text = f"{type(exc).__name__}: {str(exc).splitlines()[0][:300] if str(exc) else ''}"
+        log(f"FAILED {label}: {text}")
+        RESULTS["errors"].append({"label": label, "error": text, "traceback": traceback.format_exc()[-3000:]})
+        empty_cache()
+        return None
+
+
+# ----------------------------------------------------------------------------- inputs
+def make_inputs(levels, B, Q, M, D, P, kind, dtype, seed=0):
+    gen = torch.Generator(device=DEVICE).manual_seed(seed)
+    L, S = len(levels), sum(h * w for h, w in levels)
+    size = torch.tensor([[w, h] for h, w in levels], device=DEVICE, dtype=torch.float32)
+    if kind in ("encoder", "uniform", "uniform-wide"):
+        refs = []
+        for h, w in levels:
+            ys, xs = torch.meshgrid(
+                (torch.arange(h, device=DEVICE) + 0.5) / h, (torch.arange(w, device=DEVICE) + 0.5) / w, indexing="ij"
+            )
+            refs.append(torch.stack([xs, ys], -1).view(-1, 2))
+        ref = torch.cat(refs)
+    else:  # decoder: learned reference points anywhere
+        ref = torch.rand(Q, 2, device=DEVICE, generator=gen)
+    Qn = ref.shape[0]
+    if kind == "uniform":
+        loc = torch.rand(B, Qn, M, L, P, 2, device=DEVICE, generator=gen)
+    elif kind == "uniform-wide":  # a fifth of the points outside [0, 1]
+        loc = torch.rand(B, Qn, M, L, P, 2, device=DEVICE, generator=gen) * 1.25 - 0.125
+    else:
+        # Deformable DETR's init: head h's points along direction h, point i at i+1 pixels,
+        # plus per-query jitter of a pixel (what training adds)
+        theta = torch.arange(M, device=DEVICE) * (2 * math.pi / M)
+        grid = torch.stack([theta.cos(), theta.sin()], -1)
+        grid = grid / grid.abs().max(-1, keepdim=True)[0]
+        ring = grid.view(M, 1, 1, 2) * torch.arange(1, P + 1, device=DEVICE).view(1, 1, P, 1)
+        jitter = torch.randn(B, Qn, M, L, P, 2, device=DEVICE, generator=gen)
+        offsets = ring.view(1, 1, M, 1, P, 2) + jitter
+        loc = ref.view(1, Qn, 1, 1, 1, 2) + offsets / size.view(1, 1, 1, L, 1, 2)
+    value = torch.randn(B, S, M, D, device=DEVICE, generator=gen)
+    attn = torch.randn(B, Qn, M, L * P, device=DEVICE, generator=gen).softmax(-1).view(B, Qn, M, L, P)
+    return value.to(dtype), loc.to(dtype), attn.to(dtype)
+
+
+def input_bytes(value, loc, attn):
+    out = value.shape[0] * loc.shape[1] * value.shape[2] * value.shape[3] * value.element_size()
+    return sum(t.numel() * t.element_size() for t in (value, loc, attn)) + out
+
+
+# ----------------------------------------------------------------------------- variants
+def call(impl):
+    """(forward fn, deterministic flag or None) for an implementation label."""
+    if impl in ("triton-det", "triton-atomic"):
+        return "triton", impl == "triton-det"
+    return impl, None
+
+
+class deterministic_mode:
+    """use_deterministic_algorithms(True) without NaN-filling torch.empty (kernel cost only)."""
+
+    def __init__(self, on):
+        self.on = on
+
+    def __enter__(self):
+        self.was = torch.are_deterministic_algorithms_enabled()
+        self.fill = torch.utils.deterministic.fill_uninitialized_memory
+        if self.on is not None:
+            torch.use_deterministic_algorithms(bool(self.on))
+            torch.utils.deterministic.fill_uninitialized_memory = False
+
+    def __exit__(self, *exc):
+        torch.use_deterministic_algorithms(self.was)
+        torch.utils.deterministic.fill_uninitialized_memory = self.fill
+
+
+def rel_err(x, ref):
+    x, ref = x.to(F64), ref.to(F64)
+    return ((x - ref).norm() / ref.norm().clamp_min(1e-300)).item()
+
+
+# ----------------------------------------------------------------------------- 1. bandwidth
+def copy_bandwidth():
+    n = 2**20 if DRY_RUN else 2**28  # 1 GiB of fp32
+    src = torch.empty(n, device=DEVICE)
+    src.normal_()
+    dst = torch.empty_like(src)
+    ms = do_bench(lambda: dst.copy_(src), warmup=25, rep=200, return_mode="median")
+    bw = 2 * n * 4 / (ms * 1e-3)
+    del src, dst
+    empty_cache()
+    return bw
+
+
+# ----------------------------------------------------------------------------- 2. correctness
+def check_case(label, levels, B, Q, M, D, P, kind, dtype_name, impls):
+    """One fp64 reference, then every implementation against it."""
+    dtype = DTYPES[dtype_name]
+    value, loc, attn = make_inputs(levels, B, Q, M, D, P, kind, dtype)
+    Qn = loc.shape[1]
+    grad_out = torch.randn(B, Qn, M * D, device=DEVICE).to(dtype)
+    v64, l64, a64 = (t.detach().to(F64).requires_grad_() for t in (value, loc, attn))
+    ref = ms_deform_attn_reference(v64, levels, None, l64, a64)
+    ref_grads = torch.autograd.grad(ref, (v64, l64, a64), grad_out.to(F64))
+    ref = ref.detach()
+    del v64, l64, a64
+    for impl in impls:
+        if impl == "reference" and dtype_name != "fp32":
+            continue  # the reference in half precision is its own (large) error source
+        guarded(f"check {label} {dtype_name} {impl}", check_variant, label, levels, value, loc, attn, grad_out,
+                ref, ref_grads, dtype_name, impl)
+    del value, loc, attn, grad_out, ref, ref_grads
+    empty_cache()
+
+
+def check_variant(label, levels, value, loc, attn, grad_out, ref, ref_grads, dtype_name, impl):
+    dtype = DTYPES[dtype_name]
+    name, det = call(impl)
+    row = {"case": label, "dtype": dtype_name, "impl": impl}
+    if name == "triton":
+        shapes_t = torch.tensor(levels, device=DEVICE)
+        out = torch.full(ref.shape, math.nan, device=DEVICE, dtype=dtype)
+        kernels.ms_deform_attn_forward_triton(value, shapes_t, loc, attn, out=out)
+        grads = tuple(torch.full_like(t, math.nan) for t in (value, loc, attn))
+        kernels.ms_deform_attn_backward_triton(grad_out, value, shapes_t, loc, attn, deterministic=det, out=grads)
+        row["nan_left"] = int(out.isnan().sum()) + sum(int(g.isnan().sum()) for g in grads)
+        # and through the public function + autograd
+        v, l, a = (t.clone().requires_grad_() for t in (value, loc, attn))
+        with deterministic_mode(det):
+            pub = attnops.ms_deform_attn(v, levels, None, l, a, impl="triton")
+            pub_grads = torch.autograd.grad(pub, (v, l, a), grad_out)
+        row["public_matches_kernel"] = bool(torch.equal(pub, out)) and all(
+            rel_err(p, g) <= REL_TOL[dtype_name] for p, g in zip(pub_grads, grads)
+        )
+    else:
+        v, l, a = (t.clone().requires_grad_() for t in (value, loc, attn))
+        out = attnops.ms_deform_attn(v, levels, None, l, a, impl=name)
+        grads = torch.autograd.grad(out, (v, l, a), grad_out)
+    row["fwd"] = rel_err(out, ref)
+    row["g_value"], row["g_loc"], row["g_attn"] = (rel_err(g, r) for g, r in zip(grads, ref_grads))
+    tol = REL_TOL[dtype_name] if impl != "reference" else max(REL_TOL[dtype_name], 2e-2)
+    errs = [row["fwd"], row["g_value"], row["g_loc"], row["g_attn"]]
+    row["ok"] = all(e <= tol for e in errs) and row.get("nan_left", 0) == 0 and row.get("public_matches_kernel", True)
+    RESULTS["correctness"].append(row)
+    log(
+        f"check {label:<18} {dtype_name} {impl:<13} fwd {row['fwd']:.1e} gv {row['g_value']:.1e} "
+        f"gl {row['g_loc']:.1e} ga {row['g_attn']:.1e} {'ok' if row['ok'] else 'FAIL'}"
+    )
+
+
+def determinism_check():
+    B, M, D = (1, 2, 4) if DRY_RUN else (4, 8, 32)
+    value, loc, attn = make_inputs(YCBV, B, None, M, D, 4, "encoder", torch.float32)
+    grad_out = torch.randn(B, loc.shape[1], M * D, device=DEVICE)
+    shapes_t = torch.tensor(YCBV, device=DEVICE)
+    res = {}
+    for det in (True, False):
+        runs = [
+            kernels.ms_deform_attn_backward_triton(grad_out, value, shapes_t, loc, attn, deterministic=det)[0]
+            for _ in range(3)
+        ]
+        res["deterministic" if det else "atomic"] = all(torch.equal(runs[0], r) for r in runs[1:])
+    RESULTS["bitwise_reproducible_grad_value"] = res
+    log(f"grad_value bitwise reproducible over 3 runs: {res}")
+
+
+# ----------------------------------------------------------------------------- 3. timings
+def bench_ms(fn, heavy=False):
+    rep = 60 if heavy else 100
+    return do_bench(fn, warmup=10 if heavy else 25, rep=rep, return_mode="median")
+
+
+def time_variant(shape_name, dtype_name, impl, copy_bw):
+    levels, B, Q, M, D, P, kind = SHAPES[shape_name]
+    dtype = DTYPES[dtype_name]
+    value, loc, attn = make_inputs(levels, B, Q, M, D, P, kind, dtype)
+    grad_out = torch.randn(B, loc.shape[1], M * D, device=DEVICE).to(dtype)
+    name, det = call(impl)
+    shapes_t = torch.tensor(levels, device=DEVICE)
+    starts = attnops.deformable.level_start_index_from_shapes(levels, torch.device(DEVICE))
+    spatial = shapes_t if name == "triton" else levels  # tensor: the Deformable DETR convention
+    heavy = name == "reference"
+    v, l, a = (t.clone().requires_grad_() for t in (value, loc, attn))
+
+    def fwd():
+        return attnops.ms_deform_attn(value, spatial, starts, loc, attn, impl=name)
+
+    def fwd_bwd():
+        out = attnops.ms_deform_attn(v, spatial, starts, l, a, impl=name)
+        return torch.autograd.grad(out, (v, l, a), grad_out)
+
+    row = {"shape": shape_name, "dtype": dtype_name, "impl": impl}
+    with deterministic_mode(det), torch.no_grad():
+        row["fwd_ms"] = bench_ms(fwd, heavy)
+    with deterministic_mode(det):
+        row["fwd_bwd_ms"] = bench_ms(fwd_bwd, heavy)
+    if name == "triton":
+        row["kernel_fwd_ms"] = bench_ms(lambda: kernels.ms_deform_attn_forward_triton(value, shapes_t, loc, attn))
+        row["kernel_bwd_ms"] = bench_ms(
+            lambda: kernels.ms_deform_attn_backward_triton(grad_out, value, shapes_t, loc, attn, deterministic=det)
+        )
+    nbytes = input_bytes(value, loc, attn)
+    row["floor_ms"] = nbytes / copy_bw * 1e3
+    # against the floor: the kernel alone for triton (the public call adds ~tens of us of
+    # Python: validation and dispatch), the whole call for the others
+    row["x_floor"] = row.get("kernel_fwd_ms", row["fwd_ms"]) / row["floor_ms"]
+    RESULTS["timings"].append(row)
+    log(
+        f"time {shape_name:<23} {dtype_name} {impl:<13} fwd {row['fwd_ms']:8.3f} ms  fwd+bwd {row['fwd_bwd_ms']:8.3f} ms"
+        f"  floor {row['floor_ms']:.3f} ms (x{row['x_floor']:.2f})"
+        + (f"  kernels {row['kernel_fwd_ms']:.3f} / {row['kernel_bwd_ms']:.3f} ms" if "kernel_fwd_ms" in row else "")
+    )
+    del value, loc, attn, v, l, a, grad_out
+    empty_cache()
+
+
+# ----------------------------------------------------------------------------- 4. sweep
+FWD_CONFIGS = [(1, 16, 4), (2, 16, 4), (4, 16, 4), (4, 16, 8), (8, 16, 8), (2, 8, 4), (4, 8, 4), (8, 8, 4), (8, 4, 4), (16, 4, 4)]
+BWD_CONFIGS = [(1, 16, 4), (2, 8, 4), (2, 16, 4), (4, 8, 4), (1, 8, 4), (4, 16, 8), (4, 4, 4)]
+
+
+def sweep(shape_name, dtype_name, with_backward):
+    levels, B, Q, M, D, P, kind = SHAPES[shape_name]
+    dtype = DTYPES[dtype_name]
+    value, loc, attn = make_inputs(levels, B, Q, M, D, P, kind, dtype)
+    grad_out = torch.randn(B, loc.shape[1], M * D, device=DEVICE).to(dtype)
+    shapes_t = torch.tensor(levels, device=DEVICE)
+    ref_out = kernels.ms_deform_attn_forward_triton(value, shapes_t, loc, attn)
+    default_f = kernels.forward_config(loc.shape[1], len(levels) * P, D)
+    default_b = kernels.backward_config(loc.shape[1], len(levels) * P, D)
+    for bq, blp, nw in FWD_CONFIGS:
+        if time.time() - T0 > BUDGET_S:
+            return
+        cfg = kernels.KernelConfig(bq, blp, nw)
+
+        def one():
+            out = kernels.ms_deform_attn_forward_triton(value, shapes_t, loc, attn, config=cfg)
+            ok = rel_err(out, ref_out) < 1e-2
+            ms = bench_ms(lambda: kernels.ms_deform_attn_forward_triton(value, shapes_t, loc, attn, config=cfg))
+            RESULTS["sweep"].append(dict(shape=shape_name, dtype=dtype_name, kernel="fwd", config=[bq, blp, nw],
+                                         ms=ms, ok=ok, default=cfg == default_f))
+
+        guarded(f"sweep fwd {shape_name} {dtype_name} {cfg}", one)
+    for det in (False, True) if with_backward else ():
+        for bq, blp, nw in BWD_CONFIGS:
+            if time.time() - T0 > BUDGET_S:
+                return
+            cfg = kernels.KernelConfig(bq, blp, nw)
+
+            def one():
+                ms = bench_ms(lambda: kernels.ms_deform_attn_backward_triton(
+                    grad_out, value, shapes_t, loc, attn, deterministic=det, config=cfg))
+                RESULTS["sweep"].append(dict(shape=shape_name, dtype=dtype_name,
+                                             kernel="bwd-det" if det else "bwd-atomic", config=[bq, blp, nw],
+                                             ms=ms, ok=True, default=cfg == default_b))
+
+            guarded(f"sweep bwd det={det} {shape_name} {dtype_name} {cfg}", one)
+    log(f"sweep {shape_name} {dtype_name} done")
+
+
+# ----------------------------------------------------------------------------- report
+def tables(copy_bw):
+    lines = [f"\n## deformable attention on {device_name()} (torch {torch.__version__}, "
+             f"triton {triton.__version__}); copy bandwidth {copy_bw / 1e9:.0f} GB/s\n"]
+    bad = [r for r in RESULTS["correctness"] if not r["ok"]]
+    lines.append(f"correctness: {len(RESULTS['correctness']) - len(bad)}/{len(RESULTS['correctness'])} variants ok "
+                 f"(rel. norm error vs fp64; tol fp32 1e-5, fp16 2e-3, bf16 1e-2; NaN-poisoned outputs)")
+    worst = {}
+    for r in RESULTS["correctness"]:
+        key = (r["dtype"], r["impl"])
+        worst[key] = max(worst.get(key, 0.0), r["fwd"], r["g_value"], r["g_loc"], r["g_attn"])
+    lines.append("worst rel err: " + ", ".join(f"{d}/{i} {e:.1e}" for (d, i), e in sorted(worst.items())))
+    for r in bad:
+        lines.append(f"  FAIL {r}")
+    lines.append(f"bitwise reproducible grad_value (3 runs): {RESULTS.get('bitwise_reproducible_grad_value')}")
+    lines.append("")
+    lines.append("(fwd, fwd+bwd: public ms_deform_attn call; x ref: speed-up over the reference; fwd/floor: forward "
+                 "time / DRAM floor, kernel only for triton; kern: launcher only)")
+    lines.append("| shape | dtype | impl | fwd ms | fwd+bwd ms | fwd x ref | f+b x ref | fwd/floor | kern fwd | kern bwd |")
+    lines.append("|---|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    refs = {(r["shape"], r["dtype"]): r for r in RESULTS["timings"] if r["impl"] == "reference"}
+    for r in RESULTS["timings"]:
+        ref = refs.get((r["shape"], r["dtype"]))
+        sf = f"{ref['fwd_ms'] / r['fwd_ms']:.1f}" if ref else "-"
+        sb = f"{ref['fwd_bwd_ms'] / r['fwd_bwd_ms']:.1f}" if ref else "-"
+        kf = f"{r['kernel_fwd_ms']:.3f}" if "kernel_fwd_ms" in r else ""
+        kb = f"{r['kernel_bwd_ms']:.3f}" if "kernel_bwd_ms" in r else ""
+        lines.append(f"| {r['shape']} | {r['dtype']} | {r['impl']} | {r['fwd_ms']:.3f} | {r['fwd_bwd_ms']:.3f} | "
+                     f"{sf} | {sb} | {r['x_floor']:.2f} | {kf} | {kb} |")
+    if RESULTS["sweep"]:
+        lines.append("\nblocking sweep (ms; config = queries/program, samples/chunk, warps; * = default)")
+        groups = {}
+        for r in RESULTS["sweep"]:
+            groups.setdefault((r["shape"], r["dtype"], r["kernel"]), []).append(r)
+        for (shape, dtype, kern), rows in groups.items():
+            rows = sorted(rows, key=lambda r: r["ms"])
+            cells = " ".join(f"{tuple(r['config'])}{'*' if r['default'] else ''}={r['ms']:.3f}{'' if r['ok'] else '!'}"
+                             for r in rows)
+            lines.append(f"- {shape} {dtype} {kern}: {cells}")
+    if RESULTS["errors"]:
+        lines.append(f"\n{len(RESULTS['errors'])} variant(s) FAILED:")
+        for e in RESULTS["errors"]:
+            lines.append(f"- {e['label']}: {e['error'][:200]}")
+    lines.append(f"\ntotal {time.time() - T0:.0f} s")
+    return "\n".join(lines)
+
+
+def main():
+    if not torch.cuda.is_available() and not DRY_RUN:
+        print("no CUDA device: nothing to do (BENCH_DRY_RUN=1 smoke-tests the script on a CPU)")
+        return 1
+    torch.manual_seed(0)
+    RESULTS["env"] = dict(device=device_name(), torch=torch.__version__, triton=triton.__version__,
+                          python=platform.python_version())
+    log(f"{RESULTS['env']}")
+    copy_bw = guarded("copy bandwidth", copy_bandwidth) or 3.0e12
+    if DRY_RUN:
+        global FWD_CONFIGS, BWD_CONFIGS
+        FWD_CONFIGS, BWD_CONFIGS = FWD_CONFIGS[:2], BWD_CONFIGS[:2]
+    RESULTS["copy_bandwidth_Bps"] = copy_bw
+    log(f"copy bandwidth {copy_bw / 1e9:.0f} GB/s")
+
+    impls = ["reference", "torch", "triton-det", "triton-atomic"]
+    checks = {
+        "ycbv-enc b1 P4": (YCBV, 1, None, 8, 32, 4, "encoder"),
+        "ycbv-enc b1 P16": (YCBV, 1, None, 8, 32, 16, "encoder"),
+        "coco-enc b1 P4": (COCO, 1, None, 8, 32, 4, "encoder"),
+        "ycbv-dec b2 Q60": (YCBV, 2, 60, 8, 32, 4, "decoder"),
+        "odd D5 M1 L3 P3": ([(7, 1), (1, 9), (5, 6)], 3, None, 1, 5, 3, "uniform-wide"),
+    }
+    if DRY_RUN:
+        checks = {k: (levels, 1, Q and 3, 2, 4, min(P, 2), kind) for k, (levels, B, Q, M, D, P, kind) in checks.items()}
+        checks["odd D5 M1 L3 P3"] = ([(3, 1), (1, 4), (2, 3)], 1, None, 1, 5, 3, "uniform-wide")
+    for label, spec in checks.items():
+        for dtype_name in DTYPES:
+            guarded(f"check {label} {dtype_name}", check_case, label, *spec, dtype_name, impls)
+    guarded("determinism", determinism_check)
+
+    for shape_name in SHAPES:
+        for dtype_name in DTYPES:
+            for impl in impls:
+                if shape_name.endswith("uniform") and impl in ("reference", "torch"):
+                    continue
+                if time.time() - T0 > BUDGET_S - 120 and impl in ("reference", "torch"):
+                    continue
+                guarded(f"time {shape_name} {dtype_name} {impl}", time_variant, shape_name, dtype_name, impl, copy_bw)
+
+    sweeps = [("ycbv-enc b8 P4", "fp32", True), ("ycbv-enc b8 P4", "bf16", True),
+              ("ycbv-enc b8 P16", "bf16", False), ("coco-enc b2 P4", "fp32", False)]
+    for shape_name, dtype_name, with_backward in sweeps:
+        if dtype_name not in DTYPES:
+            continue
+        if time.time() - T0 > BUDGET_S:
+            log("time budget reached: sweep cut short")
+            break
+        guarded(f"sweep {shape_name} {dtype_name}", sweep, shape_name, dtype_name, with_backward)
+
+    report = tables(copy_bw)
+    out_dir = os.environ.get("OUT")
+    if out_dir:
+        os.makedirs(out_dir, exist_ok=True)
+        with open(os.path.join(out_dir, "gpu_deformable.json"), "w") as f:
+            json.dump(RESULTS, f, indent=1, default=str)
+        with open(os.path.join(out_dir, "gpu_deformable.md"), "w") as f:
+            f.write(report + "\n")
+    print(report)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,420 @@
+"""The Triton deformable-attention kernels and their ``torch.library`` ops, on CPU.
+
+The Triton kernels run on CPU tensors under the interpreter, which ``@triton.jit`` chooses
+when a module is *imported*: ``TRITON_INTERPRET=1`` must be set before ``triton.language``
+(``tl.sum`` and ``tl.zeros`` are jit functions too) and the kernel module are first
+imported. So:
+
+* run on its own (``pytest tests/test_deformable_triton.py``), this file sets the variable
+  before anything imports triton and runs every test in-process;
+* collected after something imported triton (``import attnops`` does, through
+  ``torch.compiler``), it leaves the environment alone, the interpreter tests skip here, and
+  ``test_interpreter_tests_in_a_fresh_process`` runs them in one child pytest that sets the
+  variable first (the child runs only those tests);
+* with a GPU present it never sets the variable (the GPU tests, tests/gpu, need compiled
+  kernels in the same session); the fresh-process test still covers the interpreter.
+
+The registry lists ``triton`` on CPU only if the variable was set before ``attnops`` was
+imported (read once); the registry test checks whichever behaviour applies.
+
+Shapes are tiny (the interpreter runs every program in Python) and cover odd head dims,
+one head, three levels, three points, levels of height or width one, several query blocks
+and sample chunks, and points outside the maps.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+_CHILD = os.environ.get("_ATTNOPS_INTERPRETER_CHILD") == "1"
+if "triton" not in sys.modules and "triton.language" not in sys.modules:
+    import torch
+
+    if not torch.cuda.is_available():
+        os.environ.setdefault("TRITON_INTERPRET", "1")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+pytest.importorskip("triton")
+
+import attnops  # noqa: E402,F401
+from attnops.deformable import op  # noqa: E402
+from attnops.deformable import triton as kernels  # noqa: E402
+from attnops.deformable.reference import ms_deform_attn_reference  # noqa: E402
+from attnops.flops import ms_deform_attn_flops  # noqa: E402
+from attnops.registry import registry  # noqa: E402
+
+INTERPRETED = op.kernels_interpreted()
+needs_interpreter = pytest.mark.skipif(
+    not INTERPRETED,
+    reason="the Triton interpreter is not usable in this process (triton was imported before "
+    "TRITON_INTERPRET=1, or a GPU is present): test_interpreter_tests_in_a_fresh_process runs these",
+)
+not_in_child = pytest.mark.skipif(_CHILD, reason="ran in the parent process")
+
+F64 = torch.float64
+
+
+# ----------------------------------------------------------------------------- inputs
+def make_inputs(shapes, B, M, D, Q, P, dtype=F64, seed=0, spread=0.3):
+    """Random value, locations (a margin ``spread`` outside [0, 1] on each side) and weights."""
+    gen = torch.Generator().manual_seed(seed)
+    L = len(shapes)
+    S = sum(h * w for h, w in shapes)
+    value = torch.randn(B, S, M, D, generator=gen, dtype=F64).to(dtype)
+    loc = (torch.rand(B, Q, M, L, P, 2, generator=gen, dtype=F64) * (1 + 2 * spread) - spread).to(dtype)
+    attn = (torch.rand(B, Q, M, L, P, generator=gen, dtype=F64) + 0.1).to(dtype)
+    return value, loc, attn
+
+
+def reference_with_grads(value, shapes, loc, attn, grad_out):
+    """fp64 reference output and its gradients w.r.t. value, locations and weights."""
+    v, l, a = (t.detach().to(F64).requires_grad_() for t in (value, loc, attn))
+    out = ms_deform_attn_reference(v, shapes, None, l, a)
+    grads = torch.autograd.grad(out, (v, l, a), grad_out.to(F64))
+    return out.detach(), grads
+
+
+def rel_err(x, ref):
+    x, ref = x.to(F64), ref.to(F64)
+    return ((x - ref).norm() / ref.norm().clamp_min(1e-300)).item()
+
+
+def poisoned_like(t):
+    return torch.full_like(t, float("nan"))
+
+
+# Odd shapes: D not a power of two, one head, L=3 with a 1-wide and a 1-high level, P=3.
+CASES = {
+    "odd_d5_L3_P3": dict(shapes=[(3, 4), (1, 5), (4, 1)], B=2, M=2, D=5, Q=7, P=3),
+    "one_head_d8": dict(shapes=[(2, 3), (1, 1)], B=1, M=1, D=8, Q=5, P=2),
+    "one_level_d3": dict(shapes=[(5, 3)], B=3, M=3, D=3, Q=4, P=4),
+}
+# Small blocks so a launch has several query blocks and several sample chunks (tails masked).
+SMALL_BLOCKS = kernels.KernelConfig(block_q=2, block_lp=4, num_warps=4)
+
+
+# ----------------------------------------------------------------------------- kernels
+@needs_interpreter
+@pytest.mark.parametrize("config", [None, SMALL_BLOCKS], ids=["default_blocks", "small_blocks"])
+@pytest.mark.parametrize("case", list(CASES))
+def test_kernels_match_reference_fp64_every_output_written(case, config):
+    """Forward and all three gradients equal the fp64 reference; outputs start as NaN, so
+    every element must be written; both grad_value schemes agree."""
+    c = CASES[case]
+    shapes = c["shapes"]
+    value, loc, attn = make_inputs(**c)
+    shapes_t = torch.tensor(shapes)
+    grad_out = torch.randn(c["B"], c["Q"], c["M"] * c["D"], dtype=F64, generator=torch.Generator().manual_seed(1))
+    ref, ref_grads = reference_with_grads(value, shapes, loc, attn, grad_out)
+
+    out = poisoned_like(ref)
+    kernels.ms_deform_attn_forward_triton(value, shapes_t, loc, attn, out=out, config=config)
+    assert not out.isnan().any()
+    torch.testing.assert_close(out, ref, atol=1e-12, rtol=1e-10)
+
+    for deterministic in (False, True):
+        grads = tuple(poisoned_like(t) for t in (value, loc, attn))
+        kernels.ms_deform_attn_backward_triton(
+            grad_out, value, shapes_t, loc, attn, deterministic=deterministic, out=grads, config=config
+        )
+        for name, got, want in zip(("value", "locations", "weights"), grads, ref_grads):
+            assert not got.isnan().any(), name
+            torch.testing.assert_close(got, want, atol=1e-11, rtol=1e-9, msg=f"grad {name}")
+
+
+@needs_interpreter
+def test_kernels_fp32_and_mixed_dtypes():
+    """fp32 inputs: fp32 accumulation within 1e-5 relative error of fp64. fp32 value with
+    fp64 locations and weights: computed in fp64, output in value's dtype, each gradient in
+    its input's dtype."""
+    c = CASES["odd_d5_L3_P3"]
+    value, loc, attn = make_inputs(**c)
+    shapes_t = torch.tensor(c["shapes"])
+    grad_out = torch.randn(c["B"], c["Q"], c["M"] * c["D"], dtype=F64)
+    ref, ref_grads = reference_with_grads(value, c["shapes"], loc, attn, grad_out)
+
+    v32, l32, a32, g32 = (t.float() for t in (value, loc, attn, grad_out))
+    out = kernels.ms_deform_attn_forward_triton(v32, shapes_t, l32, a32)
+    assert out.dtype == torch.float32 and rel_err(out, ref) <= 1e-5
+    grads = kernels.ms_deform_attn_backward_triton(g32, v32, shapes_t, l32, a32, deterministic=True)
+    for got, want in zip(grads, ref_grads):
+        assert got.dtype == torch.float32 and rel_err(got, want) <= 1e-5
+
+    out = kernels.ms_deform_attn_forward_triton(v32, shapes_t, loc, attn)
+    assert out.dtype == torch.float32 and rel_err(out, ref) <= 1e-7  # one fp32 rounding
+    gv, gl, ga = kernels.ms_deform_attn_backward_triton(grad_out, v32, shapes_t, loc, attn, deterministic=True)
+    assert (gv.dtype, gl.dtype, ga.dtype) == (torch.float32, F64, F64)
+    torch.testing.assert_close(gl, ref_grads[1], atol=1e-5, rtol=1e-5)  # value was rounded to fp32
+
+
+@needs_interpreter
+def test_points_outside_the_maps_are_zero_padded():
+    """Points far outside, on the borders and at corners: corners outside a level read 0 and
+    get no gradient, exactly as grid_sample's zero padding; NaN locations give NaN, as in the
+    reference."""
+    shapes = [(3, 4), (2, 2)]
+    B, M, D, Q, P = 1, 2, 3, 4, 4
+    value, loc, attn = make_inputs(shapes, B, M, D, Q, P, seed=3)
+    special = torch.tensor([-5.0, -1e30, 1e30, 7.0, 0.0, 1.0, -0.125, 1.125, -0.25 + 1e-9, 1.0 - 1e-12], dtype=F64)
+    flat = loc.view(-1)
+    flat[: special.numel()] = special
+    flat[special.numel() : 2 * special.numel()] = special.flip(0)
+    shapes_t = torch.tensor(shapes)
+    grad_out = torch.randn(B, Q, M * D, dtype=F64)
+    ref, ref_grads = reference_with_grads(value, shapes, loc, attn, grad_out)
+    out = kernels.ms_deform_attn_forward_triton(value, shapes_t, loc, attn)
+    torch.testing.assert_close(out, ref, atol=1e-12, rtol=1e-10)
+    grads = kernels.ms_deform_attn_backward_triton(grad_out, value, shapes_t, loc, attn, deterministic=True)
+    for got, want in zip(grads, ref_grads):
+        torch.testing.assert_close(got, want, atol=1e-10, rtol=1e-9)
+
+    loc[0, 1, 0, 0, 0, 0] = float("nan")
+    out = kernels.ms_deform_attn_forward_triton(value, shapes_t, loc, attn)
+    ref = ms_deform_attn_reference(value, shapes, None, loc, attn)
+    assert out[0, 1, :D].isnan().all() and ref[0, 1, :D].isnan().all()
+    finite = ~ref.isnan()
+    torch.testing.assert_close(out[finite], ref[finite], atol=1e-12, rtol=1e-10)
+
+
+@needs_interpreter
+def test_int64_index_path_matches(monkeypatch):
+    """The int64 element-offset variant (used above 2**30 elements) computes the same."""
+    c = CASES["odd_d5_L3_P3"]
+    value, loc, attn = make_inputs(**c)
+    shapes_t = torch.tensor(c["shapes"])
+    grad_out = torch.randn(c["B"], c["Q"], c["M"] * c["D"], dtype=F64)
+    out32 = kernels.ms_deform_attn_forward_triton(value, shapes_t, loc, attn)
+    grads32 = kernels.ms_deform_attn_backward_triton(grad_out, value, shapes_t, loc, attn, deterministic=True)
+    monkeypatch.setattr(kernels, "_INT32_SAFE_NUMEL", 0)
+    assert kernels._use_int64(value)
+    out64 = kernels.ms_deform_attn_forward_triton(value, shapes_t, loc, attn)
+    grads64 = kernels.ms_deform_attn_backward_triton(grad_out, value, shapes_t, loc, attn, deterministic=True)
+    assert torch.equal(out32, out64)
+    for a, b in zip(grads32, grads64):
+        assert torch.equal(a, b)
+
+
+@needs_interpreter
+def test_deterministic_backward_is_bitwise_reproducible():
+    """Two deterministic backward passes give identical bits (on the GPU this is the
+    property that matters; tests/gpu repeats it there), and the fixed-point grad_value equals
+    the float-atomic one to rounding."""
+    c = CASES["one_level_d3"]
+    value, loc, attn = (t.float() for t in make_inputs(**c))
+    shapes_t = torch.tensor(c["shapes"])
+    grad_out = torch.randn(c["B"], c["Q"], c["M"] * c["D"])
+    first = kernels.ms_deform_attn_backward_triton(grad_out, value, shapes_t, loc, attn, deterministic=True)
+    second = kernels.ms_deform_attn_backward_triton(grad_out, value, shapes_t, loc, attn, deterministic=True)
+    atomic = kernels.ms_deform_attn_backward_triton(grad_out, value, shapes_t, loc, attn, deterministic=False)
+    for a, b, f in zip(first, second, atomic):
+        assert torch.equal(a, b)
+        torch.testing.assert_close(a, f, atol=1e-6, rtol=1e-5)
+
+
+@not_in_child
+def test_fixed_point_scale_bounds_grad_value():
+    """The scale maps the bound T = max|g| * max_(b,m) sum|a| to at most 2**61 (no int64
+    overflow) and keeps it above 2**60 (precision); non-finite inputs give a NaN scale."""
+    gen = torch.Generator().manual_seed(5)
+    for magnitude in (1e-30, 1e-3, 1.0, 1e20):
+        g = torch.randn(2, 5, 12, generator=gen) * magnitude
+        a = torch.rand(2, 5, 3, 2, 2, generator=gen)
+        for dtype in (torch.float32, F64):
+            scale, inv = kernels.fixed_point_scale(g, a, dtype)
+            assert scale.dtype == dtype and inv.dtype == F64
+            bound = g.abs().max().double() * a.abs().sum(dim=(1, 3, 4), dtype=F64).max()
+            assert bound * scale.double() <= 2.0**61
+            if magnitude >= 1e-3:
+                assert bound * scale.double() > 2.0**59
+            assert (scale.double() * inv).item() == 1.0
+    g[0, 0, 0] = float("inf")
+    assert kernels.fixed_point_scale(g, a, torch.float32)[0].isnan().all()
+
+
+# ----------------------------------------------------------------------------- the ops
+@pytest.fixture(params=["torch", "triton"])
+def cpu_backend(request):
+    """The ops' CPU kernels: plain PyTorch, or the Triton kernels under the interpreter."""
+    if request.param == "triton" and not INTERPRETED:
+        pytest.skip("the Triton interpreter is not usable in this process (see the module docstring)")
+    if request.param == "torch" and _CHILD:
+        pytest.skip("ran in the parent process")
+    with op.cpu_backend(request.param):
+        yield request.param
+
+
+def test_op_autograd_matches_reference(cpu_backend):
+    """Through ``attnops::ms_deform_attn`` and its registered autograd, with shapes as a list
+    (cached device tensor) and as a tensor."""
+    c = CASES["odd_d5_L3_P3"]
+    value, loc, attn = make_inputs(**c)
+    grad_out = torch.randn(c["B"], c["Q"], c["M"] * c["D"], dtype=F64)
+    ref, ref_grads = reference_with_grads(value, c["shapes"], loc, attn, grad_out)
+    for shapes in (c["shapes"], torch.tensor(c["shapes"])):
+        v, l, a = (t.clone().requires_grad_() for t in (value, loc, attn))
+        out = op.ms_deform_attn_triton(v, shapes, None, l, a)
+        torch.testing.assert_close(out, ref, atol=1e-12, rtol=1e-10)
+        for got, want in zip(torch.autograd.grad(out, (v, l, a), grad_out), ref_grads):
+            torch.testing.assert_close(got, want, atol=1e-11, rtol=1e-9)
+
+
+def test_gradcheck_fp64(cpu_backend):
+    """torch.autograd.gradcheck of the op in float64, float-atomic and fixed-point grad_value."""
+    shapes = torch.tensor([[2, 2], [1, 3]])
+    value, loc, attn = make_inputs([(2, 2), (1, 3)], B=1, M=2, D=2, Q=2, P=1, seed=7, spread=0.1)
+    inputs = tuple(t.requires_grad_() for t in (value, loc, attn))
+
+    def f(v, l, a):
+        return torch.ops.attnops.ms_deform_attn(v, shapes, l, a)
+
+    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5)
+    was = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True)
+    try:  # fast mode: one random projection, enough to catch a wrong fixed-point scatter
+        assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5, fast_mode=True)
+    finally:
+        torch.use_deterministic_algorithms(was)
+
+
+def test_opcheck(cpu_backend):
+    """torch.library.opcheck: schema, fake tensors, autograd registration, AOT dispatch."""
+    c = CASES["one_head_d8"]
+    value, loc, attn = make_inputs(**c)
+    shapes = torch.tensor(c["shapes"])
+    args = (value.requires_grad_(), shapes, loc.requires_grad_(), attn.requires_grad_())
+    torch.library.opcheck(torch.ops.attnops.ms_deform_attn.default, args)
+    grad_out = torch.randn(c["B"], c["Q"], c["M"] * c["D"], dtype=F64)
+    for deterministic in (False, True):
+        torch.library.opcheck(
+            torch.ops.attnops.ms_deform_attn_backward.default,
+            (grad_out, value.detach(), shapes, loc.detach(), attn.detach(), deterministic),
+        )
+
+
+@not_in_child
+def test_cpu_torch_backward_chunked_matches_reference():
+    """The plain-PyTorch CPU backward, forced into many chunks, equals the reference."""
+    c = CASES["one_level_d3"]
+    value, loc, attn = make_inputs(**c)
+    grad_out = torch.randn(c["B"], c["Q"], c["M"] * c["D"], dtype=F64)
+    _, ref_grads = reference_with_grads(value, c["shapes"], loc, attn, grad_out)
+    grads = op.ms_deform_attn_backward_cpu(
+        grad_out, value, torch.tensor(c["shapes"]), loc, attn, chunk_elements=64
+    )
+    for got, want in zip(grads, ref_grads):
+        torch.testing.assert_close(got, want, atol=1e-11, rtol=1e-9)
+
+
+def test_flop_counter_counts_the_formula(cpu_backend):
+    c = CASES["odd_d5_L3_P3"]
+    value, loc, attn = (t.requires_grad_() for t in make_inputs(**c))
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        out = op.ms_deform_attn_triton(value, c["shapes"], None, loc, attn)
+    sizes = dict(B=c["B"], Q=c["Q"], M=c["M"], L=len(c["shapes"]), P=c["P"], D=c["D"])
+    forward = ms_deform_attn_flops(**sizes)
+    assert forward == 10 * c["B"] * c["Q"] * c["M"] * len(c["shapes"]) * c["P"] * c["D"]
+    assert counter.get_total_flops() == forward
+    with FlopCounterMode(display=False) as counter:
+        out.backward(torch.ones_like(out))
+    assert counter.get_total_flops() == ms_deform_attn_flops(**sizes, backward=True) == 2 * forward
+
+
+@not_in_child
+def test_torch_compile_fullgraph_cpu():
+    """The op and the registry function trace with fullgraph=True (no graph break), list
+    shapes becoming a graph constant; forward and backward match eager."""
+    c = CASES["one_head_d8"]
+    value, loc, attn = make_inputs(**c)
+
+    def f(v, l, a):
+        return op.ms_deform_attn_triton(v, c["shapes"], None, l, a).square().sum()
+
+    compiled = torch.compile(f, fullgraph=True, backend="aot_eager")
+    eager_inputs = [t.clone().requires_grad_() for t in (value, loc, attn)]
+    compiled_inputs = [t.clone().requires_grad_() for t in (value, loc, attn)]
+    eager = f(*eager_inputs)
+    got = compiled(*compiled_inputs)
+    torch.testing.assert_close(got, eager)
+    for a, b in zip(
+        torch.autograd.grad(got, compiled_inputs), torch.autograd.grad(eager, eager_inputs)
+    ):
+        torch.testing.assert_close(a, b)
+
+
+@not_in_child
+def test_op_validates_inputs():
+    """Inputs that don't fit raise ValueError naming the argument (the shared validation)."""
+    c = CASES["one_head_d8"]
+    value, loc, attn = make_inputs(**c)
+    shapes = torch.tensor(c["shapes"])
+    with pytest.raises(ValueError, match="sampling_locations"):
+        torch.ops.attnops.ms_deform_attn(value, shapes, loc[:, :, :, :1], attn)
+    with pytest.raises(ValueError, match="attention_weights"):
+        torch.ops.attnops.ms_deform_attn(value, shapes, loc, attn[..., :1])
+    with pytest.raises(ValueError, match="spatial_shapes"):
+        torch.ops.attnops.ms_deform_attn(value, shapes.float(), loc, attn)
+    with pytest.raises(ValueError, match="spatial_shapes"):
+        op.ms_deform_attn_triton(value, 3, None, loc, attn)
+
+
+@not_in_child
+def test_spatial_shapes_list_is_cached_on_device():
+    first = op._shapes_on_device([(2, 3), (1, 1)], torch.device("cpu"))
+    assert first.dtype == torch.int64 and first.tolist() == [[2, 3], [1, 1]]
+    assert op._shapes_on_device(((2, 3), (1, 1)), torch.device("cpu")) is first
+    t = torch.tensor([[4, 4]])
+    assert op._shapes_on_device(t, torch.device("cpu")) is t
+
+
+# ----------------------------------------------------------------------------- registry
+@not_in_child
+def test_registry_entry():
+    impl = registry.implementation("deformable", "triton")
+    assert impl.priority == {"cuda": 20}  # never auto-chosen on CPU
+    assert set(impl.dtypes) == {torch.float16, torch.bfloat16, torch.float32, F64}
+    assert impl.unavailable_reason() is None
+    c = CASES["one_head_d8"]
+    value, loc, attn = make_inputs(**c)
+    inputs = dict(value=value, sampling_locations=loc, attention_weights=attn)
+    assert attnops.select("deformable", "auto", inputs).name != "triton"
+    if op._INTERPRET:
+        assert impl.devices == ("cuda", "cpu")
+        out = attnops.ms_deform_attn(value, c["shapes"], None, loc, attn, impl="triton")
+        torch.testing.assert_close(out, ms_deform_attn_reference(value, c["shapes"], None, loc, attn))
+    else:
+        assert impl.devices == ("cuda",)
+        with pytest.raises(ValueError, match="device 'cpu' not supported"):
+            attnops.ms_deform_attn(value, c["shapes"], None, loc, attn, impl="triton")
+
+
+@not_in_child
+def test_unavailable_without_triton(monkeypatch):
+    """Without the triton package the op module still imports; the registry says why."""
+    monkeypatch.setattr(op, "_TRITON_MISSING", True)
+    assert op.triton_unavailable_reason() == "triton is not installed"
+    c = CASES["one_head_d8"]
+    value, loc, attn = make_inputs(**c)
+    with pytest.raises(ValueError, match="triton is not installed"):
+        attnops.ms_deform_attn(value, c["shapes"], None, loc, attn, impl="triton")
+    assert attnops.ms_deform_attn(value, c["shapes"], None, loc, attn).shape == (c["B"], c["Q"], c["M"] * c["D"])
+
+
+@pytest.mark.skipif(INTERPRETED or _CHILD, reason="the interpreter tests ran in this process")
+def test_interpreter_tests_in_a_fresh_process():
+    """Runs this file's interpreter tests in a child pytest that sets TRITON_INTERPRET=1
+    before anything imports triton (see the module docstring)."""
+    env = dict(os.environ, TRITON_INTERPRET="1", _ATTNOPS_INTERPRETER_CHILD="1")
+    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rs", os.path.abspath(__file__)]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
+    tail = (proc.stdout + proc.stderr)[-6000:]
+    assert proc.returncode == 0, f"child pytest failed (rc {proc.returncode}):\n{tail}"
+    summary = proc.stdout.strip().splitlines()[-1]
+    assert " passed" in summary and "failed" not in summary, tail
+    # every interpreter test ran there (none skipped for want of the interpreter)
+    assert "interpreter is not usable" not in proc.stdout, tail
