@@ -1,4 +1,5 @@
-"""Command line: ``attnops list`` (operators, implementations, what runs here)."""
+"""Command line: ``attnops list`` (operators, implementations, what runs here) and
+``attnops bench`` (every implementation timed side by side at a named shape: :mod:`attnops.bench`)."""
 
 from __future__ import annotations
 
@@ -51,7 +52,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="attnops", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("list", help="every operator and implementation, and whether it runs here")
+    from . import bench
+
+    bench.add_arguments(sub.add_parser(
+        "bench", help="FLOPs, median time, GFLOP/s and speed-up over the reference of every implementation",
+        description=bench.__doc__.split("\n\n")[0]))
     args = parser.parse_args(argv)
+    if args.command == "bench":
+        return bench.main(args)
     if args.command == "list":
         print(f"attnops on torch {torch.__version__}, devices here: {', '.join(_devices_here())}")
         print(format_listing())
