@@ -15,6 +15,10 @@ raw key            shape                 decoded as
                                          ``pred_translation = backproject((cx·W, cy·H), exp(log z), K)``
 =================  ====================  =====================================================
 
+With ``anchors`` (the deformable decoder's reference points, Deformable DETR's convention),
+the first prediction is relative to where each object query samples: ``inverse_sigmoid(anchor)``
+is added to the box centre logits, and ``anchor`` to the keypoints and the projected centroid.
+
 With refinement, layer 0 predicts the raw values and layer ``l > 0`` predicts a Δ added to the
 raw values of layer ``l − 1`` (detached, as Deformable DETR's iterative box refinement), i.e.
 in inverse-sigmoid space for boxes, log space for depth, logit space for classes and the 6D
@@ -93,7 +97,7 @@ class PoseHeadSet(nn.Module):
             until its heads moved).
     """
 
-    def __init__(self, d_in: int, hidden: int, num_classes: int, delta: bool = False) -> None:
+    def __init__(self, d_in: int, hidden: int, num_classes: int, delta: bool = False, anchored: bool = False) -> None:
         super().__init__()
         self.class_embed = nn.Linear(d_in, num_classes + 1)
         self.box_embed = MLP(d_in, hidden, 4, 3)
@@ -109,9 +113,11 @@ class PoseHeadSet(nn.Module):
             for layer in lasts:  # start near a sensible prediction: small outputs around the bias
                 layer.weight.data.mul_(0.1)
             nn.init.zeros_(self.box_embed.last.bias)  # boxes at the centre, half the image
-            nn.init.constant_(self.keypoint_embed.last.bias, 0.5)  # keypoints at the centre
+            # keypoints and centroid at the image centre, or at the anchor when one is added
+            centre = 0.0 if anchored else 0.5
+            nn.init.constant_(self.keypoint_embed.last.bias, centre)
             self.rotation_embed.last.bias.data.copy_(torch.tensor(_IDENTITY_6D))
-            self.translation_embed.last.bias.data.copy_(torch.tensor([0.5, 0.5, 0.0]))  # centre, 1 m
+            self.translation_embed.last.bias.data.copy_(torch.tensor([centre, centre, 0.0]))  # 1 m deep
 
     def forward(self, x: Tensor) -> dict[str, Tensor]:
         """``x (B, N, d_in)`` → raw predictions (see the module docstring)."""
@@ -150,6 +156,18 @@ def decode_predictions(raw: dict[str, Tensor], image_size: tuple[int, int], K: T
     }
 
 
+def _add_anchor(raw: dict[str, Tensor], anchors: Tensor) -> dict[str, Tensor]:
+    """Make raw box centre, keypoints and centroid relative to ``anchors (B, N, 2)`` in [0, 1]."""
+    logit = torch.logit(anchors.clamp(1e-4, 1 - 1e-4))  # [B, N, 2] inverse sigmoid
+    zero2 = torch.zeros_like(anchors)
+    return {
+        **raw,
+        "box": raw["box"] + torch.cat((logit, zero2), -1),
+        "keypoints": raw["keypoints"] + anchors[..., None, :],
+        "centroid_depth": raw["centroid_depth"] + torch.cat((anchors, zero2[..., :1]), -1),
+    }
+
+
 class PoseHeads(nn.Module):
     """Heads for every decoder layer, with optional refinement.
 
@@ -158,16 +176,26 @@ class PoseHeads(nn.Module):
         d_in, hidden, num_classes: as :class:`PoseHeadSet`.
         refine: False: one head set shared by all layers (DETR's auxiliary decoding); True:
             one set per layer, layer ``l > 0`` predicting a Δ on layer ``l − 1``.
+        anchored: the forward pass gets ``anchors``; non-Δ heads then start at the anchor.
     """
 
-    def __init__(self, num_layers: int, d_in: int, hidden: int, num_classes: int, refine: bool = False) -> None:
+    def __init__(
+        self, num_layers: int, d_in: int, hidden: int, num_classes: int, refine: bool = False, anchored: bool = False
+    ) -> None:
         super().__init__()
-        self.num_layers, self.refine = num_layers, refine
+        self.num_layers, self.refine, self.anchored = num_layers, refine, anchored
         n_sets = num_layers if refine else 1
-        self.sets = nn.ModuleList(PoseHeadSet(d_in, hidden, num_classes, delta=refine and i > 0) for i in range(n_sets))
+        self.sets = nn.ModuleList(
+            PoseHeadSet(d_in, hidden, num_classes, delta=refine and i > 0, anchored=anchored) for i in range(n_sets)
+        )
 
-    def forward(self, embeddings: Sequence[Tensor], image_size: tuple[int, int], K: Tensor) -> list[dict[str, Tensor]]:
+    def forward(
+        self, embeddings: Sequence[Tensor], image_size: tuple[int, int], K: Tensor, anchors: Tensor | None = None
+    ) -> list[dict[str, Tensor]]:
         """``num_layers`` object embeddings ``(B, N, d_in)`` → one prediction dict per layer.
+
+        ``anchors`` ``(B, N, 2)`` in ``[0, 1]`` (x, y), required when built ``anchored``: each
+        object's reference point; predictions that are not refinement Δs are made relative to it.
 
         The heads run in their parameters' dtype (float32 unless the model was cast) even
         under autocast: a bf16 log-depth or 6D vector would cost millimetres of translation
@@ -175,6 +203,8 @@ class PoseHeads(nn.Module):
         """
         if len(embeddings) != self.num_layers:
             raise ValueError(f"expected {self.num_layers} layer outputs, got {len(embeddings)}")
+        if self.anchored != (anchors is not None):
+            raise ValueError(f"anchors must be given exactly when the heads are anchored ({self.anchored}), got {anchors is not None}")
         outputs, previous = [], None
         for i, x in enumerate(embeddings):
             head = self.sets[i if self.refine else 0]
@@ -182,6 +212,8 @@ class PoseHeads(nn.Module):
                 raw = head(x.to(torch.promote_types(x.dtype, head.class_embed.weight.dtype)))
             if self.refine and previous is not None:
                 raw = {k: previous[k].detach() + v for k, v in raw.items()}
+            elif anchors is not None:
+                raw = _add_anchor(raw, anchors.to(raw["box"].dtype))
             previous = raw
             outputs.append(decode_predictions(raw, image_size, K))
         return outputs

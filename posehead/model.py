@@ -241,14 +241,25 @@ class PoseDecoder(nn.Module):
             nn.init.xavier_uniform_(self.reference_points.weight)
             nn.init.zeros_(self.reference_points.bias)
 
-    def forward(self, tgt: Tensor, query_pos: Tensor, memory: EncoderMemory) -> Tensor:
-        """``tgt``, ``query_pos`` ``(B, Nq, d)`` → ``(num_layers, B, Nq, d)``."""
-        ref = None
-        if self.reference_points is not None:
-            ref = self.reference_points(query_pos).sigmoid()[:, :, None, :].expand(-1, -1, self.n_levels, -1)
+    def initial_reference_points(self, query_pos: Tensor) -> Tensor | None:
+        """``query_pos (B, Nq, d)`` → each query's reference point ``(B, Nq, 2)`` in [0, 1] as
+        (x, y); None without deformable cross-attention."""
+        return None if self.reference_points is None else self.reference_points(query_pos).sigmoid()
+
+    def forward(
+        self, tgt: Tensor, query_pos: Tensor, memory: EncoderMemory, reference_points: Tensor | None = None
+    ) -> Tensor:
+        """``tgt``, ``query_pos`` ``(B, Nq, d)`` → ``(num_layers, B, Nq, d)``.
+
+        ``reference_points`` ``(B, Nq, 2)``: as :meth:`initial_reference_points` (computed here
+        when not given; pass them in to reuse them, e.g. as the heads' anchors)."""
+        ref = reference_points
+        if ref is None:
+            ref = self.initial_reference_points(query_pos)
+        per_level = None if ref is None else ref[:, :, None, :].expand(-1, -1, self.n_levels, -1)
         outputs = []
         for layer in self.layers:
-            tgt = layer(tgt, query_pos, ref, memory)
+            tgt = layer(tgt, query_pos, per_level, memory)
             outputs.append(tgt)
         return torch.stack(outputs)
 
@@ -316,9 +327,13 @@ class PoseHeadModel(nn.Module):
         tgt = self.query_embed.weight[None].expand(B, -1, -1).to(levels[0].dtype)
         query_pos = self.query_pos.weight[None].expand(B, -1, -1).to(levels[0].dtype)
         memory, tgt = self.encoder(levels, pad_masks, tgt, query_pos)
-        hs = self.decoder(tgt, query_pos, memory)  # [layers, B, N*m, d]
+        ref = self.decoder.initial_reference_points(query_pos)  # [B, N*m, 2] or None
+        hs = self.decoder(tgt, query_pos, memory, ref)  # [layers, B, N*m, d]
         objects = self.aggregation(hs)  # [layers, B, N, m*d]
-        outs = self.heads(list(objects.unbind(0)), (H, W), K)
+        anchors = None
+        if ref is not None:  # an object's anchor: the mean reference point of its m queries
+            anchors = ref.unflatten(1, (-1, self.config.aggregation)).mean(2)  # [B, N, 2]
+        outs = self.heads(list(objects.unbind(0)), (H, W), K, anchors)
         result: dict[str, object] = dict(outs[-1])
         result["aux_outputs"] = outs[:-1]
         return result
@@ -360,5 +375,6 @@ def build_from_config(config: PoseHeadConfig) -> PoseHeadModel:
         d, c.n_heads, c.ffn_dim, c.decoder_layers, c.dropout, c.decoder_cross_attention, c.n_levels, c.n_points,
         self_attn_impl=c.impl_for("global"), cross_attn_impl=c.impl_for(c.decoder_cross_attention),
     )
-    heads_ = PoseHeads(c.decoder_layers, d * c.aggregation, d, c.num_classes, c.refine)
+    anchored = c.decoder_cross_attention == "deformable"  # predictions relative to reference points
+    heads_ = PoseHeads(c.decoder_layers, d * c.aggregation, d, c.num_classes, c.refine, anchored=anchored)
     return PoseHeadModel(c, patch_embed, encoder, decoder, QueryAggregation(c.aggregation), heads_)

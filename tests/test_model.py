@@ -259,3 +259,25 @@ def test_per_family_impl_reaches_each_operator():
     everywhere.load_state_dict(model.state_dict())
     with torch.no_grad():
         torch.testing.assert_close(model.eval()(images, K)["pred_boxes"], everywhere.eval()(images, K)["pred_boxes"], atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("aggregation", [1, 3])
+def test_deformable_decoder_predictions_are_anchored_to_reference_points(aggregation):
+    """Deformable DETR's convention: box centre, keypoints and centroid are predicted relative
+    to the reference point each object's queries sample around (mean over the m queries)."""
+    model = tiny("model_b", aggregation=aggregation).eval()
+    head = model.heads.sets[0]
+    with torch.no_grad():  # heads that output only their (zero) bias: predictions = anchors
+        for mlp in (head.box_embed, head.keypoint_embed, head.translation_embed):
+            mlp.last.weight.zero_()
+            mlp.last.bias.zero_()
+        torch.nn.init.normal_(model.query_pos.weight)  # spread the reference points
+        images, K = inputs()
+        out = model(images, K)
+        ref = model.decoder.initial_reference_points(model.query_pos.weight[None].expand(2, -1, -1))
+    anchors = ref.unflatten(1, (-1, aggregation)).mean(2)  # [B, N, 2]
+    assert anchors.std() > 0.05  # the check below would be vacuous with all anchors alike
+    torch.testing.assert_close(out["pred_boxes"][..., :2], anchors, atol=1e-4, rtol=0)
+    torch.testing.assert_close(out["pred_keypoints"], anchors[:, :, None].expand(-1, -1, 32, -1), atol=1e-6, rtol=0)
+    uv = G.project(out["pred_translation"][:, :, None], K[:, None])[:, :, 0] / torch.tensor([96.0, 64.0])
+    torch.testing.assert_close(uv, anchors, atol=1e-4, rtol=0)
