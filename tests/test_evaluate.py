@@ -1,0 +1,152 @@
+"""Evaluation: an oracle scores perfectly, units are right, CSV/JSON/table, the baseline, the CLI."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from posehead.data import BOPDataset, SynthConfig, generate_dataset
+from posehead.evaluate import MeanPoseBaseline, evaluate_model, write_evaluation
+from posehead.train import TrainConfig, train
+
+TINY_MODEL = dict(d_model=32, n_heads=2, ffn_dim=64, encoder_layers=1, decoder_layers=2, num_objects=6, stem_channels=8)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> str:
+    cfg = SynthConfig(train_images=6, test_images=4, size=(48, 64), seed=8, objects_per_image=(2, 4))
+    return generate_dataset(tmp_path_factory.mktemp("eval") / "ds", cfg, workers=1, progress=False)
+
+
+class Oracle(nn.Module):
+    """Answers the ground truth of the images in dataset order (plus an offset on t), then
+    empty queries; one decoy query per image with the wrong class and a low score."""
+
+    def __init__(self, dataset, num_queries=8, offset=(0.0, 0.0, 0.0)):
+        super().__init__()
+        self.targets = [dataset.annotations(i)[1] for i in range(len(dataset))]
+        self.C, self.N, self.offset, self.seen = len(dataset.objects), num_queries, torch.tensor(offset), 0
+
+    def forward(self, images, K):
+        B, C, N = images.shape[0], self.C, self.N
+        logits = torch.full((B, N, C + 1), -5.0)
+        logits[..., C] = 5.0  # no object
+        R = torch.eye(3).expand(B, N, 3, 3).clone()
+        t = torch.zeros(B, N, 3)
+        for b in range(B):
+            tg = self.targets[self.seen + b]
+            n = len(tg["labels"])
+            logits[b, torch.arange(n), tg["labels"]] = 10.0
+            logits[b, torch.arange(n), C] = -5.0
+            R[b, :n], t[b, :n] = tg["rotation"], tg["translation"] + self.offset
+            decoy = (tg["labels"][0] + 1) % C if n else 0
+            logits[b, N - 1, decoy], logits[b, N - 1, C] = 0.0, 0.0
+        self.seen += B
+        return {"pred_logits": logits, "pred_boxes": torch.full((B, N, 4), 0.5),
+                "pred_keypoints": torch.zeros(B, N, 32, 2), "pred_rotation": R, "pred_translation": t}
+
+
+def test_oracle_scores_perfectly_and_a_2cm_shift_scores_0_8(data):
+    test = BOPDataset(data, "test")
+    perfect = evaluate_model(Oracle(test), test, batch_size=3, progress=False)
+    s = perfect.summary()
+    assert s["instances"] == sum(len(test.annotations(i)[1]["labels"]) for i in range(len(test))) > 0
+    assert s["auc_add_s"] == pytest.approx(1.0, abs=1e-4) and s["auc_add_or_add_s"] == pytest.approx(1.0, abs=1e-4)
+    assert s["accuracy_add_or_add_s_01d"] == 1.0 and s["detected_fraction"] == 1.0
+    shifted = evaluate_model(Oracle(test, offset=(0.0, 0.02, 0.0)), test, batch_size=2, progress=False)
+    asymmetric = ~test.objects.symmetric.numpy()[shifted.labels]
+    assert asymmetric.any() and (~asymmetric).any()
+    np.testing.assert_allclose(shifted.add_or_add_s[asymmetric], 0.02, atol=1e-5)  # ADD of a pure 2 cm shift
+    assert (shifted.add_s <= shifted.add_or_add_s + 1e-9).all()
+    for row in shifted.rows[:-1]:
+        # n errors all equal to d = 2 cm: the toolbox's VOCap gives 1 - d/10cm + d/(10cm n)
+        expect = 0.8 + 0.2 / row.count
+        if not row.name.endswith("*"):
+            assert row.auc_add_or_add_s == pytest.approx(expect, abs=1e-3)
+        assert row.auc_add_s >= expect - 1e-3  # ADD-S <= ADD
+
+
+def test_written_csv_is_bop_format_in_millimetres(data, tmp_path):
+    test = BOPDataset(data, "test")
+    result = evaluate_model(Oracle(test), test, batch_size=4, progress=False)
+    paths = write_evaluation(result, str(tmp_path), {"title": "oracle"})
+    with open(paths["csv"]) as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0]) == ["scene_id", "im_id", "obj_id", "score", "R", "t", "time"]
+    with open(os.path.join(data, "test", "000000", "scene_gt.json")) as f:
+        gt = json.load(f)
+    truth = {(int(im), g["obj_id"]): g for im, v in gt.items() for g in v}
+    matched = 0
+    for r in rows:
+        R = np.array(r["R"].split(), float)
+        t = np.array(r["t"].split(), float)
+        assert R.shape == (9,) and t.shape == (3,) and float(r["time"]) >= 0
+        g = truth.get((int(r["im_id"]), int(r["obj_id"])))
+        if g is not None and float(r["score"]) > 0.9:
+            np.testing.assert_allclose(t, g["cam_t_m2c"], atol=2e-3)  # mm, as scene_gt.json
+            np.testing.assert_allclose(R, g["cam_R_m2c"], atol=1e-5)
+            matched += 1
+    assert matched == result.summary()["instances"]
+    metrics = json.load(open(paths["json"]))
+    assert metrics["auc_add_s"] == pytest.approx(1.0, abs=1e-4) and metrics["per_class"][-1]["name"] == "mean"
+    table = open(paths["table"]).read()
+    assert "| Object | AUC ADD-S | AUC ADD(-S) |" in table and "| **mean** | 100.0 | 100.0 |" in table
+
+
+def test_mean_pose_baseline_predicts_the_training_means(data):
+    train_set = BOPDataset(data, "train_synt")
+    C = len(train_set.objects)
+    base = MeanPoseBaseline.fit(train_set, C)
+    sums, counts = torch.zeros(C, 3, dtype=torch.float64), torch.zeros(C)
+    for i in range(len(train_set)):
+        t = train_set.annotations(i)[1]
+        for c, tr in zip(t["labels"], t["translation"]):
+            sums[c] += tr.double()
+            counts[c] += 1
+    seen = counts > 0
+    assert (~seen).any()  # this tiny split misses a class: it gets the overall mean
+    torch.testing.assert_close(base.translation[seen], (sums / counts[:, None]).float()[seen])
+    overall = (sums.sum(0) / counts.sum()).float()
+    torch.testing.assert_close(base.translation[~seen], overall.expand(int((~seen).sum()), 3))
+    R = base.rotation
+    torch.testing.assert_close(R @ R.transpose(-1, -2), torch.eye(3).expand(C, 3, 3), atol=1e-5, rtol=0)
+    assert torch.allclose(torch.linalg.det(R), torch.ones(C), atol=1e-5)
+    out = base(torch.zeros(2, 3, 48, 64), torch.eye(3).expand(2, 3, 3))
+    assert out["pred_logits"].argmax(-1)[0].tolist() == list(range(C))
+    result = evaluate_model(base, BOPDataset(data, "test"), progress=False)
+    assert result.summary()["detected_fraction"] == 1.0  # every class predicted in every image
+    assert result.summary()["auc_add_s"] < 0.9
+
+
+def test_cli_evaluates_a_checkpoint_and_the_baseline(data, tmp_path):
+    cfg = TrainConfig(out=str(tmp_path / "run"), data=data, preset="baseline", model_overrides=TINY_MODEL,
+                      max_steps=2, batch_size=2, progress=False)
+    train(cfg)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    out = tmp_path / "eval"
+    done = subprocess.run([sys.executable, "-m", "posehead", "evaluate", "--checkpoint", str(tmp_path / "run" / "last.pt"),
+                           "--split", "test", "--out", str(out), "--quiet"], capture_output=True, text=True, env=env,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "| Object | AUC ADD-S" in done.stdout
+    m = json.load(open(out / "metrics.json"))
+    assert m["preset"] == "baseline" and m["train_step"] == 2 and m["images"] == 4
+    assert 0.0 <= m["auc_add_s"] <= 1.0 and os.path.getsize(out / "predictions.csv") > 0
+    base = tmp_path / "base"
+    done = subprocess.run([sys.executable, "-m", "posehead", "evaluate", "--mean-pose-baseline", "--data", data,
+                           "--out", str(base), "--quiet"], capture_output=True, text=True, env=env, timeout=120)
+    assert done.returncode == 0, done.stderr
+    b = json.load(open(base / "metrics.json"))
+    assert b["predictor"] == "mean_pose_baseline" and b["detected_fraction"] == 1.0 and not math.isnan(b["auc_add_s"])
+    bad = subprocess.run([sys.executable, "-m", "posehead", "evaluate", "--checkpoint", str(tmp_path / "nope.pt"),
+                          "--out", str(base)], capture_output=True, text=True, env=env, timeout=120)
+    assert bad.returncode == 2 and "nope.pt: checkpoint file missing" in bad.stderr
