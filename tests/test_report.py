@@ -1,0 +1,129 @@
+"""``posehead report`` end to end on a tiny generated dataset: files, and numbers that agree
+with what they claim (parameters = sum of numel, FLOPs = a recount, fps = batch / median)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+
+import posehead
+from posehead.cli import main as posehead_main
+from posehead.data import SynthConfig, generate_dataset
+from posehead.report import count_model_flops, model_specs
+from posehead.train import build_model_from_checkpoint, load_checkpoint
+
+TINY = ["--set", "d_model=32", "--set", "n_heads=2", "--set", "ffn_dim=32", "--set", "encoder_layers=1",
+        "--set", "decoder_layers=1", "--set", "num_objects=4", "--set", "stem_channels=8"]
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data") / "tiny"
+    generate_dataset(root, SynthConfig(train_images=8, test_images=4, size=(32, 48), seed=3), workers=1,
+                     progress=False)
+    return str(root)
+
+
+def _report_args(data, out, *extra):
+    return ["report", "--data", data, "--out", str(out), "--presets", "baseline", "--steps-per-model", "3",
+            "--batch-size", "2", "--fps-batch", "2", "--fps-seconds", "0.05", "--threads", "1", "--quiet",
+            "--no-plugins", *TINY, *extra]
+
+
+@pytest.fixture(scope="module")
+def tiny_report(tiny_data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("report")
+    assert posehead_main(_report_args(tiny_data, out)) == 0
+    return out
+
+
+def _finite_numbers(obj, path="report"):
+    """Every number in a JSON tree is finite (NaN / inf are not valid JSON anyway)."""
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            _finite_numbers(v, f"{path}.{k}")
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            _finite_numbers(v, f"{path}[{i}]")
+    elif isinstance(obj, float):
+        assert math.isfinite(obj), path
+
+
+def test_writes_markdown_json_and_plots(tiny_report):
+    for name in ("report.md", "report.json", "accuracy_vs_fps.png", "flops_params.png"):
+        assert (tiny_report / name).is_file() and (tiny_report / name).stat().st_size > 0, name
+    for png in ("accuracy_vs_fps.png", "flops_params.png"):
+        assert (tiny_report / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    md = (tiny_report / "report.md").read_text()
+    assert "| model | attention | AUC ADD-S | AUC ADD(-S) | params | FLOPs | fps (CPU, batch 1) |" in md
+    assert "| baseline | global (enc + dec) |" in md
+    assert "3 steps per model" in md and "1 torch thread(s)" in md
+
+
+def test_json_numbers_are_finite_and_consistent(tiny_report):
+    report = json.loads((tiny_report / "report.json").read_text())
+    _finite_numbers(report)
+    s = report["settings"]
+    assert s["environment"]["torch"] == str(torch.__version__) and s["environment"]["threads"] == 1
+    assert s["dataset"]["image_size"] == [32, 48] and s["dataset"]["train_images"] == 8
+    assert s["steps_per_model"] == 3 and s["batch_size"] == 2 and s["date"]
+    (m,) = report["models"]
+    assert m["status"] == "done" and m["key"] == "baseline" and m["training"]["steps"] == 3
+
+    model = build_model_from_checkpoint(load_checkpoint(m["training"]["checkpoint"]))
+    assert m["params"] == sum(p.numel() for p in model.parameters())
+    images, K = torch.rand(1, 3, 32, 48), torch.eye(3)[None]
+    assert m["flops"]["total"] == count_model_flops(model, images, K)["total"] > 0
+    assert m["flops"]["total"] == sum(m["flops"]["by_op"].values())
+
+    assert [(f["device"], f["batch"]) for f in m["fps"]][:2] == [("cpu", 1), ("cpu", 2)]
+    for f in m["fps"]:
+        assert f["fps"] == pytest.approx(f["batch"] / f["median_s"])
+        assert f["threads"] == 1 and f["runs"] >= 5 and f["dtype"] in ("float32", "bfloat16", "float16")
+    acc = m["accuracy"]
+    for key in ("auc_add_s", "auc_add_or_add_s", "accuracy_add_or_add_s_01d"):
+        assert 0.0 <= acc[key] <= 1.0
+    assert acc["auc_add_or_add_s"] <= acc["auc_add_s"] + 1e-9  # ADD >= ADD-S, so its AUC is lower
+    assert acc["images"] == 4
+    assert 0.0 <= report["floor"]["auc_add_s"] <= 1.0
+
+
+def test_checkpoint_and_resume(tiny_data, tiny_report, tmp_path):
+    """--checkpoint evaluates without training; --resume reuses a finished model."""
+    report = json.loads((tiny_report / "report.json").read_text())
+    ckpt = report["models"][0]["training"]["checkpoint"]
+    out = tmp_path / "from_ckpt"
+    assert posehead_main(_report_args(tiny_data, out, "--checkpoint", f"baseline={ckpt}")) == 0
+    (m,) = json.loads((out / "report.json").read_text())["models"]
+    assert m["training"]["source"] == "checkpoint" and m["training"]["steps"] == 3
+    assert m["params"] == report["models"][0]["params"]
+
+    assert posehead_main(_report_args(tiny_data, out, "--checkpoint", f"baseline={ckpt}", "--resume")) == 0
+    (again,) = json.loads((out / "report.json").read_text())["models"]
+    assert again["seconds"] == m["seconds"]  # the same record, not a new measurement
+
+
+def test_operator_variants_and_errors(capsys):
+    specs, notes = model_specs(["baseline"], ["deformable:reference", "global"], plugins=False)
+    assert [(s.key, s.preset, s.overrides) for s in specs] == [
+        ("baseline", "baseline", {}), ("model_b[deformable:reference]", "model_b", {"impl": "reference"})]
+    with pytest.raises(ValueError, match="unknown operator family"):
+        model_specs([], ["linear"])
+    with pytest.raises(ValueError, match="unknown implementation"):
+        model_specs([], ["deformable:no_such_impl"])
+    # the pose model has one impl for all its operators: a deformable-only one cannot be used yet
+    with pytest.raises(ValueError, match="per-family impl"):
+        model_specs([], ["deformable:torch"])
+    with pytest.raises(ValueError, match="--checkpoint for unknown model"):
+        model_specs(["baseline"], checkpoints={"model_q": "x.pt"})
+    assert posehead_main(["report", "--out", "/nonexistent/x", "--presets", "baseline"]) == 2
+    assert "need a training budget" in capsys.readouterr().err
+
+
+def test_presets_are_the_papers_four():
+    from posehead.report import PRESET_ORDER
+
+    assert set(PRESET_ORDER) == set(posehead.list_presets())
