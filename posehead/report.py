@@ -684,7 +684,6 @@ def format_markdown(report: dict) -> str:
     else:
         data_name = f"BOP dataset `{ds['root']}`"
     fps_dev = "CUDA" if any((main_fps(m) or {}).get("device") == "cuda" for m in done) else "CPU"
-    fps_detail = main_fps(done[0]) if done else None
     lines += [
         f"{s['date']}; torch {env['torch']}; git {s.get('git_commit') or '?'}; "
         f"training on {s['train_device']}; total wall time {report['wall_seconds'] / 60:.1f} min.",

@@ -18,9 +18,9 @@ The patch tokens keep their own self-attention (global or shifted-window); the m
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 
 from ..checks import check_floating, check_ndim, check_same_device, check_shape
+from ..tolerances import REFERENCE_TOLERANCES, SDPA_TOLERANCES
 from ..registry import Implementation, Operator, register_implementation, register_operator, select
 from .reference import early_fusion_attention_reference
 from .sdpa import early_fusion_attention_sdpa
@@ -95,12 +95,6 @@ def early_fusion_attention(
 from .module import EarlyFusionAttention, EarlyFusionBlock  # noqa: E402
 
 
-def _sdpa_missing() -> str | None:
-    if hasattr(F, "scaled_dot_product_attention"):
-        return None
-    return f"torch {torch.__version__} has no F.scaled_dot_product_attention (needs torch >= 2.0)"
-
-
 register_operator(
     Operator(
         name=OPERATOR,
@@ -116,12 +110,7 @@ register_implementation(
         fn=early_fusion_attention_reference,
         priority={"cpu": 0, "cuda": 0},
         description="two score blocks, one explicit softmax; readable ground truth",
-        tolerances={
-            torch.float64: (1e-12, 1e-10),
-            torch.float32: (1e-6, 1e-5),
-            torch.float16: (1e-3, 1e-3),
-            torch.bfloat16: (1e-2, 1e-2),
-        },
+        tolerances=REFERENCE_TOLERANCES,
     )
 )
 register_implementation(
@@ -130,14 +119,7 @@ register_implementation(
         name="sdpa",
         fn=early_fusion_attention_sdpa,
         priority={"cpu": 10, "cuda": 10},
-        available=_sdpa_missing,
         description="F.scaled_dot_product_attention over concatenated patch + query keys",
-        # fused kernels accumulate in another order; fp16/bf16 round every intermediate
-        tolerances={
-            torch.float64: (1e-10, 1e-8),
-            torch.float32: (1e-5, 1e-4),
-            torch.float16: (5e-3, 1e-2),
-            torch.bfloat16: (3e-2, 5e-2),
-        },
+        tolerances=SDPA_TOLERANCES,
     )
 )

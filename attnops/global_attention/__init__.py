@@ -21,9 +21,9 @@ Implementations: ``reference`` (explicit softmax, readable) and ``sdpa``
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 
 from ..checks import check_floating, check_ndim, check_same_device, check_shape
+from ..tolerances import REFERENCE_TOLERANCES, SDPA_TOLERANCES
 from ..registry import Implementation, Operator, register_implementation, register_operator, select
 from .reference import global_attention_reference
 from .sdpa import global_attention_sdpa
@@ -92,12 +92,6 @@ def global_attention(
 from .module import GlobalAttention  # noqa: E402
 
 
-def _sdpa_missing() -> str | None:
-    if hasattr(F, "scaled_dot_product_attention"):
-        return None
-    return f"torch {torch.__version__} has no F.scaled_dot_product_attention (needs torch >= 2.0)"
-
-
 register_operator(
     Operator(
         name=OPERATOR,
@@ -113,13 +107,7 @@ register_implementation(
         fn=global_attention_reference,
         priority={"cpu": 0, "cuda": 0},
         description="explicit softmax in the input dtype; readable ground truth",
-        # it *is* the ground truth; the tolerances are those it is held to against itself
-        tolerances={
-            torch.float64: (1e-12, 1e-10),
-            torch.float32: (1e-6, 1e-5),
-            torch.float16: (1e-3, 1e-3),
-            torch.bfloat16: (1e-2, 1e-2),
-        },
+        tolerances=REFERENCE_TOLERANCES,
     )
 )
 register_implementation(
@@ -128,15 +116,7 @@ register_implementation(
         name="sdpa",
         fn=global_attention_sdpa,
         priority={"cpu": 10, "cuda": 10},
-        available=_sdpa_missing,
         description="F.scaled_dot_product_attention (flash / memory-efficient / CPU kernels)",
-        # fused kernels accumulate in fp32 in another order than the reference, which in
-        # fp16/bf16 rounds every intermediate: allow a few units of the last place there
-        tolerances={
-            torch.float64: (1e-10, 1e-8),
-            torch.float32: (1e-5, 1e-4),
-            torch.float16: (5e-3, 1e-2),
-            torch.bfloat16: (3e-2, 5e-2),
-        },
+        tolerances=SDPA_TOLERANCES,
     )
 )

@@ -29,9 +29,9 @@ under autocast). Implementations: ``reference`` (explicit softmax) and ``sdpa`` 
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 
 from ..checks import check_floating, check_ndim, check_positive_int, check_same_device, check_shape
+from ..tolerances import REFERENCE_TOLERANCES, SDPA_TOLERANCES
 from ..registry import Implementation, Operator, register_implementation, register_operator, select
 from .reference import shifted_window_attention_reference
 from .sdpa import shifted_window_attention_sdpa
@@ -121,12 +121,6 @@ from .module import ShiftedWindowAttention, SwinBlock  # noqa: E402
 from .stages import PatchMerging, SwinStages  # noqa: E402
 
 
-def _sdpa_missing() -> str | None:
-    if hasattr(F, "scaled_dot_product_attention"):
-        return None
-    return f"torch {torch.__version__} has no F.scaled_dot_product_attention (needs torch >= 2.0)"
-
-
 register_operator(
     Operator(
         name=OPERATOR,
@@ -142,12 +136,7 @@ register_implementation(
         fn=shifted_window_attention_reference,
         priority={"cpu": 0, "cuda": 0},
         description="pad, roll, window partition, explicit masked softmax; readable ground truth",
-        tolerances={
-            torch.float64: (1e-12, 1e-10),
-            torch.float32: (1e-6, 1e-5),
-            torch.float16: (1e-3, 1e-3),
-            torch.bfloat16: (1e-2, 1e-2),
-        },
+        tolerances=REFERENCE_TOLERANCES,
     )
 )
 register_implementation(
@@ -156,14 +145,7 @@ register_implementation(
         name="sdpa",
         fn=shifted_window_attention_sdpa,
         priority={"cpu": 10, "cuda": 10},
-        available=_sdpa_missing,
         description="reference windowing + one F.scaled_dot_product_attention with an additive mask",
-        # fused kernels accumulate in another order; fp16/bf16 round every intermediate
-        tolerances={
-            torch.float64: (1e-10, 1e-8),
-            torch.float32: (1e-5, 1e-4),
-            torch.float16: (5e-3, 1e-2),
-            torch.bfloat16: (3e-2, 5e-2),
-        },
+        tolerances=SDPA_TOLERANCES,
     )
 )
