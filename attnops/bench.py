@@ -59,43 +59,17 @@ __all__ = [
 
 # ----------------------------------------------------------------------------- FLOP counting
 
-aten = torch.ops.aten
-
-
-def _sdpa_cpu_forward_flops(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
-    from torch.utils.flop_counter import sdpa_flop_count
-
-    return sdpa_flop_count(query_shape, key_shape, value_shape)
-
-
-def _sdpa_cpu_backward_flops(grad_out_shape, query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
-    from torch.utils.flop_counter import sdpa_backward_flop_count
-
-    return sdpa_backward_flop_count(grad_out_shape, query_shape, key_shape, value_shape)
-
-
-def _extra_flop_formulas() -> dict[Any, Callable[..., int]]:
-    """Formulas PyTorch lacks: the CPU flash-attention kernels behind SDPA (forward, backward).
-
-    On CUDA, SDPA's flash / memory-efficient / cuDNN kernels have formulas in
-    ``torch.utils.flop_counter``; on the CPU ``_scaled_dot_product_flash_attention_for_cpu``
-    has none and would count 0. The formula is the same as for the CUDA kernels.
-    """
-    extra: dict[Any, Callable[..., int]] = {}
-    if hasattr(aten, "_scaled_dot_product_flash_attention_for_cpu"):
-        extra[aten._scaled_dot_product_flash_attention_for_cpu] = _sdpa_cpu_forward_flops
-    if hasattr(aten, "_scaled_dot_product_flash_attention_for_cpu_backward"):
-        extra[aten._scaled_dot_product_flash_attention_for_cpu_backward] = _sdpa_cpu_backward_flops
-    return extra
 
 
 def flop_counter(**kwargs: Any) -> torch.utils.flop_counter.FlopCounterMode:
-    """A ``FlopCounterMode`` (``display=False``) that also counts SDPA's CPU kernels."""
+    """A ``FlopCounterMode`` (``display=False``); SDPA's CPU kernels are counted through the
+    formulas :mod:`attnops.flops` registers on import."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    mapping = {**_extra_flop_formulas(), **kwargs.pop("custom_mapping", {})}
+    from . import flops  # noqa: F401  (registers the SDPA CPU formulas)
+
     kwargs.setdefault("display", False)
-    return FlopCounterMode(custom_mapping=mapping, **kwargs)
+    return FlopCounterMode(**kwargs)
 
 
 def count_flops(fn: Callable[[], Any]) -> int:

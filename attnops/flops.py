@@ -9,7 +9,10 @@ left out, as elementwise ops are); the backward of a MAC ``y += u * v`` is two M
 
 from __future__ import annotations
 
-__all__ = ["MS_DEFORM_ATTN_MACS_PER_POINT_CHANNEL", "ms_deform_attn_flops"]
+import torch
+from torch.utils import flop_counter
+
+__all__ = ["MS_DEFORM_ATTN_MACS_PER_POINT_CHANNEL", "ms_deform_attn_flops", "register_sdpa_cpu_flop_formulas"]
 
 #: Forward MACs per (sampling point, channel): bilinear interpolation of the four corners
 #: (4 MACs) + weighting the interpolated value by the attention weight (1 MAC).
@@ -32,3 +35,34 @@ def ms_deform_attn_flops(
     """
     macs = B * Q * M * L * P * D * MS_DEFORM_ATTN_MACS_PER_POINT_CHANNEL
     return 2 * macs * (2 if backward else 1)
+
+
+def register_sdpa_cpu_flop_formulas() -> None:
+    """Teach ``FlopCounterMode`` the CPU flash-attention kernels behind SDPA.
+
+    PyTorch counts SDPA's CUDA kernels but has no formula for
+    ``aten._scaled_dot_product_flash_attention_for_cpu`` (and its backward), so every
+    SDPA-based operator counted 0 FLOPs on the CPU. Their leading arguments match the CUDA
+    kernels', so PyTorch's own ``sdpa_flop_count`` formulas apply. Called once when attnops is
+    imported; a torch that already has them is left alone.
+    """
+    aten = torch.ops.aten
+    pairs = (
+        ("_scaled_dot_product_flash_attention_for_cpu", _sdpa_cpu_forward_flops),
+        ("_scaled_dot_product_flash_attention_for_cpu_backward", _sdpa_cpu_backward_flops),
+    )
+    for name, formula in pairs:
+        target = getattr(aten, name, None)
+        if target is not None and target not in flop_counter.flop_registry:
+            flop_counter.register_flop_formula(target)(formula)
+
+
+def _sdpa_cpu_forward_flops(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
+    return flop_counter.sdpa_flop_count(query_shape, key_shape, value_shape)
+
+
+def _sdpa_cpu_backward_flops(grad_out_shape, query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
+    return flop_counter.sdpa_backward_flop_count(grad_out_shape, query_shape, key_shape, value_shape)
+
+
+register_sdpa_cpu_flop_formulas()

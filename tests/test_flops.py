@@ -79,11 +79,6 @@ def hand_forward_backward_flops(family: str, p: dict, fused: bool, B: int = BATC
 #: (family, impl, device) → why plain FlopCounterMode counts 0 there, and whose fix it is
 #: (device "*": every device).
 NOT_COUNTED_BY_FLOPCOUNTERMODE = {
-    ("global", "sdpa", "cpu"): "torch has no FLOP formula for aten._scaled_dot_product_flash_attention_for_cpu "
-                               "(attnops.bench.count_flops adds it; registering it in attnops would fix plain "
-                               "FlopCounterMode)",
-    ("shifted_window", "sdpa", "cpu"): "same: SDPA's CPU flash kernel has no FLOP formula in torch",
-    ("early_fusion", "sdpa", "cpu"): "same: SDPA's CPU flash kernel has no FLOP formula in torch",
     ("deformable", "reference", "*"): "grid_sample has no FLOP formula; deformable owner: register one for the "
                                       "reference path (the bench uses attnops.flops instead)",
     ("deformable", "torch", "*"): "embedding_bag gathers are not counted; deformable owner: route the 'torch' "
