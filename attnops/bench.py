@@ -63,10 +63,8 @@ __all__ = [
 
 def flop_counter(**kwargs: Any) -> torch.utils.flop_counter.FlopCounterMode:
     """A ``FlopCounterMode`` (``display=False``); SDPA's CPU kernels are counted through the
-    formulas :mod:`attnops.flops` registers on import."""
+    formulas :mod:`attnops.flops` registers when ``attnops`` is imported."""
     from torch.utils.flop_counter import FlopCounterMode
-
-    from . import flops  # noqa: F401  (registers the SDPA CPU formulas)
 
     kwargs.setdefault("display", False)
     return FlopCounterMode(**kwargs)

@@ -9,6 +9,7 @@ from ..checks import check_ndim, check_positive_int
 from ..global_attention import global_attention
 from ..registry import registry
 from ..shifted_window import check_window_args, shifted_window_attention
+from ..shifted_window.module import block_mlp
 from . import early_fusion_attention
 
 __all__ = ["EarlyFusionAttention", "EarlyFusionBlock"]
@@ -141,13 +142,10 @@ class EarlyFusionBlock(nn.Module):
         impl: str = "auto",
     ) -> None:
         super().__init__()
-        if not mlp_ratio > 0:
-            raise ValueError(f"mlp_ratio must be > 0, got {mlp_ratio!r}")
-        hidden = max(1, round(d_model * mlp_ratio))
         self.norm1 = nn.LayerNorm(d_model)
         self.attn = EarlyFusionAttention(d_model, n_heads, window_size, shift_size, impl=impl)
         self.norm2 = nn.LayerNorm(d_model)
-        self.mlp = nn.Sequential(nn.Linear(d_model, hidden), nn.GELU(), nn.Linear(hidden, d_model))
+        self.mlp = block_mlp(d_model, mlp_ratio)
 
     def forward(
         self, patches: torch.Tensor, queries: torch.Tensor

@@ -77,6 +77,14 @@ class ShiftedWindowAttention(nn.Module):
         )
 
 
+def block_mlp(d_model: int, mlp_ratio: float) -> nn.Sequential:
+    """The transformer block MLP (C → mlp_ratio·C → C, GELU) shared by Swin and early fusion."""
+    if not mlp_ratio > 0:
+        raise ValueError(f"mlp_ratio must be > 0, got {mlp_ratio!r}")
+    hidden = max(1, round(d_model * mlp_ratio))
+    return nn.Sequential(nn.Linear(d_model, hidden), nn.GELU(), nn.Linear(hidden, d_model))
+
+
 class SwinBlock(nn.Module):
     """Pre-norm Swin block on (B, H, W, C): ``x + attn(norm(x))``, then ``x + mlp(norm(x))``.
 
@@ -95,13 +103,10 @@ class SwinBlock(nn.Module):
         impl: str = "auto",
     ) -> None:
         super().__init__()
-        if not mlp_ratio > 0:
-            raise ValueError(f"mlp_ratio must be > 0, got {mlp_ratio!r}")
-        hidden = max(1, round(d_model * mlp_ratio))
         self.norm1 = nn.LayerNorm(d_model)
         self.attn = ShiftedWindowAttention(d_model, n_heads, window_size, shift_size, impl=impl)
         self.norm2 = nn.LayerNorm(d_model)
-        self.mlp = nn.Sequential(nn.Linear(d_model, hidden), nn.GELU(), nn.Linear(hidden, d_model))
+        self.mlp = block_mlp(d_model, mlp_ratio)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x (B, H, W, C) → (B, H, W, C)."""
