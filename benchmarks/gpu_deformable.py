@@ -46,11 +46,11 @@ from triton.testing import do_bench as _triton_do_bench  # noqa: E402
 import attnops  # noqa: E402
 from attnops.deformable import op  # noqa: E402,F401
 from attnops.deformable import triton as kernels  # noqa: E402
-from attnops.deformable.reference import ms_deform_attn_reference  # noqa: E402
+from attnops.deformable.reference import ms_deform_attn_reference, near_bilinear_kink  # noqa: E402
 
 DEVICE = "cpu" if DRY_RUN else "cuda"
 T0 = time.time()
-BUDGET_S = 7 * 60  # stop optional work past this
+BUDGET_S = float(os.environ.get("BENCH_BUDGET_S", 7 * 60))  # stop optional work past this
 F64 = torch.float64
 DTYPES = {"fp32": torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16}
 REL_TOL = {"fp32": 1e-5, "fp16": 2e-3, "bf16": 1e-2}
@@ -195,11 +195,22 @@ def check_case(label, levels, B, Q, M, D, P, kind, dtype_name, impls):
     value, loc, attn = make_inputs(levels, B, Q, M, D, P, kind, dtype)
     Qn = loc.shape[1]
     grad_out = torch.randn(B, Qn, M * D, device=DEVICE).to(dtype)
-    v64, l64, a64 = (t.detach().to(F64).requires_grad_() for t in (value, loc, attn))
+    # ground truth: the fp64 reference on the CPU (PyTorch's CPU grid_sample), moved back
+    v64, l64, a64 = (t.detach().to("cpu", F64).requires_grad_() for t in (value, loc, attn))
     ref = ms_deform_attn_reference(v64, levels, None, l64, a64)
-    ref_grads = torch.autograd.grad(ref, (v64, l64, a64), grad_out.to(F64))
-    ref = ref.detach()
+    ref_grads = torch.autograd.grad(ref, (v64, l64, a64), grad_out.to("cpu", F64))
+    ref, ref_grads = ref.detach().to(DEVICE), tuple(g.to(DEVICE) for g in ref_grads)
     del v64, l64, a64
+    if dtype_name == "fp32" and DEVICE == "cuda":
+        # the same fp64 reference on the GPU (CUDA grid_sample), against the CPU one
+        v64, l64, a64 = (t.detach().to(F64).requires_grad_() for t in (value, loc, attn))
+        cuda_ref = ms_deform_attn_reference(v64, levels, None, l64, a64)
+        cuda_grads = torch.autograd.grad(cuda_ref, (v64, l64, a64), grad_out.to(F64))
+        errs = [rel_err(cuda_ref, ref)] + [rel_err(g, r) for g, r in zip(cuda_grads, ref_grads)]
+        RESULTS.setdefault("cuda_fp64_reference_vs_cpu", []).append({"case": label, "errors": errs})
+        log(f"fp64 reference CUDA vs CPU {label}: fwd {errs[0]:.1e} gv {errs[1]:.1e} gl {errs[2]:.1e} "
+            f"ga {errs[3]:.1e}")
+        del v64, l64, a64, cuda_ref, cuda_grads
     for impl in impls:
         if impl == "reference" and dtype_name != "fp32":
             continue  # the reference in half precision is its own (large) error source
@@ -233,14 +244,21 @@ def check_variant(label, levels, value, loc, attn, grad_out, ref, ref_grads, dty
         out = attnops.ms_deform_attn(v, levels, None, l, a, impl=name)
         grads = torch.autograd.grad(out, (v, l, a), grad_out)
     row["fwd"] = rel_err(out, ref)
-    row["g_value"], row["g_loc"], row["g_attn"] = (rel_err(g, r) for g, r in zip(grads, ref_grads))
+    row["g_value"], row["g_attn"] = rel_err(grads[0], ref_grads[0]), rel_err(grads[2], ref_grads[2])
+    # the location gradient jumps at integer pixel coordinates: samples within 1e-3 px of one
+    # may legitimately land on the other side in float32; they are left out (and counted)
+    kink = near_bilinear_kink(loc, levels).unsqueeze(-1)
+    row["g_loc"] = rel_err(grads[1] * ~kink, ref_grads[1] * ~kink)
+    row["g_loc_all"] = rel_err(grads[1], ref_grads[1])
+    row["kink_samples"] = f"{int(kink.sum())}/{kink.numel()}"
     tol = REL_TOL[dtype_name] if impl != "reference" else max(REL_TOL[dtype_name], 2e-2)
     errs = [row["fwd"], row["g_value"], row["g_loc"], row["g_attn"]]
     row["ok"] = all(e <= tol for e in errs) and row.get("nan_left", 0) == 0 and row.get("public_matches_kernel", True)
     RESULTS["correctness"].append(row)
     log(
         f"check {label:<18} {dtype_name} {impl:<13} fwd {row['fwd']:.1e} gv {row['g_value']:.1e} "
-        f"gl {row['g_loc']:.1e} ga {row['g_attn']:.1e} {'ok' if row['ok'] else 'FAIL'}"
+        f"gl {row['g_loc']:.1e} (all {row['g_loc_all']:.1e}, kinks {row['kink_samples']}) ga {row['g_attn']:.1e} "
+        f"{'ok' if row['ok'] else 'FAIL'}"
     )
 
 
@@ -311,8 +329,9 @@ def time_variant(shape_name, dtype_name, impl, copy_bw):
 
 
 # ----------------------------------------------------------------------------- 4. sweep
-FWD_CONFIGS = [(1, 16, 4), (2, 16, 4), (4, 16, 4), (4, 16, 8), (8, 16, 8), (2, 8, 4), (4, 8, 4), (8, 8, 4), (8, 4, 4), (16, 4, 4)]
-BWD_CONFIGS = [(1, 16, 4), (2, 8, 4), (2, 16, 4), (4, 8, 4), (1, 8, 4), (4, 16, 8), (4, 4, 4)]
+FWD_CONFIGS = [(16, 4, 4), (4, 16, 4), (2, 16, 4), (32, 4, 4), (16, 8, 4), (8, 16, 4), (4, 32, 4), (32, 2, 4),
+               (8, 4, 4), (16, 4, 8), (32, 4, 8), (8, 8, 4), (16, 2, 2)]
+BWD_CONFIGS = [(2, 8, 4), (4, 8, 4), (1, 16, 4), (8, 4, 4), (16, 2, 4), (8, 8, 4), (4, 4, 8), (8, 4, 8)]
 
 
 def sweep(shape_name, dtype_name, with_backward):
@@ -322,7 +341,7 @@ def sweep(shape_name, dtype_name, with_backward):
     grad_out = torch.randn(B, loc.shape[1], M * D, device=DEVICE).to(dtype)
     shapes_t = torch.tensor(levels, device=DEVICE)
     ref_out = kernels.ms_deform_attn_forward_triton(value, shapes_t, loc, attn)
-    default_f = kernels.forward_config(loc.shape[1], len(levels) * P, D)
+    default_f = kernels.forward_config(loc.shape[1], len(levels) * P, D, value.element_size())
     default_b = kernels.backward_config(loc.shape[1], len(levels) * P, D)
     for bq, blp, nw in FWD_CONFIGS:
         if time.time() - T0 > BUDGET_S:
@@ -337,7 +356,7 @@ def sweep(shape_name, dtype_name, with_backward):
                                          ms=ms, ok=ok, default=cfg == default_f))
 
         guarded(f"sweep fwd {shape_name} {dtype_name} {cfg}", one)
-    for det in (False, True) if with_backward else ():
+    for det in ((False, True) if dtype_name == "fp32" else (False,)) if with_backward else ():
         for bq, blp, nw in BWD_CONFIGS:
             if time.time() - T0 > BUDGET_S:
                 return
@@ -442,7 +461,8 @@ def main():
                 guarded(f"time {shape_name} {dtype_name} {impl}", time_variant, shape_name, dtype_name, impl, copy_bw)
 
     sweeps = [("ycbv-enc b8 P4", "fp32", True), ("ycbv-enc b8 P4", "bf16", True),
-              ("ycbv-enc b8 P16", "bf16", False), ("coco-enc b2 P4", "fp32", False)]
+              ("ycbv-enc b8 P16", "bf16", False), ("ycbv-enc b8 P16", "fp32", False),
+              ("coco-enc b2 P4", "fp32", False), ("coco-enc b2 P4", "bf16", False)]
     for shape_name, dtype_name, with_backward in sweeps:
         if dtype_name not in DTYPES:
             continue
@@ -457,8 +477,9 @@ def main():
         os.makedirs(out_dir, exist_ok=True)
         with open(os.path.join(out_dir, "gpu_deformable.json"), "w") as f:
             json.dump(RESULTS, f, indent=1, default=str)
-        with open(os.path.join(out_dir, "gpu_deformable.md"), "w") as f:
-            f.write(report + "\n")
+        if os.environ.get("BENCH_MD", "1") == "1":  # the tables also end the printed log
+            with open(os.path.join(out_dir, "gpu_deformable.md"), "w") as f:
+                f.write(report + "\n")
     print(report)
     return 0
 

@@ -701,7 +701,8 @@ def format_markdown(report: dict) -> str:
         lines.append(f"- **GPU**: {s['cuda']['device_name']} (CUDA {s['cuda'].get('cuda')}), fps in "
                      f"{s['cuda_dtype']} autocast and float32.")
     if s.get("quick"):
-        lines.append(f"- **--quick settings**: {', '.join(f'{k}={v}' for k, v in QUICK.items() if k != 'model_overrides')}"
+        used = {k: s.get(k, v) for k, v in QUICK.items() if k != "model_overrides"}  # with any overrides
+        lines.append(f"- **--quick settings**: {', '.join(f'{k}={v}' for k, v in used.items())}"
                      f"; model {json.dumps(QUICK['model_overrides'])}. Small on purpose: they show the tooling and "
                      "how the operators compare in cost; a few minutes of CPU training is far from the paper's "
                      "accuracy (compare with the mean-pose floor row).")

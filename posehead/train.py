@@ -339,6 +339,8 @@ class _Dist:
     world: int = 1
     local_rank: int = 0
     initialised_here: bool = False
+    #: launched by torchrun (a process group exists, DDP wraps the model), even with one process
+    distributed: bool = False
 
     @property
     def main(self) -> bool:
@@ -349,8 +351,10 @@ def _init_distributed(device_arg: str) -> tuple[_Dist, torch.device]:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     info = _Dist()
     use_cuda = torch.cuda.is_available() and device_arg in ("auto", "cuda") or device_arg.startswith("cuda")
-    if world > 1:
-        info = _Dist(int(os.environ["RANK"]), world, int(os.environ.get("LOCAL_RANK", "0")))
+    # torchrun sets RANK and MASTER_ADDR: use a process group and DDP even for one process
+    # (``--nproc_per_node=1`` then runs the same NCCL/gloo code path as N processes)
+    if world > 1 or ("RANK" in os.environ and "MASTER_ADDR" in os.environ):
+        info = _Dist(int(os.environ["RANK"]), world, int(os.environ.get("LOCAL_RANK", "0")), distributed=True)
         if not dist.is_initialized():
             backend = "nccl" if use_cuda else "gloo"
             if use_cuda:
@@ -359,6 +363,8 @@ def _init_distributed(device_arg: str) -> tuple[_Dist, torch.device]:
             timeout = float(os.environ.get("POSEHEAD_DIST_TIMEOUT_S", "1800"))
             dist.init_process_group(backend, timeout=datetime.timedelta(seconds=timeout))
             info.initialised_here = True
+            if info.main:
+                print(f"distributed: {dist.get_backend()} backend, {world} process(es)", file=sys.stderr, flush=True)
         device = torch.device("cuda", info.local_rank) if use_cuda else torch.device("cpu")
     elif device_arg == "auto":
         device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -429,7 +435,7 @@ def train(
     dinfo, device = _init_distributed(config.device)
     try:
         ckpt = load_checkpoint(resume) if resume is not None else None
-        if config.data is None and dinfo.world > 1:  # rank 0 generates the default dataset, once
+        if config.data is None and dinfo.distributed:  # rank 0 generates the default dataset, once
             if dinfo.main:
                 from .data import ensure_default_dataset
 
@@ -481,7 +487,7 @@ def train(
                 epoch, step_in_epoch = epoch + 1, 0
 
         ddp_model = model
-        if dinfo.world > 1:
+        if dinfo.distributed:
             ddp_model = nn.parallel.DistributedDataParallel(
                 model, device_ids=[device.index] if device.type == "cuda" else None)
 
@@ -509,7 +515,7 @@ def train(
 
         def save(reason: str) -> str | None:
             rngs = [_rng_state(device)]
-            if dinfo.world > 1:
+            if dinfo.distributed:
                 gathered = [None] * dinfo.world
                 dist.all_gather_object(gathered, rngs[0])
                 rngs = [{k: (v.cpu() if isinstance(v, torch.Tensor) else v) for k, v in r.items()} for r in gathered]
@@ -553,7 +559,7 @@ def train(
                     print(f"eval after epoch {epoch}: AUC ADD-S {100 * result['auc_add_s']:.1f}, "
                           f"AUC ADD(-S) {100 * result['auc_add_or_add_s']:.1f}", flush=True)
                 model.train()
-            if dinfo.world > 1:
+            if dinfo.distributed:
                 dist.barrier()
             return result
 
@@ -617,7 +623,7 @@ def train(
                         log({"step": step, "epoch": epoch, "elapsed_s": round(elapsed, 3), **values})
                     asked = on_step is not None and bool(on_step(step, values))
                     want_stop = asked or stop.signal is not None
-                    if dinfo.world > 1:  # every rank stops at the same step
+                    if dinfo.distributed:  # every rank stops at the same step
                         flag = torch.tensor([1.0 if want_stop else 0.0], device=device)
                         dist.all_reduce(flag)
                         want_stop = flag.item() > 0
@@ -647,7 +653,7 @@ def train(
             last_saved = save("end")
             if dinfo.main and config.progress:
                 print(f"done: {step} steps, {epoch} epochs, {elapsed / 60:.1f} min; checkpoint {ckpt_path}", flush=True)
-        if dinfo.world > 1:
+        if dinfo.distributed:
             dist.barrier()  # leave together: no rank tears down while another still talks
         return TrainResult(model, step, epoch, elapsed, interrupted, history, last_saved)
     finally:
@@ -681,7 +687,7 @@ def _synced_seconds(t0: float, device: torch.device, dinfo: _Dist) -> float:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
     dt = time.perf_counter() - t0
-    if dinfo.world > 1:
+    if dinfo.distributed:
         t = torch.tensor([dt], dtype=torch.float64, device=device)
         dist.all_reduce(t, op=dist.ReduceOp.MAX)
         dt = float(t.item())

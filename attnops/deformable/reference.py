@@ -12,7 +12,7 @@ import torch.nn.functional as F
 
 from .validate import SpatialShapes, shapes_as_list
 
-__all__ = ["ms_deform_attn_reference"]
+__all__ = ["ms_deform_attn_reference", "near_bilinear_kink"]
 
 
 def ms_deform_attn_reference(
@@ -61,3 +61,20 @@ def ms_deform_attn_reference(
     out = (torch.stack(samples, dim=-2).flatten(-2) * weights).sum(-1)
     # (B, M*D, Q) -> (B, Q, M*D)
     return out.view(B, M * D, Q).transpose(1, 2).contiguous().to(value.dtype)
+
+
+def near_bilinear_kink(
+    sampling_locations: torch.Tensor, spatial_shapes: SpatialShapes, eps: float = 1e-3
+) -> torch.Tensor:
+    """Samples whose pixel coordinate lies within ``eps`` pixels of an integer: ``(B, Q, M, L, P)`` bool.
+
+    Bilinear interpolation is piecewise linear between pixel centres, so its derivative with
+    respect to the location jumps where ``x * W - 0.5`` (or ``y * H - 0.5``) crosses an integer.
+    Two correct implementations that round ``x * W`` differently (float32 against float64) can
+    land on opposite sides there and give location gradients that differ by O(|value| * W) for
+    that sample; comparisons of the location gradient across precisions leave these out.
+    """
+    shapes = torch.tensor(shapes_as_list(spatial_shapes), dtype=torch.float64, device=sampling_locations.device)
+    size = shapes.flip(-1).view(1, 1, 1, -1, 1, 2)  # (W, H) per level, matching (x, y)
+    pixel = sampling_locations.to(torch.float64) * size - 0.5
+    return ((pixel - pixel.round()).abs() < eps).any(-1)

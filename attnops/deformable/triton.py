@@ -356,16 +356,18 @@ def _pow2(n: int) -> int:
     return triton.next_power_of_2(max(1, int(n)))
 
 
-def forward_config(Q: int, LP: int, D: int) -> KernelConfig:
-    """Forward blocking: 1024-element [queries, samples, channels] tiles on 4 warps.
+def forward_config(Q: int, LP: int, D: int, itemsize: int = 4) -> KernelConfig:
+    """Forward blocking: 2048-element [queries, samples, channels] tiles on 4 warps.
 
-    About 8 gathered elements per thread and corner keeps the kernel near 48 registers on
-    sm_90 (D=32, fp32 and bf16), i.e. high occupancy for latency hiding; 4096-element
-    tiles need ~210 registers.
+    Chosen from the blocking sweep of ``benchmarks/gpu_deformable.py`` on an H100 (ycbv-enc
+    batch 8 and coco-enc, D=32; benchmarks/RESULTS.md): 4-byte values do best with many
+    queries and few samples per chunk (16 x 4: 0.41 ms against 0.63 ms for 2 x 16, fp32
+    ycbv-enc), 2-byte values with 16 samples (4 x 16: 0.68 ms against 0.76 ms, bf16): a
+    thread then holds one 16-byte piece of a row either way.
     """
     block_d = _pow2(D)
-    block_lp = min(_pow2(LP), max(1, 512 // block_d))
-    block_q = max(1, min(_pow2(Q), 1024 // (block_lp * block_d)))
+    block_lp = min(_pow2(LP), 4 if itemsize >= 4 else 16, max(1, 2048 // block_d))
+    block_q = max(1, min(_pow2(Q), 2048 // (block_lp * block_d)))
     return KernelConfig(block_q, block_lp, 4)
 
 
@@ -412,7 +414,7 @@ def ms_deform_attn_forward_triton(
         return out
     if L * P == 0:
         return out.zero_()
-    cfg = config or forward_config(Q, L * P, D)
+    cfg = config or forward_config(Q, L * P, D, value.element_size())
     n_qblocks = triton.cdiv(Q, cfg.block_q)
     grid = (n_qblocks * M * B,)
     _ms_deform_attn_fwd_kernel[grid](

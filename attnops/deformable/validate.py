@@ -88,6 +88,8 @@ def to_device_without_sync(t: torch.Tensor, device: torch.device) -> torch.Tenso
     """Copy a small host tensor to ``device`` without waiting for the device's queue."""
     if device.type == "cpu":
         return t
+    if torch.compiler.is_compiling():
+        return t.to(device)  # a constant of the graph: the compiler plans the copy (no pinning there)
     if device.type == "cuda":
         # A pageable copy would synchronise the stream; a pinned, non-blocking one does not.
         return t.pin_memory().to(device, non_blocking=True)

@@ -14,14 +14,14 @@ import math
 import pytest
 import torch
 
-pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+pytestmark = [pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU"), pytest.mark.gpu]
 
 if torch.cuda.is_available():
     pytest.importorskip("triton")
 
 import attnops  # noqa: E402
 from attnops.deformable import op  # noqa: E402
-from attnops.deformable.reference import ms_deform_attn_reference  # noqa: E402
+from attnops.deformable.reference import ms_deform_attn_reference, near_bilinear_kink  # noqa: E402
 
 F64 = torch.float64
 # relative norm error against the fp64 reference evaluated on the same (rounded) inputs
@@ -66,10 +66,22 @@ def rel_err(x, ref):
     return ((x - ref).norm() / ref.norm().clamp_min(1e-300)).item()
 
 
+def grad_errors(got, want, loc, shapes):
+    """Relative errors of (grad value, grad locations, grad weights). The location gradient
+    leaves out the samples at a bilinear kink (``near_bilinear_kink``: a pixel coordinate
+    within 1e-3 px of an integer, about 1 in 500 of random samples), where float32 and float64
+    rounding of ``x * W`` may pick different sides of a jump in the derivative."""
+    keep = (~near_bilinear_kink(loc, shapes)).unsqueeze(-1)
+    return (rel_err(got[0], want[0]), rel_err(got[1] * keep, want[1] * keep), rel_err(got[2], want[2]))
+
+
 def reference_with_grads(value, shapes, loc, attn, grad_out):
-    v, l, a = (t.detach().to(F64).requires_grad_() for t in (value, loc, attn))
+    """The fp64 reference and its gradients, computed on the CPU, returned on the GPU."""
+    v, l, a = (t.detach().to("cpu", F64).requires_grad_() for t in (value, loc, attn))
+    shapes = shapes.cpu() if isinstance(shapes, torch.Tensor) else shapes
     out = ms_deform_attn_reference(v, shapes, None, l, a)
-    return out.detach(), torch.autograd.grad(out, (v, l, a), grad_out.to(F64))
+    grads = torch.autograd.grad(out, (v, l, a), grad_out.to("cpu", F64))
+    return out.detach().to(value.device), tuple(g.to(value.device) for g in grads)
 
 
 CASES = {
@@ -99,9 +111,9 @@ def test_matches_fp64_reference_and_writes_every_element(case, dtype):
         k.ms_deform_attn_backward_triton(
             grad_out, value, shapes_t, loc, attn, deterministic=deterministic, out=grads
         )
-        for name, got, want in zip(("value", "locations", "weights"), grads, ref_grads):
+        for name, got in zip(("value", "locations", "weights"), grads):
             assert not got.isnan().any(), name
-            err = rel_err(got, want)
+        for name, err in zip(("value", "locations", "weights"), grad_errors(grads, ref_grads, loc, shapes)):
             assert err <= REL_TOL[dtype], f"grad {name} deterministic={deterministic}: {err:.2e}"
 
 
@@ -118,8 +130,8 @@ def test_public_function_and_autograd_on_cuda():
         v, l, a = (t.clone().requires_grad_() for t in (value, loc, attn))
         out = attnops.ms_deform_attn(v, shapes, None, l, a)
         assert rel_err(out, ref) <= 1e-5
-        for got, want in zip(torch.autograd.grad(out, (v, l, a), grad_out), ref_grads):
-            assert rel_err(got, want) <= 1e-5
+        for err in grad_errors(torch.autograd.grad(out, (v, l, a), grad_out), ref_grads, loc, c["shapes"]):
+            assert err <= 1e-5
 
 
 @pytest.mark.parametrize("deterministic", [False, True])
