@@ -286,6 +286,9 @@ class BenchRow:
     gflops: float | None = None
     speedup_vs_reference: float | None = None
     max_abs_diff_vs_reference: float | None = None
+    #: max over the outputs (and gradients) of ||x - ref|| / ||ref||: scale-free, so a large
+    #: but rare difference (a location gradient at a bilinear kink) does not read as a bug
+    rel_err_vs_reference: float | None = None
     peak_memory_bytes: int | None = None
     skipped: str | None = None
 
@@ -330,6 +333,16 @@ def _max_abs_diff(a: Any, b: Any) -> float:
         return float((a.detach().double() - b.detach().double()).abs().max()) if a.numel() else 0.0
     diffs = [_max_abs_diff(x, y) for x, y in zip(a, b) if x is not None and y is not None]
     return max(diffs) if diffs else 0.0
+
+
+def _rel_err(a: Any, b: Any) -> float:
+    if isinstance(a, torch.Tensor):
+        if not a.numel():
+            return 0.0
+        a, b = a.detach().double(), b.detach().double()
+        return float((a - b).norm() / b.norm().clamp_min(1e-300))
+    errs = [_rel_err(x, y) for x, y in zip(a, b) if x is not None and y is not None]
+    return max(errs) if errs else 0.0
 
 
 def run_bench(
@@ -423,6 +436,7 @@ def _bench_case(family, spec, B, device, dtype, bwd, names, reg, impls, timing_k
                 row.speedup_vs_reference = ref_time / t.median_s
             if ref_out is not None:
                 row.max_abs_diff_vs_reference = _max_abs_diff(out, ref_out)
+                row.rel_err_vs_reference = _rel_err(out, ref_out)
         if name == "reference" and impls and "reference" not in impls:
             continue  # measured only as the baseline of the others
         rows.append(row)
@@ -453,7 +467,7 @@ def _bytes(n: int | None) -> str:
 def format_table(rows: Sequence[BenchRow]) -> str:
     """A markdown table of the rows; skipped ones listed after it with their reasons."""
     header = ["family", "shape", "impl", "device", "dtype", "batch", "pass", "FLOPs", "median ms",
-              "GFLOP/s", "vs reference", "peak mem", "max |Δ| vs ref"]
+              "GFLOP/s", "vs reference", "peak mem", "max |Δ| vs ref", "rel err vs ref"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     skipped = []
     for r in rows:
@@ -468,6 +482,7 @@ def format_table(rows: Sequence[BenchRow]) -> str:
             f"{r.speedup_vs_reference:.2f}x" if r.speedup_vs_reference is not None else ("1.00x" if r.impl == "reference" else "-"),
             mem,
             f"{r.max_abs_diff_vs_reference:.2e}" if r.max_abs_diff_vs_reference is not None else "-",
+            f"{r.rel_err_vs_reference:.1e}" if r.rel_err_vs_reference is not None else "-",
         ]
         lines.append("| " + " | ".join(cells) + " |")
     if skipped:

@@ -341,7 +341,7 @@ def sweep(shape_name, dtype_name, with_backward):
     grad_out = torch.randn(B, loc.shape[1], M * D, device=DEVICE).to(dtype)
     shapes_t = torch.tensor(levels, device=DEVICE)
     ref_out = kernels.ms_deform_attn_forward_triton(value, shapes_t, loc, attn)
-    default_f = kernels.forward_config(loc.shape[1], len(levels) * P, D, value.element_size())
+    default_f = kernels.forward_config(loc.shape[1], len(levels) * P, D)
     default_b = kernels.backward_config(loc.shape[1], len(levels) * P, D)
     for bq, blp, nw in FWD_CONFIGS:
         if time.time() - T0 > BUDGET_S:

@@ -79,6 +79,7 @@ def test_rows_are_consistent(small_bench):
             assert r["flops"] == ref["flops"]  # the same math, whichever implementation
             atol, rtol = attnops.registry.implementation(r["family"], r["impl"]).tolerances[torch.float32]
             assert r["max_abs_diff_vs_reference"] <= atol + rtol * 10, (r["family"], r["impl"])
+            assert 0.0 <= r["rel_err_vs_reference"] <= 1e-4, (r["family"], r["impl"])
     deformable = [r for r in measured if r["family"] == "deformable"]
     assert all(r["flops_source"] == "attnops.flops formula" for r in deformable)
 
@@ -114,6 +115,7 @@ def test_a_new_implementation_appears_in_the_bench():
         del op.implementations["bench_test_copy"]
     ours = {r.dtype: r for r in rows if r.impl == "bench_test_copy"}
     assert ours["float32"].skipped is None and ours["float32"].max_abs_diff_vs_reference == 0.0
+    assert ours["float32"].rel_err_vs_reference == 0.0
     assert ours["float32"].speedup_vs_reference > 0
     assert "dtype float64 not supported" in ours["float64"].skipped
 

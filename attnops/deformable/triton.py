@@ -356,27 +356,30 @@ def _pow2(n: int) -> int:
     return triton.next_power_of_2(max(1, int(n)))
 
 
-def forward_config(Q: int, LP: int, D: int, itemsize: int = 4) -> KernelConfig:
-    """Forward blocking: 2048-element [queries, samples, channels] tiles on 4 warps.
+def forward_config(Q: int, LP: int, D: int) -> KernelConfig:
+    """Forward blocking: 4096-element [queries, samples, channels] tiles (32 x 4 x 32 at
+    D=32) on 4 warps.
 
-    Chosen from the blocking sweep of ``benchmarks/gpu_deformable.py`` on an H100 (ycbv-enc
-    batch 8 and coco-enc, D=32; benchmarks/RESULTS.md): 4-byte values do best with many
-    queries and few samples per chunk (16 x 4: 0.41 ms against 0.63 ms for 2 x 16, fp32
-    ycbv-enc), 2-byte values with 16 samples (4 x 16: 0.68 ms against 0.76 ms, bf16): a
-    thread then holds one 16-byte piece of a row either way.
+    Chosen from the blocking sweep of ``benchmarks/gpu_deformable.py`` on an H100
+    (2026-12-13, benchmarks/RESULTS.md): many neighbouring queries and few samples per chunk
+    win in every dtype, and 32 x 4 is within 10% of the best tile at every swept shape
+    (ycbv-enc b8 P4: fp32 0.353 ms, bf16 0.316 ms, against 0.631 / 0.758 ms for the first
+    default 2 x 16; P16 bf16 1.09 ms against 2.78; coco-enc b2 fp32 0.317, bf16 0.291).
     """
     block_d = _pow2(D)
-    block_lp = min(_pow2(LP), 4 if itemsize >= 4 else 16, max(1, 2048 // block_d))
-    block_q = max(1, min(_pow2(Q), 2048 // (block_lp * block_d)))
+    block_lp = min(_pow2(LP), 4, max(1, 4096 // block_d))
+    block_q = max(1, min(_pow2(Q), 4096 // (block_lp * block_d)))
     return KernelConfig(block_q, block_lp, 4)
 
 
 def backward_config(Q: int, LP: int, D: int) -> KernelConfig:
-    """Backward blocking: 512-element tiles on 4 warps (four corner tiles and the gradient
-    row are live; the fixed-point scatter adds int64 registers)."""
+    """Backward blocking: 1024-element tiles (4 x 8 x 32 at D=32) on 4 warps: four corner
+    tiles and the gradient row are live. The H100 sweep was flat (1.13-1.27 ms for tiles of
+    512 to 1024 elements at ycbv-enc b8 P4, float atomics): the atomics into L2 bind, not
+    the blocking; 4 x 8 was the fastest in fp32 and within 1% of it in bf16."""
     block_d = _pow2(D)
     block_lp = min(_pow2(LP), max(1, 256 // block_d))
-    block_q = max(1, min(_pow2(Q), 512 // (block_lp * block_d)))
+    block_q = max(1, min(_pow2(Q), 1024 // (block_lp * block_d)))
     return KernelConfig(block_q, block_lp, 4)
 
 
@@ -414,7 +417,7 @@ def ms_deform_attn_forward_triton(
         return out
     if L * P == 0:
         return out.zero_()
-    cfg = config or forward_config(Q, L * P, D, value.element_size())
+    cfg = config or forward_config(Q, L * P, D)
     n_qblocks = triton.cdiv(Q, cfg.block_q)
     grid = (n_qblocks * M * B,)
     _ms_deform_attn_fwd_kernel[grid](
