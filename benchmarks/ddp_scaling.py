@@ -66,6 +66,15 @@ def run(cmd, log_path: str, timeout: float) -> int:
                               cwd=ROOT).returncode
 
 
+def backend_line(log_path: str) -> str | None:
+    """The "distributed: <backend> backend, N process(es)" line rank 0 prints, if any."""
+    try:
+        with open(log_path) as f:
+            return next((line.strip() for line in f if line.startswith("distributed: ")), None)
+    except OSError:
+        return None
+
+
 def images_per_second(records: list[dict], batch: int, nproc: int, warmup_steps: int) -> float | None:
     rows = [r for r in records if r["step"] >= warmup_steps]
     if len(rows) < 2:
@@ -83,11 +92,12 @@ def scaling(args, results: dict) -> None:
             if os.path.exists(os.path.join(out, name)):
                 os.remove(os.path.join(out, name))
         t0 = time.time()
+        log_path = os.path.join(args.out, f"scale_{n}.log")
         rc = run(train_command(n, out, args, args.per_gpu_batch, ["--max-steps", str(args.steps)]),
-                 os.path.join(args.out, f"scale_{n}.log"), args.timeout)
+                 log_path, args.timeout)
         ips = images_per_second(read_log(out), args.per_gpu_batch, n, args.warmup_steps)
         row = {"processes": n, "per_process_batch": args.per_gpu_batch, "steps": args.steps, "rc": rc,
-               "images_per_s": ips, "wall_s": round(time.time() - t0, 1)}
+               "images_per_s": ips, "wall_s": round(time.time() - t0, 1), "backend": backend_line(log_path)}
         results["scaling"].append(row)
         print(f"scaling: {row}", flush=True)
     base = next((r["images_per_s"] for r in results["scaling"] if r["processes"] == 1 and r["images_per_s"]), None)
@@ -187,11 +197,12 @@ def kill_resume(args, results: dict) -> None:
 def table(results: dict) -> str:
     lines = [f"\nDDP on {results['device']} (torch {results['torch']}), preset {results['preset']}, "
              f"image {results['image_size']}, amp {results['amp']}", "",
-             "| processes | batch/process | images/s | efficiency | rc |", "|---:|---:|---:|---:|---:|"]
+             "| processes | batch/process | images/s | efficiency | rc | launch |", "|---:|---:|---:|---:|---:|---|"]
     for r in results["scaling"]:
         ips = f"{r['images_per_s']:.1f}" if r["images_per_s"] else "-"
         eff = f"{r['efficiency']:.2f}" if r.get("efficiency") else "-"
-        lines.append(f"| {r['processes']} | {r['per_process_batch']} | {ips} | {eff} | {r['rc']} |")
+        lines.append(f"| {r['processes']} | {r['per_process_batch']} | {ips} | {eff} | {r['rc']} | "
+                     f"{r.get('backend') or '-'} |")
     if "loss_check" in results:
         lc = results["loss_check"]
         worst = max((r["diff_over_noise"] for r in lc["rows"]), default=float("nan"))

@@ -10,6 +10,7 @@ run, ...), so a change in machine load hits both alike; the ratio is of the medi
 
     python benchmarks/deformable_cpu.py                 # 2 threads, points 4 and 16
     python benchmarks/deformable_cpu.py --threads 1 --points 4 --rounds 5
+    python benchmarks/deformable_cpu.py --repeat 3    # each timed warm, after a run of itself
 """
 
 from __future__ import annotations
@@ -49,16 +50,25 @@ def make_inputs(points: int, locations: str, batch: int = 1, heads: int = 8, hea
     return value, shapes, starts, loc, weights
 
 
-def interleaved_medians(calls: dict, rounds: int, warmup: int = 1) -> dict:
+def interleaved_medians(calls: dict, rounds: int, warmup: int = 1, repeat: int = 1) -> dict:
+    """Median time of each call over ``rounds`` interleaved rounds.
+
+    ``repeat=1``: one run of each call per round, so every run follows the other
+    implementation (caches and the allocator's free memory as that one left them: "cold").
+    ``repeat=K>1``: K runs of each call back to back per round, the first one dropped
+    ("warm": the steady state of a call repeated, as inside one model's layer loop).
+    """
     for call in calls.values():
         for _ in range(warmup):
             call()
     times = {name: [] for name in calls}
     for _ in range(rounds):
         for name, call in calls.items():
-            t0 = time.perf_counter()
-            call()
-            times[name].append(time.perf_counter() - t0)
+            for i in range(repeat):
+                t0 = time.perf_counter()
+                call()
+                if repeat == 1 or i > 0:
+                    times[name].append(time.perf_counter() - t0)
     return {name: statistics.median(ts) for name, ts in times.items()}
 
 
@@ -68,6 +78,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--points", type=int, nargs="+", default=[4, 16])
     parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument("--locations", choices=["encoder", "uniform"], default="encoder")
+    parser.add_argument("--repeat", type=int, default=1,
+                        help="runs of each implementation back to back per round, the first dropped "
+                             "(default 1: strictly alternating, 'cold')")
     parser.add_argument("--profile", action="store_true", help="also print torch.profiler's op table for 'torch'")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -76,6 +89,7 @@ def main(argv: list[str] | None = None) -> None:
         f"torch {env['torch']}, {env['device_name']}, {env['threads']} threads "
         f"(cpu_count {env['cpu_count']}, load {env.get('load_average_1min', '?')}), "
         f"ycbv-enc batch 1 fp32, {args.locations} locations, median of {args.rounds} interleaved rounds"
+        + (f" ({args.repeat} runs back to back, first dropped)" if args.repeat > 1 else " (one run each: cold)")
     )
     print(f"{'points':>6} {'pass':<17} {'reference ms':>12} {'torch ms':>9} {'torch/ref':>9} {'speed-up':>8}")
     for points in args.points:
@@ -99,7 +113,8 @@ def main(argv: list[str] | None = None) -> None:
             return run
 
         for label, make in (("forward", forward), ("forward+backward", forward_backward)):
-            med = interleaved_medians({impl: make(impl) for impl in ("reference", "torch")}, args.rounds)
+            med = interleaved_medians({impl: make(impl) for impl in ("reference", "torch")}, args.rounds,
+                                      repeat=args.repeat)
             ratio = med["torch"] / med["reference"]
             print(
                 f"{points:>6} {label:<17} {med['reference'] * 1e3:>12.1f} {med['torch'] * 1e3:>9.1f} "

@@ -191,6 +191,23 @@ def test_two_process_gloo_ddp_keeps_ranks_identical(data, tmp_path):
     assert steps == [1, 2, 3, 4]  # rank 0 alone logs
 
 
+def test_one_process_under_torchrun_uses_the_process_group(data, tmp_path):
+    """torchrun --nproc_per_node=1 runs the N-process path (process group, DDP, collectives)."""
+    out = tmp_path / "one"
+    env = dict(os.environ, RANK="0", LOCAL_RANK="0", WORLD_SIZE="1", MASTER_ADDR="127.0.0.1",
+               MASTER_PORT=str(_free_port()), PYTHONPATH=os.getcwd())
+    sets = sum((["--set", f"{k}={json.dumps(v)}"] for k, v in TINY_MODEL.items()), [])
+    cmd = [sys.executable, "-m", "posehead", "train", "--data", data, "--preset", "baseline", "--out", str(out),
+           "--max-steps", "2", "--batch-size", "2", "--device", "cpu", "--quiet", *sets]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "distributed: gloo backend, 1 process(es)" in proc.stderr
+    ckpt = load_checkpoint(os.path.join(out, "last.pt"))
+    assert ckpt["step"] == 2 and ckpt["world_size"] == 1
+    # DDP's wrapper never leaks into the checkpoint: keys are the plain model's
+    assert not any(k.startswith("module.") for k in ckpt["model"])
+
+
 # ----------------------------------------------------------------------------- CLI
 
 
