@@ -238,7 +238,6 @@ def test_cli_train_then_resume_with_a_longer_budget(data, tmp_path):
 
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
-@pytest.mark.gpu
 @pytest.mark.parametrize("amp", ["bf16", "fp16"])
 def test_cuda_training_with_autocast_and_resume(data, tmp_path, amp):
     whole = train(_config(data, tmp_path / "whole", max_steps=6, device="cuda", amp=amp))
