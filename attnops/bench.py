@@ -328,21 +328,20 @@ def _run_pass(case: Case, impl: str, backward: bool) -> Callable[[], Any]:
     return forward_backward
 
 
-def _max_abs_diff(a: Any, b: Any) -> float:
+def _max_over_tensors(metric: Callable[[torch.Tensor, torch.Tensor], float], a: Any, b: Any) -> float:
+    """``metric`` of each pair of tensors in two (nested) outputs, the largest; 0 for none."""
     if isinstance(a, torch.Tensor):
-        return float((a.detach().double() - b.detach().double()).abs().max()) if a.numel() else 0.0
-    diffs = [_max_abs_diff(x, y) for x, y in zip(a, b) if x is not None and y is not None]
-    return max(diffs) if diffs else 0.0
+        return metric(a.detach().double(), b.detach().double()) if a.numel() else 0.0
+    values = [_max_over_tensors(metric, x, y) for x, y in zip(a, b) if x is not None and y is not None]
+    return max(values) if values else 0.0
+
+
+def _max_abs_diff(a: Any, b: Any) -> float:
+    return _max_over_tensors(lambda x, y: float((x - y).abs().max()), a, b)
 
 
 def _rel_err(a: Any, b: Any) -> float:
-    if isinstance(a, torch.Tensor):
-        if not a.numel():
-            return 0.0
-        a, b = a.detach().double(), b.detach().double()
-        return float((a - b).norm() / b.norm().clamp_min(1e-300))
-    errs = [_rel_err(x, y) for x, y in zip(a, b) if x is not None and y is not None]
-    return max(errs) if errs else 0.0
+    return _max_over_tensors(lambda x, y: float((x - y).norm() / y.norm().clamp_min(1e-300)), a, b)
 
 
 def run_bench(
