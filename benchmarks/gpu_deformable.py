@@ -211,16 +211,19 @@ def check_case(label, levels, B, Q, M, D, P, kind, dtype_name, impls):
         log(f"fp64 reference CUDA vs CPU {label}: fwd {errs[0]:.1e} gv {errs[1]:.1e} gl {errs[2]:.1e} "
             f"ga {errs[3]:.1e}")
         del v64, l64, a64, cuda_ref, cuda_grads
+    # the location gradient jumps at integer pixel coordinates: samples within 1e-3 px of one
+    # may legitimately land on the other side in float32; they are left out (and counted)
+    kink = near_bilinear_kink(loc, levels).unsqueeze(-1)
     for impl in impls:
         if impl == "reference" and dtype_name != "fp32":
             continue  # the reference in half precision is its own (large) error source
         guarded(f"check {label} {dtype_name} {impl}", check_variant, label, levels, value, loc, attn, grad_out,
-                ref, ref_grads, dtype_name, impl)
-    del value, loc, attn, grad_out, ref, ref_grads
+                ref, ref_grads, kink, dtype_name, impl)
+    del value, loc, attn, grad_out, ref, ref_grads, kink
     empty_cache()
 
 
-def check_variant(label, levels, value, loc, attn, grad_out, ref, ref_grads, dtype_name, impl):
+def check_variant(label, levels, value, loc, attn, grad_out, ref, ref_grads, kink, dtype_name, impl):
     dtype = DTYPES[dtype_name]
     name, det = call(impl)
     row = {"case": label, "dtype": dtype_name, "impl": impl}
@@ -245,9 +248,6 @@ def check_variant(label, levels, value, loc, attn, grad_out, ref, ref_grads, dty
         grads = torch.autograd.grad(out, (v, l, a), grad_out)
     row["fwd"] = rel_err(out, ref)
     row["g_value"], row["g_attn"] = rel_err(grads[0], ref_grads[0]), rel_err(grads[2], ref_grads[2])
-    # the location gradient jumps at integer pixel coordinates: samples within 1e-3 px of one
-    # may legitimately land on the other side in float32; they are left out (and counted)
-    kink = near_bilinear_kink(loc, levels).unsqueeze(-1)
     row["g_loc"] = rel_err(grads[1] * ~kink, ref_grads[1] * ~kink)
     row["g_loc_all"] = rel_err(grads[1], ref_grads[1])
     row["kink_samples"] = f"{int(kink.sum())}/{kink.numel()}"
