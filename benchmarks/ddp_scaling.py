@@ -66,6 +66,16 @@ def run(cmd, log_path: str, timeout: float) -> int:
                               cwd=ROOT).returncode
 
 
+def fresh_run_dir(args, name: str) -> str:
+    """``args.out/name`` without the log and checkpoint of an earlier run (a fresh run, not a resume)."""
+    out = os.path.join(args.out, name)
+    os.makedirs(out, exist_ok=True)
+    for leftover in ("train_log.jsonl", "last.pt"):
+        if os.path.exists(os.path.join(out, leftover)):
+            os.remove(os.path.join(out, leftover))
+    return out
+
+
 def backend_line(log_path: str) -> str | None:
     """The "distributed: <backend> backend, N process(es)" line rank 0 prints, if any."""
     try:
@@ -86,11 +96,7 @@ def images_per_second(records: list[dict], batch: int, nproc: int, warmup_steps:
 
 def scaling(args, results: dict) -> None:
     for n in args.gpus:
-        out = os.path.join(args.out, f"scale_{n}")
-        os.makedirs(out, exist_ok=True)
-        for name in ("train_log.jsonl", "last.pt"):  # a fresh run, not a resume
-            if os.path.exists(os.path.join(out, name)):
-                os.remove(os.path.join(out, name))
+        out = fresh_run_dir(args, f"scale_{n}")
         t0 = time.time()
         log_path = os.path.join(args.out, f"scale_{n}.log")
         rc = run(train_command(n, out, args, args.per_gpu_batch, ["--max-steps", str(args.steps)]),
@@ -117,10 +123,7 @@ def windowed(records: list[dict], window: int) -> list[tuple[int, float, float]]
 def loss_check(args, results: dict) -> None:
     curves = {}
     for n, batch in ((2, args.per_gpu_batch), (1, 2 * args.per_gpu_batch)):
-        out = os.path.join(args.out, f"loss_{n}x{batch}")
-        os.makedirs(out, exist_ok=True)
-        if os.path.exists(os.path.join(out, "train_log.jsonl")):
-            os.remove(os.path.join(out, "train_log.jsonl"))
+        out = fresh_run_dir(args, f"loss_{n}x{batch}")
         rc = run(train_command(n, out, args, batch, ["--max-steps", str(args.steps)]),
                  os.path.join(args.out, f"loss_{n}x{batch}.log"), args.timeout)
         curves[f"{n}x{batch}"] = (rc, read_log(out))
@@ -148,11 +151,7 @@ def kill_resume(args, results: dict) -> None:
     import torch
 
     n = max(args.gpus)
-    out = os.path.join(args.out, "kill_resume")
-    os.makedirs(out, exist_ok=True)
-    for name in ("train_log.jsonl", "last.pt"):
-        if os.path.exists(os.path.join(out, name)):
-            os.remove(os.path.join(out, name))
+    out = fresh_run_dir(args, "kill_resume")
     ckpt = os.path.join(out, "last.pt")
     total = str(args.kill_steps)
     log_path = os.path.join(args.out, "kill_resume_first.log")
