@@ -33,7 +33,7 @@ python -c 'import torch, triton, sys; print(sys.version.split()[0], torch.__vers
 
 tests() {
     step gpu_tests 240 sh -c 'python -m pytest tests -m gpu -q -p no:cacheprovider --tb=short;
-        python -m pytest tests/test_flops.py tests/test_bench.py -q -p no:cacheprovider --tb=short'
+        python -m pytest tests/test_flops.py tests/test_bench.py -m "not gpu" -q -p no:cacheprovider --tb=short'
 }
 deformable() {
     BENCH_BUDGET_S=${BENCH_BUDGET_S:-240} TAIL_LINES=80 step gpu_deformable 300 python benchmarks/gpu_deformable.py
