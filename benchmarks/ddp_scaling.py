@@ -30,6 +30,10 @@ import sys
 import time
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+sys.path.insert(0, ROOT)
+
+import posehead  # noqa: E402
+from posehead.cli import positive_float, positive_int  # noqa: E402
 MULTICAST_OFF = {"NCCL_NVLS_ENABLE": "0", "TORCH_SYMM_MEM_DISABLE_MULTICAST": "1", "NVSHMEM_DISABLE_NVLS": "1"}
 
 
@@ -214,19 +218,19 @@ def table(results: dict) -> str:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--gpus", type=int, action="append", help="process counts to measure (repeatable; default 1)")
-    p.add_argument("--preset", default="model_b")
-    p.add_argument("--per-gpu-batch", type=int, default=16)
-    p.add_argument("--steps", type=int, default=120)
+    p.add_argument("--gpus", type=positive_int, action="append", help="process counts to measure (repeatable; default 1)")
+    p.add_argument("--preset", default="model_b", choices=posehead.list_presets())
+    p.add_argument("--per-gpu-batch", type=positive_int, default=16)
+    p.add_argument("--steps", type=positive_int, default=120)
     p.add_argument("--warmup-steps", type=int, default=20)
     p.add_argument("--image-size", default="240x320")
-    p.add_argument("--eval-images", type=int, default=8)
-    p.add_argument("--amp", default="bf16")
+    p.add_argument("--eval-images", type=positive_int, default=8)
+    p.add_argument("--amp", default="bf16", choices=["auto", "bf16", "fp16", "off"])
     p.add_argument("--device", default=None, help="passed to posehead train (default: auto)")
     p.add_argument("--loss-check", action="store_true")
     p.add_argument("--kill-resume", action="store_true")
-    p.add_argument("--kill-steps", type=int, default=100, help="step budget of the kill/resume run")
-    p.add_argument("--timeout", type=float, default=600)
+    p.add_argument("--kill-steps", type=positive_int, default=100, help="step budget of the kill/resume run")
+    p.add_argument("--timeout", type=positive_float, default=600)
     p.add_argument("--out", default="runs/ddp")
     args = p.parse_args(argv)
     args.gpus = sorted(set(args.gpus or [1]))

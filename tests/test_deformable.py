@@ -464,3 +464,18 @@ def test_no_host_sync_on_cuda_with_list_shapes():
         out.sum().backward()
     finally:
         torch.cuda.set_sync_debug_mode(0)
+
+
+def test_near_bilinear_kink_marks_samples_at_integer_pixel_coordinates():
+    from attnops.deformable.reference import near_bilinear_kink
+
+    shapes = [(4, 8), (2, 3)]
+    loc = torch.full((1, 3, 1, 2, 1, 2), 0.3, dtype=torch.float64)  # pixel coordinates 1.9, 0.7 (level 0) and 0.4, 0.1 (level 1): no kink
+    loc[0, 0, 0, 0, 0] = torch.tensor([(5 + 0.5) / 8, 0.3])  # x on the centre of pixel 5 of level 0
+    loc[0, 1, 0, 1, 0] = torch.tensor([0.3, (1 + 0.5 + 5e-4) / 2])  # y 5e-4 px from a centre of level 1
+    loc[0, 2, 0, 1, 0] = torch.tensor([0.3, (1 + 0.5 + 4e-3) / 2])  # y 4e-3 px away: outside eps
+    got = near_bilinear_kink(loc, shapes)
+    assert got.shape == (1, 3, 1, 2, 1)
+    assert got.flatten().tolist() == [True, False, False, True, False, False]
+    with pytest.raises(ValueError, match=r"\(B, Q, M, L, P, 2\) with L = 2 levels, got shape \(1, 3, 1, 1, 1, 2\)"):
+        near_bilinear_kink(loc[:, :, :, :1], shapes)

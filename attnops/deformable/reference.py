@@ -74,7 +74,13 @@ def near_bilinear_kink(
     land on opposite sides there and give location gradients that differ by O(|value| * W) for
     that sample; comparisons of the location gradient across precisions leave these out.
     """
-    shapes = torch.tensor(shapes_as_list(spatial_shapes), dtype=torch.float64, device=sampling_locations.device)
+    pairs = shapes_as_list(spatial_shapes)
+    if sampling_locations.dim() != 6 or sampling_locations.shape[-1] != 2 or sampling_locations.shape[3] != len(pairs):
+        raise ValueError(
+            f"sampling_locations must be (B, Q, M, L, P, 2) with L = {len(pairs)} levels, "
+            f"got shape {tuple(sampling_locations.shape)}"
+        )
+    shapes = torch.tensor(pairs, dtype=torch.float64, device=sampling_locations.device)
     size = shapes.flip(-1).view(1, 1, 1, -1, 1, 2)  # (W, H) per level, matching (x, y)
     pixel = sampling_locations.to(torch.float64) * size - 0.5
     return ((pixel - pixel.round()).abs() < eps).any(-1)
