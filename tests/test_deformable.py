@@ -470,7 +470,8 @@ def test_near_bilinear_kink_marks_samples_at_integer_pixel_coordinates():
     from attnops.deformable.reference import near_bilinear_kink
 
     shapes = [(4, 8), (2, 3)]
-    loc = torch.full((1, 3, 1, 2, 1, 2), 0.3, dtype=torch.float64)  # pixel coordinates 1.9, 0.7 (level 0) and 0.4, 0.1 (level 1): no kink
+    # 0.3 everywhere: pixel coordinates (1.9, 0.7) at level 0 and (0.4, 0.1) at level 1, no kink
+    loc = torch.full((1, 3, 1, 2, 1, 2), 0.3, dtype=torch.float64)
     loc[0, 0, 0, 0, 0] = torch.tensor([(5 + 0.5) / 8, 0.3])  # x on the centre of pixel 5 of level 0
     loc[0, 1, 0, 1, 0] = torch.tensor([0.3, (1 + 0.5 + 5e-4) / 2])  # y 5e-4 px from a centre of level 1
     loc[0, 2, 0, 1, 0] = torch.tensor([0.3, (1 + 0.5 + 4e-3) / 2])  # y 4e-3 px away: outside eps
