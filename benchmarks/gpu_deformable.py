@@ -329,9 +329,11 @@ def time_variant(shape_name, dtype_name, impl, copy_bw):
 
 
 # ----------------------------------------------------------------------------- 4. sweep
-FWD_CONFIGS = [(16, 4, 4), (4, 16, 4), (2, 16, 4), (32, 4, 4), (16, 8, 4), (8, 16, 4), (4, 32, 4), (32, 2, 4),
-               (8, 4, 4), (16, 4, 8), (32, 4, 8), (8, 8, 4), (16, 2, 2)]
-BWD_CONFIGS = [(2, 8, 4), (4, 8, 4), (1, 16, 4), (8, 4, 4), (16, 2, 4), (8, 8, 4), (4, 4, 8), (8, 4, 8)]
+# (queries per program, points per chunk, warps)
+FWD_CONFIGS = [(32, 4, 4), (16, 4, 4), (128, 1, 4), (64, 2, 4), (32, 2, 4), (16, 2, 2), (32, 4, 8), (64, 4, 8),
+               (128, 2, 8), (16, 4, 2), (16, 8, 4), (8, 16, 4)]
+BWD_CONFIGS = [(8, 4, 4), (4, 4, 4), (16, 4, 4), (16, 4, 8), (32, 4, 8), (32, 1, 4), (16, 2, 4), (8, 2, 4),
+               (4, 8, 4)]
 
 
 def sweep(shape_name, dtype_name, with_backward):
@@ -341,32 +343,32 @@ def sweep(shape_name, dtype_name, with_backward):
     grad_out = torch.randn(B, loc.shape[1], M * D, device=DEVICE).to(dtype)
     shapes_t = torch.tensor(levels, device=DEVICE)
     ref_out = kernels.ms_deform_attn_forward_triton(value, shapes_t, loc, attn)
-    default_f = kernels.forward_config(loc.shape[1], len(levels) * P, D)
-    default_b = kernels.backward_config(loc.shape[1], len(levels) * P, D)
-    for bq, blp, nw in FWD_CONFIGS:
+    default_f = kernels.forward_config(loc.shape[1], P, D)
+    default_b = kernels.backward_config(loc.shape[1], P, D)
+    for bq, bp, nw in FWD_CONFIGS:
         if time.time() - T0 > BUDGET_S:
             return
-        cfg = kernels.KernelConfig(bq, blp, nw)
+        cfg = kernels.KernelConfig(bq, bp, nw)
 
         def one():
             out = kernels.ms_deform_attn_forward_triton(value, shapes_t, loc, attn, config=cfg)
             ok = rel_err(out, ref_out) < 1e-2
             ms = bench_ms(lambda: kernels.ms_deform_attn_forward_triton(value, shapes_t, loc, attn, config=cfg))
-            RESULTS["sweep"].append(dict(shape=shape_name, dtype=dtype_name, kernel="fwd", config=[bq, blp, nw],
+            RESULTS["sweep"].append(dict(shape=shape_name, dtype=dtype_name, kernel="fwd", config=[bq, bp, nw],
                                          ms=ms, ok=ok, default=cfg == default_f))
 
         guarded(f"sweep fwd {shape_name} {dtype_name} {cfg}", one)
     for det in ((False, True) if dtype_name == "fp32" else (False,)) if with_backward else ():
-        for bq, blp, nw in BWD_CONFIGS:
+        for bq, bp, nw in BWD_CONFIGS:
             if time.time() - T0 > BUDGET_S:
                 return
-            cfg = kernels.KernelConfig(bq, blp, nw)
+            cfg = kernels.KernelConfig(bq, bp, nw)
 
             def one():
                 ms = bench_ms(lambda: kernels.ms_deform_attn_backward_triton(
                     grad_out, value, shapes_t, loc, attn, deterministic=det, config=cfg))
                 RESULTS["sweep"].append(dict(shape=shape_name, dtype=dtype_name,
-                                             kernel="bwd-det" if det else "bwd-atomic", config=[bq, blp, nw],
+                                             kernel="bwd-det" if det else "bwd-atomic", config=[bq, bp, nw],
                                              ms=ms, ok=True, default=cfg == default_b))
 
             guarded(f"sweep bwd det={det} {shape_name} {dtype_name} {cfg}", one)

@@ -94,7 +94,7 @@ CASES = {
     "one_level_d3": dict(shapes=[(5, 3)], B=3, M=3, D=3, Q=4, P=4),
 }
 # Small blocks so a launch has several query blocks and several sample chunks (tails masked).
-SMALL_BLOCKS = kernels.KernelConfig(block_q=2, block_lp=4, num_warps=4)
+SMALL_BLOCKS = kernels.KernelConfig(block_q=2, block_p=2, num_warps=4)
 
 
 # ----------------------------------------------------------------------------- kernels

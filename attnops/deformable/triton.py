@@ -17,15 +17,17 @@ as in the reference.
 
 Blocking. One program per (query block, head, batch): a 1-D grid of
 ``cdiv(Q, BLOCK_Q) * M * B`` programs (folded into axis 0 so no grid dimension limit applies).
-A program owns BLOCK_Q consecutive queries of one head and walks their L*P samples in chunks
-of BLOCK_LP, so the working tile is ``[BLOCK_Q, BLOCK_LP, BLOCK_D]`` with the head dim
-innermost: every gather reads whole D-contiguous rows of ``value`` (coalesced, vectorised
-over D), and BLOCK_Q * BLOCK_LP * 4 independent row gathers are in flight at once. BLOCK_D
-is D rounded up to a power of two; the tail is masked. In an encoder consecutive queries are
-neighbouring pixels whose samples land on neighbouring rows, so a program's gathers, and
-those of the programs running beside it (the query block varies fastest), share cache
-lines. DRAM traffic is then each input read once and the output written once; the row
-gathers themselves are served by L1/L2.
+A program owns BLOCK_Q consecutive queries of one head and walks the levels, and within each
+level its P points in chunks of BLOCK_P, so a level's height, width and first row are
+scalars and the working tile is ``[BLOCK_Q, BLOCK_P, BLOCK_D]`` with the head dim innermost:
+every gather reads whole D-contiguous rows of ``value`` (coalesced, vectorised over D), and
+BLOCK_Q * BLOCK_P * 4 independent row gathers are in flight at once. The forward sums the
+tile over its points once, after the loop, not once per chunk. BLOCK_D is D rounded up to a
+power of two; the tail is masked. In an encoder consecutive queries are neighbouring pixels
+whose samples land on neighbouring rows, so a program's gathers, and those of the programs
+running beside it (the query block varies fastest), share cache lines. DRAM traffic is then
+each input read once and the output written once; the row gathers themselves are served by
+L1/L2.
 
 Index arithmetic. Per-program bases are int64. Per-element offsets are int32 unless a
 tensor has more than 2**30 elements, then int64 (``USE_INT64``): value with more than
@@ -100,25 +102,15 @@ def _program_setup(n_qblocks, M, BLOCK_Q: tl.constexpr, USE_INT64: tl.constexpr,
 
 
 @triton.jit
-def _sample_geometry(shapes_ptr, loc_ptr, sample, lp, lp_mask, valid, L, P, cdt: tl.constexpr,
-                     idt: tl.constexpr):
-    """Bilinear corners of the samples ``sample`` [BQ, BLP] (sample columns ``lp``).
+def _sample_geometry(loc_ptr, sample, valid, h, w, start, cdt: tl.constexpr, idt: tl.constexpr):
+    """Bilinear corners of the samples ``sample`` [BQ, BP], all on one level of height ``h``,
+    width ``w`` whose rows start at row ``start`` of S (scalars).
 
-    Returns the level width w [1, BLP] and height h, the fractional position (fx, fy), the row
-    in S of the top-left corner, one in-bounds mask per corner (y0x0, y0x1, y1x0, y1x1) and-ed
-    with ``valid``, and the four bilinear weights. A corner outside its level is never read
-    (its masked load gives 0); its weight is left as is, so a NaN or infinite location gives
-    NaN, as in the reference.
+    Returns the fractional position (fx, fy), the row in S of the top-left corner, one
+    in-bounds mask per corner (y0x0, y0x1, y1x0, y1x1) and-ed with ``valid``, and the four
+    bilinear weights. A corner outside its level is never read (its masked load gives 0); its
+    weight is left as is, so a NaN or infinite location gives NaN, as in the reference.
     """
-    level = lp // P
-    h = tl.load(shapes_ptr + 2 * level, mask=lp_mask, other=1).to(idt)[None, :]
-    w = tl.load(shapes_ptr + 2 * level + 1, mask=lp_mask, other=1).to(idt)[None, :]
-    start = tl.zeros_like(h)
-    for j in range(0, L):  # levels are stacked in order: start = sum of the earlier H*W
-        hj = tl.load(shapes_ptr + 2 * j).to(idt)
-        wj = tl.load(shapes_ptr + 2 * j + 1).to(idt)
-        start += tl.where(level[None, :] > j, hj * wj, 0)
-
     # locations and weights are read once: keep them from evicting value rows out of L2
     x = tl.load(loc_ptr + 2 * sample, mask=valid, other=0.0, eviction_policy="evict_first")
     y = tl.load(loc_ptr + 2 * sample + 1, mask=valid, other=0.0, eviction_policy="evict_first")
@@ -147,7 +139,7 @@ def _sample_geometry(shapes_ptr, loc_ptr, sample, lp, lp_mask, valid, L, P, cdt:
     m11 = valid & in_y1 & in_x1
     gx = 1.0 - fx
     gy = 1.0 - fy
-    return w, h, fx, fy, s00, m00, m01, m10, m11, gx * gy, fx * gy, gx * fy, fx * fy
+    return fx, fy, s00, m00, m01, m10, m11, gx * gy, fx * gy, gx * fy, fx * fy
 
 
 # Sizes are not specialised on (==1, divisible by 16): alignment comes from the constexpr D,
@@ -172,13 +164,13 @@ def _ms_deform_attn_fwd_kernel(
     n_qblocks,
     D: tl.constexpr,
     BLOCK_Q: tl.constexpr,
-    BLOCK_LP: tl.constexpr,
+    BLOCK_P: tl.constexpr,
     BLOCK_D: tl.constexpr,
     USE_INT64: tl.constexpr,
     IS_F64: tl.constexpr,
 ):
-    q, m, b, acc = _program_setup(n_qblocks, M, BLOCK_Q, USE_INT64, IS_F64, BLOCK_D)
-    cdt = acc.dtype
+    q, m, b, zero = _program_setup(n_qblocks, M, BLOCK_Q, USE_INT64, IS_F64, BLOCK_D)
+    cdt = zero.dtype
     idt = q.dtype
     q_mask = q < Q
     d = tl.arange(0, BLOCK_D)
@@ -188,35 +180,41 @@ def _ms_deform_attn_fwd_kernel(
     bqm = (b * Q + q) * M + m  # [BQ] int64: row of the (b, q, m) output / sample block
     row_stride = M * D  # elements between value rows s and s + 1
     value_base = value_ptr + (b * S * M + m) * D  # row (b, 0, m)
+    # the [BQ, BP, BD] products are summed over BP once, after the loop (no per-chunk
+    # cross-thread reduction)
+    acc = zero[:, None, :] + tl.zeros([1, BLOCK_P, 1], dtype=cdt)
 
-    for lp0 in range(0, LP, BLOCK_LP):
-        lp = lp0 + tl.arange(0, BLOCK_LP)
-        lp_mask = lp < LP
-        valid = q_mask[:, None] & lp_mask[None, :]
-        sample = bqm[:, None] * LP + lp[None, :]  # [BQ, BLP] int64 sample index
-        w, h, fx, fy, s00, m00, m01, m10, m11, w00, w01, w10, w11 = _sample_geometry(
-            shapes_ptr, loc_ptr, sample, lp, lp_mask, valid, L, P, cdt, idt
-        )
-        a = tl.load(attn_ptr + sample, mask=valid, other=0.0, eviction_policy="evict_first")
-        a = a.to(cdt)
-        o00 = (s00 * row_stride)[:, :, None] + d3
-        o10 = ((s00 + w) * row_stride)[:, :, None] + d3
-        v00 = tl.load(value_base + o00, mask=m00[:, :, None] & d_mask3, other=0.0)
-        v01 = tl.load(value_base + o00 + row_stride, mask=m01[:, :, None] & d_mask3, other=0.0)
-        v10 = tl.load(value_base + o10, mask=m10[:, :, None] & d_mask3, other=0.0)
-        v11 = tl.load(value_base + o10 + row_stride, mask=m11[:, :, None] & d_mask3, other=0.0)
-        sampled = (
-            (a * w00)[:, :, None] * v00.to(cdt)
-            + (a * w01)[:, :, None] * v01.to(cdt)
-            + (a * w10)[:, :, None] * v10.to(cdt)
-            + (a * w11)[:, :, None] * v11.to(cdt)
-        )
-        acc += tl.sum(sampled, axis=1)
+    start = tl.zeros([], dtype=idt)  # first row of level l in S
+    for lvl in range(L):
+        h = tl.load(shapes_ptr + 2 * lvl).to(idt)
+        w = tl.load(shapes_ptr + 2 * lvl + 1).to(idt)
+        for p0 in range(0, P, BLOCK_P):
+            p = p0 + tl.arange(0, BLOCK_P)
+            valid = q_mask[:, None] & (p < P)[None, :]
+            sample = bqm[:, None] * LP + (lvl * P + p)[None, :]  # [BQ, BP] int64 sample index
+            _, _, s00, m00, m01, m10, m11, w00, w01, w10, w11 = _sample_geometry(
+                loc_ptr, sample, valid, h, w, start, cdt, idt
+            )
+            a = tl.load(attn_ptr + sample, mask=valid, other=0.0, eviction_policy="evict_first")
+            a = a.to(cdt)
+            o00 = (s00 * row_stride)[:, :, None] + d3
+            o10 = ((s00 + w) * row_stride)[:, :, None] + d3
+            v00 = tl.load(value_base + o00, mask=m00[:, :, None] & d_mask3, other=0.0)
+            v01 = tl.load(value_base + o00 + row_stride, mask=m01[:, :, None] & d_mask3, other=0.0)
+            v10 = tl.load(value_base + o10, mask=m10[:, :, None] & d_mask3, other=0.0)
+            v11 = tl.load(value_base + o10 + row_stride, mask=m11[:, :, None] & d_mask3, other=0.0)
+            acc += (
+                (a * w00)[:, :, None] * v00.to(cdt)
+                + (a * w01)[:, :, None] * v01.to(cdt)
+                + (a * w10)[:, :, None] * v10.to(cdt)
+                + (a * w11)[:, :, None] * v11.to(cdt)
+            )
+        start += h * w
 
     out_offsets = bqm[:, None] * D + d[None, :]
     tl.store(
         out_ptr + out_offsets,
-        acc.to(out_ptr.dtype.element_ty),
+        tl.sum(acc, axis=1).to(out_ptr.dtype.element_ty),
         mask=q_mask[:, None] & d_mask[None, :],
     )
 
@@ -242,7 +240,7 @@ def _ms_deform_attn_bwd_kernel(
     n_qblocks,
     D: tl.constexpr,
     BLOCK_Q: tl.constexpr,
-    BLOCK_LP: tl.constexpr,
+    BLOCK_P: tl.constexpr,
     BLOCK_D: tl.constexpr,
     USE_INT64: tl.constexpr,
     IS_F64: tl.constexpr,
@@ -272,58 +270,62 @@ def _ms_deform_attn_bwd_kernel(
     )
     g3 = g.to(cdt)[:, None, :]  # [BQ, 1, BD]
 
-    for lp0 in range(0, LP, BLOCK_LP):
-        lp = lp0 + tl.arange(0, BLOCK_LP)
-        lp_mask = lp < LP
-        valid = q_mask[:, None] & lp_mask[None, :]
-        sample = bqm[:, None] * LP + lp[None, :]
-        w, h, fx, fy, s00, m00, m01, m10, m11, w00, w01, w10, w11 = _sample_geometry(
-            shapes_ptr, loc_ptr, sample, lp, lp_mask, valid, L, P, cdt, idt
-        )
-        a = tl.load(attn_ptr + sample, mask=valid, other=0.0, eviction_policy="evict_first")
-        a = a.to(cdt)
-        o00 = (s00 * row_stride)[:, :, None] + d3
-        o01 = o00 + row_stride
-        o10 = ((s00 + w) * row_stride)[:, :, None] + d3
-        o11 = o10 + row_stride
-        mask00 = m00[:, :, None] & d_mask3
-        mask01 = m01[:, :, None] & d_mask3
-        mask10 = m10[:, :, None] & d_mask3
-        mask11 = m11[:, :, None] & d_mask3
-        v00 = tl.load(value_base + o00, mask=mask00, other=0.0).to(cdt)
-        v01 = tl.load(value_base + o01, mask=mask01, other=0.0).to(cdt)
-        v10 = tl.load(value_base + o10, mask=mask10, other=0.0).to(cdt)
-        v11 = tl.load(value_base + o11, mask=mask11, other=0.0).to(cdt)
-        # <grad_out row, corner row> per sample: everything else follows from these four
-        d00 = tl.sum(g3 * v00, axis=2)
-        d01 = tl.sum(g3 * v01, axis=2)
-        d10 = tl.sum(g3 * v10, axis=2)
-        d11 = tl.sum(g3 * v11, axis=2)
-        grad_a = w00 * d00 + w01 * d01 + w10 * d10 + w11 * d11
-        # d sample / d px = (1-fy)(v01 - v00) + fy (v11 - v10), d px / d x = W; same for y
-        grad_x = a * w.to(cdt) * ((1.0 - fy) * (d01 - d00) + fy * (d11 - d10))
-        grad_y = a * h.to(cdt) * ((1.0 - fx) * (d10 - d00) + fx * (d11 - d01))
-        tl.store(grad_attn_ptr + sample, grad_a.to(grad_attn_ptr.dtype.element_ty), mask=valid)
-        tl.store(grad_loc_ptr + 2 * sample, grad_x.to(grad_loc_ptr.dtype.element_ty), mask=valid)
-        tl.store(
-            grad_loc_ptr + 2 * sample + 1, grad_y.to(grad_loc_ptr.dtype.element_ty), mask=valid
-        )
-        # grad_value[corner row] += a * w_corner * grad_out row
-        c00 = (a * w00)[:, :, None] * g3
-        c01 = (a * w01)[:, :, None] * g3
-        c10 = (a * w10)[:, :, None] * g3
-        c11 = (a * w11)[:, :, None] * g3
-        if FIXED_POINT:
-            # truncation to int64 is deterministic; integer addition is order independent
-            tl.atomic_add(grad_value_base + o00, (c00 * scale).to(tl.int64), mask=mask00, sem="relaxed")
-            tl.atomic_add(grad_value_base + o01, (c01 * scale).to(tl.int64), mask=mask01, sem="relaxed")
-            tl.atomic_add(grad_value_base + o10, (c10 * scale).to(tl.int64), mask=mask10, sem="relaxed")
-            tl.atomic_add(grad_value_base + o11, (c11 * scale).to(tl.int64), mask=mask11, sem="relaxed")
-        else:
-            tl.atomic_add(grad_value_base + o00, c00, mask=mask00, sem="relaxed")
-            tl.atomic_add(grad_value_base + o01, c01, mask=mask01, sem="relaxed")
-            tl.atomic_add(grad_value_base + o10, c10, mask=mask10, sem="relaxed")
-            tl.atomic_add(grad_value_base + o11, c11, mask=mask11, sem="relaxed")
+    start = tl.zeros([], dtype=idt)  # first row of level l in S
+    for lvl in range(L):
+        h = tl.load(shapes_ptr + 2 * lvl).to(idt)
+        w = tl.load(shapes_ptr + 2 * lvl + 1).to(idt)
+        for p0 in range(0, P, BLOCK_P):
+            p = p0 + tl.arange(0, BLOCK_P)
+            valid = q_mask[:, None] & (p < P)[None, :]
+            sample = bqm[:, None] * LP + (lvl * P + p)[None, :]
+            fx, fy, s00, m00, m01, m10, m11, w00, w01, w10, w11 = _sample_geometry(
+                loc_ptr, sample, valid, h, w, start, cdt, idt
+            )
+            a = tl.load(attn_ptr + sample, mask=valid, other=0.0, eviction_policy="evict_first")
+            a = a.to(cdt)
+            o00 = (s00 * row_stride)[:, :, None] + d3
+            o01 = o00 + row_stride
+            o10 = ((s00 + w) * row_stride)[:, :, None] + d3
+            o11 = o10 + row_stride
+            mask00 = m00[:, :, None] & d_mask3
+            mask01 = m01[:, :, None] & d_mask3
+            mask10 = m10[:, :, None] & d_mask3
+            mask11 = m11[:, :, None] & d_mask3
+            v00 = tl.load(value_base + o00, mask=mask00, other=0.0).to(cdt)
+            v01 = tl.load(value_base + o01, mask=mask01, other=0.0).to(cdt)
+            v10 = tl.load(value_base + o10, mask=mask10, other=0.0).to(cdt)
+            v11 = tl.load(value_base + o11, mask=mask11, other=0.0).to(cdt)
+            # <grad_out row, corner row> per sample: everything else follows from these four
+            d00 = tl.sum(g3 * v00, axis=2)
+            d01 = tl.sum(g3 * v01, axis=2)
+            d10 = tl.sum(g3 * v10, axis=2)
+            d11 = tl.sum(g3 * v11, axis=2)
+            grad_a = w00 * d00 + w01 * d01 + w10 * d10 + w11 * d11
+            # d sample / d px = (1-fy)(v01 - v00) + fy (v11 - v10), d px / d x = W; same for y
+            grad_x = a * w.to(cdt) * ((1.0 - fy) * (d01 - d00) + fy * (d11 - d10))
+            grad_y = a * h.to(cdt) * ((1.0 - fx) * (d10 - d00) + fx * (d11 - d01))
+            tl.store(grad_attn_ptr + sample, grad_a.to(grad_attn_ptr.dtype.element_ty), mask=valid)
+            tl.store(grad_loc_ptr + 2 * sample, grad_x.to(grad_loc_ptr.dtype.element_ty), mask=valid)
+            tl.store(
+                grad_loc_ptr + 2 * sample + 1, grad_y.to(grad_loc_ptr.dtype.element_ty), mask=valid
+            )
+            # grad_value[corner row] += a * w_corner * grad_out row
+            c00 = (a * w00)[:, :, None] * g3
+            c01 = (a * w01)[:, :, None] * g3
+            c10 = (a * w10)[:, :, None] * g3
+            c11 = (a * w11)[:, :, None] * g3
+            if FIXED_POINT:
+                # truncation to int64 is deterministic; integer addition is order independent
+                tl.atomic_add(grad_value_base + o00, (c00 * scale).to(tl.int64), mask=mask00, sem="relaxed")
+                tl.atomic_add(grad_value_base + o01, (c01 * scale).to(tl.int64), mask=mask01, sem="relaxed")
+                tl.atomic_add(grad_value_base + o10, (c10 * scale).to(tl.int64), mask=mask10, sem="relaxed")
+                tl.atomic_add(grad_value_base + o11, (c11 * scale).to(tl.int64), mask=mask11, sem="relaxed")
+            else:
+                tl.atomic_add(grad_value_base + o00, c00, mask=mask00, sem="relaxed")
+                tl.atomic_add(grad_value_base + o01, c01, mask=mask01, sem="relaxed")
+                tl.atomic_add(grad_value_base + o10, c10, mask=mask10, sem="relaxed")
+                tl.atomic_add(grad_value_base + o11, c11, mask=mask11, sem="relaxed")
+        start += h * w
 
 
 @triton.jit
@@ -345,10 +347,11 @@ def _fixed_point_to_float_kernel(
 # --------------------------------------------------------------------------- launchers
 @dataclasses.dataclass(frozen=True)
 class KernelConfig:
-    """Blocking of one launch: queries per program, samples per chunk, warps."""
+    """Blocking of one launch: queries per program, points per chunk (a chunk's points are
+    all on one level), warps."""
 
     block_q: int
-    block_lp: int
+    block_p: int
     num_warps: int = 4
 
 
@@ -356,31 +359,28 @@ def _pow2(n: int) -> int:
     return triton.next_power_of_2(max(1, int(n)))
 
 
-def forward_config(Q: int, LP: int, D: int) -> KernelConfig:
-    """Forward blocking: 4096-element [queries, samples, channels] tiles (32 x 4 x 32 at
-    D=32) on 4 warps.
+def forward_config(Q: int, P: int, D: int) -> KernelConfig:
+    """Forward blocking: 4096-element [queries, points, channels] tiles (32 x 4 x 32 at
+    D=32, P=4) on 4 warps.
 
-    Chosen from the blocking sweep of ``benchmarks/gpu_deformable.py`` on an H100
-    (2026-12-13, benchmarks/RESULTS.md): many neighbouring queries and few samples per chunk
-    win in every dtype, and 32 x 4 is within 10% of the best tile at every swept shape
-    (ycbv-enc b8 P4: fp32 0.353 ms, bf16 0.316 ms, against 0.631 / 0.758 ms for the first
-    default 2 x 16; P16 bf16 1.09 ms against 2.78; coco-enc b2 fp32 0.317, bf16 0.291).
+    Chosen from the blocking sweeps of ``benchmarks/gpu_deformable.py`` on an H100
+    (benchmarks/RESULTS.md): many neighbouring queries and few points per chunk win in every
+    dtype; 32 x 4 was within 10% of the best tile at every swept shape.
     """
     block_d = _pow2(D)
-    block_lp = min(_pow2(LP), 4, max(1, 4096 // block_d))
-    block_q = max(1, min(_pow2(Q), 4096 // (block_lp * block_d)))
-    return KernelConfig(block_q, block_lp, 4)
+    block_p = min(_pow2(P), 4, max(1, 4096 // block_d))
+    block_q = max(1, min(_pow2(Q), 4096 // (block_p * block_d)))
+    return KernelConfig(block_q, block_p, 4)
 
 
-def backward_config(Q: int, LP: int, D: int) -> KernelConfig:
-    """Backward blocking: 1024-element tiles (4 x 8 x 32 at D=32) on 4 warps: four corner
-    tiles and the gradient row are live. The H100 sweep was flat (1.13-1.27 ms for tiles of
-    512 to 1024 elements at ycbv-enc b8 P4, float atomics): the atomics into L2 bind, not
-    the blocking; 4 x 8 was the fastest in fp32 and within 1% of it in bf16."""
+def backward_config(Q: int, P: int, D: int) -> KernelConfig:
+    """Backward blocking: 1024-element tiles (8 x 4 x 32 at D=32, P=4) on 4 warps: four
+    corner tiles and the gradient row are live. The H100 sweeps were flat (within 10% for
+    tiles of 512 to 2048 elements): the float atomics into L2 bind, not the blocking."""
     block_d = _pow2(D)
-    block_lp = min(_pow2(LP), max(1, 256 // block_d))
-    block_q = max(1, min(_pow2(Q), 1024 // (block_lp * block_d)))
-    return KernelConfig(block_q, block_lp, 4)
+    block_p = min(_pow2(P), max(1, 256 // block_d))
+    block_q = max(1, min(_pow2(Q), 1024 // (block_p * block_d)))
+    return KernelConfig(block_q, block_p, 4)
 
 
 def _compute_is_f64(*tensors: torch.Tensor) -> bool:
@@ -417,7 +417,7 @@ def ms_deform_attn_forward_triton(
         return out
     if L * P == 0:
         return out.zero_()
-    cfg = config or forward_config(Q, L * P, D)
+    cfg = config or forward_config(Q, P, D)
     n_qblocks = triton.cdiv(Q, cfg.block_q)
     grid = (n_qblocks * M * B,)
     _ms_deform_attn_fwd_kernel[grid](
@@ -425,7 +425,7 @@ def ms_deform_attn_forward_triton(
         S, Q, M, L, P, L * P, n_qblocks,
         D=D,
         BLOCK_Q=cfg.block_q,
-        BLOCK_LP=cfg.block_lp,
+        BLOCK_P=cfg.block_p,
         BLOCK_D=_pow2(D),
         USE_INT64=_use_int64(value, loc, out),
         IS_F64=_compute_is_f64(value, loc, attn),
@@ -504,7 +504,7 @@ def ms_deform_attn_backward_triton(
             accumulator = torch.zeros(value.shape, dtype=compute_dtype, device=value.device)
         scale = inv_scale = accumulator  # unused by the kernel
 
-    cfg = config or backward_config(Q, L * P, D)
+    cfg = config or backward_config(Q, P, D)
     n_qblocks = triton.cdiv(Q, cfg.block_q)
     grid = (n_qblocks * M * B,)
     _ms_deform_attn_bwd_kernel[grid](
@@ -513,7 +513,7 @@ def ms_deform_attn_backward_triton(
         S, Q, M, L, P, L * P, n_qblocks,
         D=D,
         BLOCK_Q=cfg.block_q,
-        BLOCK_LP=cfg.block_lp,
+        BLOCK_P=cfg.block_p,
         BLOCK_D=_pow2(D),
         USE_INT64=use_int64,
         IS_F64=is_f64,

@@ -1,0 +1,185 @@
+"""What bounds the Triton deformable backward: its grad_value atomics, measured alone.
+
+Run on the GPU machine: ``python benchmarks/deformable_limits.py`` (under a minute on an
+H100). For each shape and dtype it times, with CUDA events (``triton.testing.do_bench``,
+median, L2 flushed):
+
+* ``backward``: the production float-atomic backward kernel (all three gradients);
+* ``scatter only``: the same programs, geometry and ``grad_value`` atomics, without the
+  value gathers, the dot products and the location/weight gradients: what the atomics into
+  ``grad_value`` cost by themselves at this access pattern;
+* ``dense atomics``: as many D-wide float32 atomic row adds, to consecutive rows of a
+  value-sized buffer (no two programs on one row): the L2's atomic throughput for these
+  bytes with no address conflicts;
+* ``dense stores``: the same rows written with plain stores (the write bandwidth floor of
+  those bytes).
+
+It also counts, on the same inputs, how many of a program chunk's corner-row updates go to
+distinct rows: the most that a pre-reduction of duplicates inside a chunk could save. The
+shapes and locations are those of ``benchmarks/gpu_deformable.py``. ``BENCH_DRY_RUN=1``
+smoke-tests the script on a CPU under the Triton interpreter (tiny shapes; the numbers mean
+nothing).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+DRY_RUN = os.environ.get("BENCH_DRY_RUN") == "1"
+if DRY_RUN:
+    os.environ["TRITON_INTERPRET"] = "1"
+
+import torch  # noqa: E402
+import triton  # noqa: E402
+import triton.language as tl  # noqa: E402
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from attnops.deformable import triton as kernels  # noqa: E402
+from attnops.deformable.triton import _program_setup, _sample_geometry  # noqa: E402
+from gpu_deformable import DEVICE, DTYPES, SHAPES, do_bench, make_inputs  # noqa: E402
+
+
+@triton.jit
+def _scatter_only_kernel(shapes_ptr, loc_ptr, attn_ptr, grad_out_ptr, grad_value_ptr, S, Q, M, L, P, LP,
+                         n_qblocks, D: tl.constexpr, BLOCK_Q: tl.constexpr, BLOCK_P: tl.constexpr,
+                         BLOCK_D: tl.constexpr):
+    """The production backward with only its grad_value atomics left."""
+    q, m, b, zero = _program_setup(n_qblocks, M, BLOCK_Q, False, False, BLOCK_D)
+    cdt = zero.dtype
+    idt = q.dtype
+    q_mask = q < Q
+    d = tl.arange(0, BLOCK_D)
+    d_mask3 = (d < D)[None, None, :]
+    d3 = d[None, None, :]
+    bqm = (b * Q + q) * M + m
+    row_stride = M * D
+    grad_value_base = grad_value_ptr + (b * S * M + m) * D
+    g = tl.load(grad_out_ptr + bqm[:, None] * D + d[None, :], mask=q_mask[:, None] & (d < D)[None, :], other=0.0)
+    g3 = g.to(cdt)[:, None, :]
+    start = tl.zeros([], dtype=idt)
+    for lvl in range(L):
+        h = tl.load(shapes_ptr + 2 * lvl).to(idt)
+        w = tl.load(shapes_ptr + 2 * lvl + 1).to(idt)
+        for p0 in range(0, P, BLOCK_P):
+            p = p0 + tl.arange(0, BLOCK_P)
+            valid = q_mask[:, None] & (p < P)[None, :]
+            sample = bqm[:, None] * LP + (lvl * P + p)[None, :]
+            _, _, s00, m00, m01, m10, m11, w00, w01, w10, w11 = _sample_geometry(
+                loc_ptr, sample, valid, h, w, start, cdt, idt
+            )
+            a = tl.load(attn_ptr + sample, mask=valid, other=0.0).to(cdt)
+            o00 = (s00 * row_stride)[:, :, None] + d3
+            o10 = ((s00 + w) * row_stride)[:, :, None] + d3
+            tl.atomic_add(grad_value_base + o00, (a * w00)[:, :, None] * g3, mask=m00[:, :, None] & d_mask3,
+                          sem="relaxed")
+            tl.atomic_add(grad_value_base + o00 + row_stride, (a * w01)[:, :, None] * g3,
+                          mask=m01[:, :, None] & d_mask3, sem="relaxed")
+            tl.atomic_add(grad_value_base + o10, (a * w10)[:, :, None] * g3, mask=m10[:, :, None] & d_mask3,
+                          sem="relaxed")
+            tl.atomic_add(grad_value_base + o10 + row_stride, (a * w11)[:, :, None] * g3,
+                          mask=m11[:, :, None] & d_mask3, sem="relaxed")
+        start += h * w
+
+
+@triton.jit
+def _dense_rows_kernel(out_ptr, n_updates, n_rows, D: tl.constexpr, BLOCK_R: tl.constexpr, ATOMIC: tl.constexpr):
+    """n_updates D-wide row updates, update i to row i mod n_rows (consecutive rows)."""
+    r = tl.program_id(0).to(tl.int64) * BLOCK_R + tl.arange(0, BLOCK_R)
+    d = tl.arange(0, D)
+    offsets = (r % n_rows)[:, None] * D + d[None, :]
+    vals = (r[:, None] + d[None, :]).to(tl.float32) * 1e-3
+    mask = (r < n_updates)[:, None]
+    if ATOMIC:
+        tl.atomic_add(out_ptr + offsets, vals, mask=mask, sem="relaxed")
+    else:
+        tl.store(out_ptr + offsets, vals, mask=mask)
+
+
+def corner_rows(levels, loc, block_q, block_p):
+    """Fraction of distinct rows among each chunk's in-bounds corner-row updates (fp32 math)."""
+    B, Q, M, L, P, _ = loc.shape
+    starts = torch.tensor([0] + [h * w for h, w in levels], device=loc.device).cumsum(0)
+    total = distinct = 0
+    for lvl, (h, w) in enumerate(levels):
+        px = loc[:, :, :, lvl, :, 0].float() * w - 0.5
+        py = loc[:, :, :, lvl, :, 1].float() * h - 0.5
+        x0, y0 = px.floor().long(), py.floor().long()
+        corners = []
+        for dy in (0, 1):
+            for dx in (0, 1):
+                x, y = x0 + dx, y0 + dy
+                inside = (x >= 0) & (x < w) & (y >= 0) & (y < h)
+                corners.append(torch.where(inside, starts[lvl] + y * w + x, -1))
+        rows = torch.stack(corners, -1)  # B, Q, M, P, 4
+        nq, npc = triton.cdiv(Q, block_q), triton.cdiv(P, block_p)
+        pad = torch.full((B, nq * block_q, M, npc * block_p, 4), -1, device=loc.device, dtype=torch.long)
+        pad[:, :Q, :, :P] = rows
+        # chunk id (b, query block, head, point chunk), then sort rows inside each chunk
+        chunks = pad.view(B, nq, block_q, M, npc, block_p, 4).permute(0, 1, 3, 4, 2, 5, 6)
+        chunks = chunks.reshape(-1, block_q * block_p * 4).sort(-1).values
+        valid = chunks >= 0
+        new = torch.ones_like(valid)
+        new[:, 1:] = chunks[:, 1:] != chunks[:, :-1]
+        total += int(valid.sum())
+        distinct += int((valid & new).sum())
+    return total, distinct
+
+
+def main() -> int:
+    if not torch.cuda.is_available() and not DRY_RUN:
+        print("no CUDA device: nothing to do (BENCH_DRY_RUN=1 smoke-tests the script on a CPU)")
+        return 1
+    name = "CPU (dry run)" if DRY_RUN else torch.cuda.get_device_name()
+    print(f"{name}, torch {torch.__version__}, triton {triton.__version__}")
+    print("| shape | dtype | backward ms | scatter only ms | dense atomics ms | dense stores ms | "
+          "row updates | distinct per chunk | probe grad_value rel err |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    for shape in ("ycbv-enc b8 P4", "coco-enc b2 P4", "ycbv-enc b8 P16"):
+        levels, B, Q, M, D, P, kind = SHAPES[shape]
+        for dtype_name in ("fp32", "bf16") if not DRY_RUN else ("fp32",):
+            value, loc, attn = make_inputs(levels, B, Q, M, D, P, kind, DTYPES[dtype_name])
+            Qn, L = loc.shape[1], len(levels)
+            S = value.shape[1]
+            grad_out = torch.randn(B, Qn, M * D, device=DEVICE).to(value.dtype)
+            shapes_t = torch.tensor(levels, device=DEVICE)
+            cfg = kernels.backward_config(Qn, P, D)
+            n_qblocks = triton.cdiv(Qn, cfg.block_q)
+            acc = torch.zeros(value.shape, device=DEVICE, dtype=torch.float32)
+
+            def backward():
+                kernels.ms_deform_attn_backward_triton(grad_out, value, shapes_t, loc, attn, deterministic=False)
+
+            def scatter_only():
+                _scatter_only_kernel[(n_qblocks * M * B,)](
+                    shapes_t, loc, attn, grad_out, acc, S, Qn, M, L, P, L * P, n_qblocks,
+                    D=D, BLOCK_Q=cfg.block_q, BLOCK_P=cfg.block_p, BLOCK_D=triton.next_power_of_2(D),
+                    num_warps=cfg.num_warps,
+                )
+
+            n_updates = B * Qn * M * L * P * 4
+            block_r = 4096 // D
+
+            def dense(atomic):
+                return lambda: _dense_rows_kernel[(triton.cdiv(n_updates, block_r),)](
+                    acc, n_updates, acc.numel() // D, D=D, BLOCK_R=block_r, ATOMIC=atomic, num_warps=4)
+
+            # the probe must do the production kernel's atomics: same grad_value
+            scatter_only()
+            want = kernels.ms_deform_attn_backward_triton(grad_out, value, shapes_t, loc, attn, deterministic=False)[0]
+            probe_err = ((acc - want.float()).norm() / want.float().norm()).item()
+            times = [do_bench(fn) for fn in (backward, scatter_only, dense(True), dense(False))]
+            total, distinct = corner_rows(levels, loc, cfg.block_q, cfg.block_p)
+            print(f"| {shape} | {dtype_name} | " + " | ".join(f"{t:.3f}" for t in times)
+                  + f" | {total} | {distinct / max(total, 1):.1%} | {probe_err:.1e} |", flush=True)
+            del value, loc, attn, grad_out, acc
+            if torch.cuda.is_available():
+                torch.cuda.empty_cache()
+    print(f"backward blocking: {kernels.backward_config(6380, 4, 32)} (ycbv P4); dense rows: {4096 // 32} per program")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,41 @@
+"""The GPU benchmark scripts, smoke-tested on a CPU (``BENCH_DRY_RUN=1``: Triton interpreter,
+tiny shapes): every code path they take on the GPU runs, and their own checks pass."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+HERE = Path(__file__).resolve().parent
+
+
+def dry_run(script: str) -> str:
+    env = dict(os.environ, BENCH_DRY_RUN="1", TRITON_INTERPRET="1", OUT="")
+    proc = subprocess.run([sys.executable, str(HERE / script)], env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    return proc.stdout
+
+
+@pytest.mark.slow
+def test_gpu_deformable_dry_run_checks_every_variant():
+    out = dry_run("gpu_deformable.py")
+    found = re.search(r"correctness: (\d+)/(\d+) variants ok", out)
+    assert found, out[-2000:]
+    assert found.group(1) == found.group(2) and int(found.group(2)) >= 20
+    assert "FAILED" not in out
+
+
+@pytest.mark.slow
+def test_deformable_limits_probe_does_the_production_atomics():
+    out = dry_run("deformable_limits.py")
+    rows = [line for line in out.splitlines() if line.startswith("| ycbv") or line.startswith("| coco")]
+    assert len(rows) == 3, out
+    for row in rows:
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        assert float(cells[-1]) < 1e-6, row  # the scatter-only probe's grad_value = the kernel's
+        assert 0 < float(cells[-2].rstrip("%")) <= 100, row
