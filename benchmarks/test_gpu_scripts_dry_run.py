@@ -39,3 +39,23 @@ def test_deformable_limits_probe_does_the_production_atomics():
         cells = [c.strip() for c in row.strip("|").split("|")]
         assert float(cells[-1]) < 1e-6, row  # the scatter-only probe's grad_value = the kernel's
         assert 0 < float(cells[-2].rstrip("%")) <= 100, row
+
+
+@pytest.mark.slow
+def test_deformable_sass_counts_a_loop_body():
+    proc = subprocess.run(
+        [sys.executable, str(HERE / "deformable_sass.py"), "--block", "bwd:fp32:8x4:4"],
+        capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    row = [line for line in proc.stdout.splitlines() if line.startswith("| bwd")]
+    assert len(row) == 1, proc.stdout
+    cells = [c.strip() for c in row[0].strip("|").split("|")]
+    regs, body, per_sample = int(cells[4]), int(cells[5]), float(cells[6])
+    assert 0 < regs <= 255 and body > 50 and per_sample == pytest.approx(body * 4 / 32, abs=0.05)
+
+
+def test_deformable_sass_rejects_a_bad_block():
+    proc = subprocess.run([sys.executable, str(HERE / "deformable_sass.py"), "--block", "fwd:fp32:32"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 2 and "expects KIND:DTYPE:QxP:WARPS" in proc.stderr
