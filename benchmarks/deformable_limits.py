@@ -8,9 +8,11 @@ median, L2 flushed):
 * ``scatter only``: the same programs, geometry and ``grad_value`` atomics, without the
   value gathers, the dot products and the location/weight gradients: what the atomics into
   ``grad_value`` cost by themselves at this access pattern;
-* ``dense atomics``: as many D-wide float32 atomic row adds, to consecutive rows of a
-  value-sized buffer (no two programs on one row): the L2's atomic throughput for these
-  bytes with no address conflicts;
+* ``distinct rows only``: the scatter with only each chunk's first update of every row
+  left: what the atomics would cost if a pre-reduction inside each chunk were free;
+* ``dense atomics``: as many D-wide float32 atomic row adds as the backward's in-bounds
+  corner updates, to consecutive rows of a 16 MB buffer that stays in L2 (no two lanes of a
+  program on one row): the L2's atomic throughput for these bytes with no address conflicts;
 * ``dense stores``: the same rows written with plain stores (the write bandwidth floor of
   those bytes).
 
@@ -43,10 +45,11 @@ from gpu_deformable import DEVICE, DTYPES, SHAPES, do_bench, make_inputs  # noqa
 
 
 @triton.jit
-def _scatter_only_kernel(shapes_ptr, loc_ptr, attn_ptr, grad_out_ptr, grad_value_ptr, S, Q, M, L, P, LP,
+def _scatter_only_kernel(shapes_ptr, loc_ptr, attn_ptr, grad_out_ptr, grad_value_ptr, keep_ptr, S, Q, M, L, P, LP,
                          n_qblocks, D: tl.constexpr, BLOCK_Q: tl.constexpr, BLOCK_P: tl.constexpr,
-                         BLOCK_D: tl.constexpr):
-    """The production backward with only its grad_value atomics left."""
+                         BLOCK_D: tl.constexpr, HAS_KEEP: tl.constexpr):
+    """The production backward with only its grad_value atomics left; with ``HAS_KEEP`` only
+    the corner updates that ``keep`` (B, Q, M, L, P, 4) marks are made."""
     q, m, b, zero = _program_setup(n_qblocks, M, BLOCK_Q, False, False, BLOCK_D)
     cdt = zero.dtype
     idt = q.dtype
@@ -71,6 +74,11 @@ def _scatter_only_kernel(shapes_ptr, loc_ptr, attn_ptr, grad_out_ptr, grad_value
                 loc_ptr, sample, valid, h, w, start, cdt, idt
             )
             a = tl.load(attn_ptr + sample, mask=valid, other=0.0).to(cdt)
+            if HAS_KEEP:
+                m00 = m00 & (tl.load(keep_ptr + 4 * sample, mask=valid, other=0) != 0)
+                m01 = m01 & (tl.load(keep_ptr + 4 * sample + 1, mask=valid, other=0) != 0)
+                m10 = m10 & (tl.load(keep_ptr + 4 * sample + 2, mask=valid, other=0) != 0)
+                m11 = m11 & (tl.load(keep_ptr + 4 * sample + 3, mask=valid, other=0) != 0)
             o00 = (s00 * row_stride)[:, :, None] + d3
             o10 = ((s00 + w) * row_stride)[:, :, None] + d3
             tl.atomic_add(grad_value_base + o00, (a * w00)[:, :, None] * g3, mask=m00[:, :, None] & d_mask3,
@@ -85,12 +93,14 @@ def _scatter_only_kernel(shapes_ptr, loc_ptr, attn_ptr, grad_out_ptr, grad_value
 
 
 @triton.jit
-def _dense_rows_kernel(out_ptr, n_updates, n_rows, D: tl.constexpr, BLOCK_R: tl.constexpr, ATOMIC: tl.constexpr):
-    """n_updates D-wide row updates, update i to row i mod n_rows (consecutive rows)."""
-    r = tl.program_id(0).to(tl.int64) * BLOCK_R + tl.arange(0, BLOCK_R)
+def _dense_rows_kernel(out_ptr, n_updates, ROWS: tl.constexpr, D: tl.constexpr, BLOCK_R: tl.constexpr,
+                       ATOMIC: tl.constexpr):
+    """n_updates D-wide row updates, update i to row i mod ROWS (a power of two: consecutive
+    rows of a buffer that stays in L2)."""
+    r = tl.program_id(0) * BLOCK_R + tl.arange(0, BLOCK_R)
     d = tl.arange(0, D)
-    offsets = (r % n_rows)[:, None] * D + d[None, :]
-    vals = (r[:, None] + d[None, :]).to(tl.float32) * 1e-3
+    offsets = (r & (ROWS - 1))[:, None] * D + d[None, :]
+    vals = (r[:, None] + d[None, :]).to(tl.float32)
     mask = (r < n_updates)[:, None]
     if ATOMIC:
         tl.atomic_add(out_ptr + offsets, vals, mask=mask, sem="relaxed")
@@ -99,10 +109,12 @@ def _dense_rows_kernel(out_ptr, n_updates, n_rows, D: tl.constexpr, BLOCK_R: tl.
 
 
 def corner_rows(levels, loc, block_q, block_p):
-    """Fraction of distinct rows among each chunk's in-bounds corner-row updates (fp32 math)."""
+    """(in-bounds corner-row updates, how many are distinct within their chunk, and a
+    ``(B, Q, M, L, P, 4)`` bool mask of the first update of each row in its chunk), in fp32."""
     B, Q, M, L, P, _ = loc.shape
     starts = torch.tensor([0] + [h * w for h, w in levels], device=loc.device).cumsum(0)
     total = distinct = 0
+    first = torch.zeros(B, Q, M, L, P, 4, dtype=torch.bool, device=loc.device)
     for lvl, (h, w) in enumerate(levels):
         px = loc[:, :, :, lvl, :, 0].float() * w - 0.5
         py = loc[:, :, :, lvl, :, 1].float() * h - 0.5
@@ -119,13 +131,16 @@ def corner_rows(levels, loc, block_q, block_p):
         pad[:, :Q, :, :P] = rows
         # chunk id (b, query block, head, point chunk), then sort rows inside each chunk
         chunks = pad.view(B, nq, block_q, M, npc, block_p, 4).permute(0, 1, 3, 4, 2, 5, 6)
-        chunks = chunks.reshape(-1, block_q * block_p * 4).sort(-1).values
+        chunks, order = chunks.reshape(-1, block_q * block_p * 4).sort(dim=-1, stable=True)
         valid = chunks >= 0
         new = torch.ones_like(valid)
         new[:, 1:] = chunks[:, 1:] != chunks[:, :-1]
         total += int(valid.sum())
         distinct += int((valid & new).sum())
-    return total, distinct
+        keep = torch.zeros_like(valid).scatter_(1, order, valid & new)  # back to chunk order
+        keep = keep.view(B, nq, M, npc, block_q, block_p, 4).permute(0, 1, 4, 2, 3, 5, 6)
+        first[:, :, :, lvl] = keep.reshape(B, nq * block_q, M, npc * block_p, 4)[:, :Q, :, :P]
+    return total, distinct, first
 
 
 def main() -> int:
@@ -134,9 +149,9 @@ def main() -> int:
         return 1
     name = "CPU (dry run)" if DRY_RUN else torch.cuda.get_device_name()
     print(f"{name}, torch {torch.__version__}, triton {triton.__version__}")
-    print("| shape | dtype | backward ms | scatter only ms | dense atomics ms | dense stores ms | "
+    print("| shape | dtype | backward ms | scatter only ms | distinct rows only ms | dense atomics ms | dense stores ms | "
           "row updates | distinct per chunk | probe grad_value rel err |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for shape in ("ycbv-enc b8 P4", "coco-enc b2 P4", "ycbv-enc b8 P16"):
         levels, B, Q, M, D, P, kind = SHAPES[shape]
         for dtype_name in ("fp32", "bf16") if not DRY_RUN else ("fp32",):
@@ -152,29 +167,34 @@ def main() -> int:
             def backward():
                 kernels.ms_deform_attn_backward_triton(grad_out, value, shapes_t, loc, attn, deterministic=False)
 
-            def scatter_only():
+            total, distinct, first = corner_rows(levels, loc, cfg.block_q, cfg.block_p)
+            keep = first.to(torch.uint8)
+
+            def scatter_only(has_keep=False):
                 _scatter_only_kernel[(n_qblocks * M * B,)](
-                    shapes_t, loc, attn, grad_out, acc, S, Qn, M, L, P, L * P, n_qblocks,
+                    shapes_t, loc, attn, grad_out, acc, keep, S, Qn, M, L, P, L * P, n_qblocks,
                     D=D, BLOCK_Q=cfg.block_q, BLOCK_P=cfg.block_p, BLOCK_D=triton.next_power_of_2(D),
-                    num_warps=cfg.num_warps,
+                    HAS_KEEP=has_keep, num_warps=cfg.num_warps,
                 )
 
-            n_updates = B * Qn * M * L * P * 4
+            n_updates = total  # the in-bounds corner-row updates the backward makes
             block_r = 4096 // D
+            dense_rows = 2**17 if not DRY_RUN else 2**4  # 16 MB of float32 rows at D=32: stays in L2
+            dense_buf = torch.zeros(dense_rows, D, device=DEVICE)
 
             def dense(atomic):
                 return lambda: _dense_rows_kernel[(triton.cdiv(n_updates, block_r),)](
-                    acc, n_updates, acc.numel() // D, D=D, BLOCK_R=block_r, ATOMIC=atomic, num_warps=4)
+                    dense_buf, n_updates, ROWS=dense_rows, D=D, BLOCK_R=block_r, ATOMIC=atomic, num_warps=4)
 
             # the probe must do the production kernel's atomics: same grad_value
             scatter_only()
             want = kernels.ms_deform_attn_backward_triton(grad_out, value, shapes_t, loc, attn, deterministic=False)[0]
             probe_err = ((acc - want.float()).norm() / want.float().norm()).item()
-            times = [do_bench(fn) for fn in (backward, scatter_only, dense(True), dense(False))]
-            total, distinct = corner_rows(levels, loc, cfg.block_q, cfg.block_p)
+            times = [do_bench(fn) for fn in (backward, scatter_only, lambda: scatter_only(True), dense(True),
+                                             dense(False))]
             print(f"| {shape} | {dtype_name} | " + " | ".join(f"{t:.3f}" for t in times)
                   + f" | {total} | {distinct / max(total, 1):.1%} | {probe_err:.1e} |", flush=True)
-            del value, loc, attn, grad_out, acc
+            del value, loc, attn, grad_out, acc, dense_buf
             if torch.cuda.is_available():
                 torch.cuda.empty_cache()
     print(f"backward blocking: {kernels.backward_config(6380, 4, 32)} (ycbv P4); dense rows: {4096 // 32} per program")

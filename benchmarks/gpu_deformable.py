@@ -330,10 +330,9 @@ def time_variant(shape_name, dtype_name, impl, copy_bw):
 
 # ----------------------------------------------------------------------------- 4. sweep
 # (queries per program, points per chunk, warps)
-FWD_CONFIGS = [(32, 4, 4), (16, 4, 4), (128, 1, 4), (64, 2, 4), (32, 2, 4), (16, 2, 2), (32, 4, 8), (64, 4, 8),
-               (128, 2, 8), (16, 4, 2), (16, 8, 4), (8, 16, 4)]
-BWD_CONFIGS = [(8, 4, 4), (4, 4, 4), (16, 4, 4), (16, 4, 8), (32, 4, 8), (32, 1, 4), (16, 2, 4), (8, 2, 4),
-               (4, 8, 4)]
+FWD_CONFIGS = [(16, 4, 4), (32, 2, 4), (16, 2, 2), (32, 4, 4), (8, 4, 2), (16, 2, 4), (32, 1, 4), (64, 1, 4),
+               (64, 2, 8), (8, 8, 4), (128, 1, 4)]
+BWD_CONFIGS = [(8, 4, 4), (4, 4, 4), (16, 4, 4), (8, 2, 4), (4, 4, 2)]
 
 
 def sweep(shape_name, dtype_name, with_backward):
@@ -343,7 +342,7 @@ def sweep(shape_name, dtype_name, with_backward):
     grad_out = torch.randn(B, loc.shape[1], M * D, device=DEVICE).to(dtype)
     shapes_t = torch.tensor(levels, device=DEVICE)
     ref_out = kernels.ms_deform_attn_forward_triton(value, shapes_t, loc, attn)
-    default_f = kernels.forward_config(loc.shape[1], P, D)
+    default_f = kernels.forward_config(loc.shape[1], P, D, dtype in (torch.float16, torch.bfloat16))
     default_b = kernels.backward_config(loc.shape[1], P, D)
     for bq, bp, nw in FWD_CONFIGS:
         if time.time() - T0 > BUDGET_S:

@@ -359,17 +359,19 @@ def _pow2(n: int) -> int:
     return triton.next_power_of_2(max(1, int(n)))
 
 
-def forward_config(Q: int, P: int, D: int) -> KernelConfig:
-    """Forward blocking: 4096-element [queries, points, channels] tiles (32 x 4 x 32 at
-    D=32, P=4) on 4 warps.
+def forward_config(Q: int, P: int, D: int, half: bool = False) -> KernelConfig:
+    """Forward blocking: 2048-element [queries, points, channels] tiles on 4 warps, 16 x 4 x 32
+    for float32 (and float64) and 32 x 2 x 32 for float16/bfloat16 (``half``) at D=32.
 
-    Chosen from the blocking sweeps of ``benchmarks/gpu_deformable.py`` on an H100
-    (benchmarks/RESULTS.md): many neighbouring queries and few points per chunk win in every
-    dtype; 32 x 4 was within 10% of the best tile at every swept shape.
+    Chosen from the blocking sweeps of ``benchmarks/gpu_deformable.py`` (benchmarks/RESULTS.md,
+    H200, 2026-12-13): 4096-element tiles take 227 registers a thread in float32 (12%
+    occupancy: the gathers' latency is not hidden); halving the tile is 15% faster there, and
+    in half precision two points per chunk beat four by 25%. Each was the best or within 3%
+    of the best at every swept shape (ycbv-enc b8 P4 and P16, coco-enc b2 P4).
     """
     block_d = _pow2(D)
-    block_p = min(_pow2(P), 4, max(1, 4096 // block_d))
-    block_q = max(1, min(_pow2(Q), 4096 // (block_p * block_d)))
+    block_p = min(_pow2(P), 2 if half else 4, max(1, 2048 // block_d))
+    block_q = max(1, min(_pow2(Q), 2048 // (block_p * block_d)))
     return KernelConfig(block_q, block_p, 4)
 
 
@@ -417,7 +419,8 @@ def ms_deform_attn_forward_triton(
         return out
     if L * P == 0:
         return out.zero_()
-    cfg = config or forward_config(Q, P, D)
+    half = value.dtype in (torch.float16, torch.bfloat16)
+    cfg = config or forward_config(Q, P, D, half)
     n_qblocks = triton.cdiv(Q, cfg.block_q)
     grid = (n_qblocks * M * B,)
     _ms_deform_attn_fwd_kernel[grid](
