@@ -13,7 +13,9 @@ H100). Steps, each variant guarded (a failure is printed and the rest goes on):
    grad_value), fp32/fp16/bf16; speed-up over the reference and, for the forward, the
    DRAM floor (value, locations and weights read once, output written once, at the copy
    bandwidth);
-4. a sweep of Triton blockings (queries x samples per program, warps).
+4. a sweep of Triton blockings (queries x points per program, warps).
+
+``BENCH_SHAPES=name,name`` times a subset of the shapes; ``BENCH_SWEEP=0`` skips the sweep.
 
 Sampling locations are encoder-like (each query a pixel, its points a few pixels around
 it, as a trained Deformable DETR's are), plus one uniform-random case for contrast. The
@@ -64,6 +66,9 @@ SHAPES = {
     "ycbv-dec b8 Q60": (YCBV, 8, 60, 8, 32, 4, "decoder"),
     "ycbv-enc b8 P4 uniform": (YCBV, 8, None, 8, 32, 4, "uniform"),
 }
+if os.environ.get("BENCH_SHAPES"):  # a comma-separated subset of the timed shapes
+    SHAPES = {name: SHAPES[name] for name in os.environ["BENCH_SHAPES"].split(",")}
+SWEEP = os.environ.get("BENCH_SWEEP", "1") == "1"
 if DRY_RUN:
     DTYPES = {"fp32": torch.float32}
     YCBV, COCO = [(3, 4), (1, 2)], [(2, 5), (1, 3)]
@@ -465,7 +470,7 @@ def main():
               ("ycbv-enc b8 P16", "bf16", False), ("ycbv-enc b8 P16", "fp32", False),
               ("coco-enc b2 P4", "fp32", False), ("coco-enc b2 P4", "bf16", False)]
     for shape_name, dtype_name, with_backward in sweeps:
-        if dtype_name not in DTYPES:
+        if dtype_name not in DTYPES or shape_name not in SHAPES or not SWEEP:
             continue
         if time.time() - T0 > BUDGET_S:
             log("time budget reached: sweep cut short")

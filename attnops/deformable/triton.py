@@ -360,18 +360,18 @@ def _pow2(n: int) -> int:
 
 
 def forward_config(Q: int, P: int, D: int, half: bool = False) -> KernelConfig:
-    """Forward blocking: 2048-element [queries, points, channels] tiles on 4 warps, 16 x 4 x 32
-    for float32 (and float64) and 32 x 2 x 32 for float16/bfloat16 (``half``) at D=32.
+    """Forward blocking: 1024-element [queries, points, channels] tiles on 4 warps, 16 x 2 x 32
+    for float32 (and float64) and 32 x 1 x 32 for float16/bfloat16 (``half``) at D=32.
 
     Chosen from the blocking sweeps of ``benchmarks/gpu_deformable.py`` (benchmarks/RESULTS.md,
-    H200, 2026-12-13): 4096-element tiles take 227 registers a thread in float32 (12%
-    occupancy: the gathers' latency is not hidden); halving the tile is 15% faster there, and
-    in half precision two points per chunk beat four by 25%. Each was the best or within 3%
-    of the best at every swept shape (ycbv-enc b8 P4 and P16, coco-enc b2 P4).
+    2026-12-13): on an H100 these were the fastest of 11 blockings at every swept shape
+    (ycbv-enc b8 P4 and P16, coco-enc b2 P4), 5-18% ahead of the 2048-element tiles; a
+    4096-element float32 tile took 227 registers a thread (12% occupancy, H200 profile), too
+    few warps to hide the gathers' latency.
     """
     block_d = _pow2(D)
-    block_p = min(_pow2(P), 2 if half else 4, max(1, 2048 // block_d))
-    block_q = max(1, min(_pow2(Q), 2048 // (block_p * block_d)))
+    block_p = min(_pow2(P), 1 if half else 2, max(1, 1024 // block_d))
+    block_q = max(1, min(_pow2(Q), 1024 // (block_p * block_d)))
     return KernelConfig(block_q, block_p, 4)
 
 
