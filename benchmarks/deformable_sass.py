@@ -85,8 +85,9 @@ def analyse(compiled) -> dict:
             "total": sum(1 for line in sass if _opcode(line))}
 
 
-DEFAULT_BLOCKS = ["fwd:fp32:32x4:4", "fwd:bf16:32x4:4", "fwd:fp32:128x1:4", "bwd:fp32:8x4:4", "bwd:bf16:8x4:4",
-                  "bwd:fp32:16x4:8"]
+# the launchers' default blockings at D=32, P=4 (forward_config / backward_config), and the
+# 4096-element forward tile they replaced
+DEFAULT_BLOCKS = ["fwd:fp32:16x2:4", "fwd:bf16:32x1:4", "fwd:fp32:32x4:4", "bwd:fp32:8x4:4", "bwd:bf16:8x4:4"]
 
 
 def main(argv=None) -> int:

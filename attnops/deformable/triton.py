@@ -364,10 +364,10 @@ def forward_config(Q: int, P: int, D: int, half: bool = False) -> KernelConfig:
     for float32 (and float64) and 32 x 1 x 32 for float16/bfloat16 (``half``) at D=32.
 
     Chosen from the blocking sweeps of ``benchmarks/gpu_deformable.py`` (benchmarks/RESULTS.md,
-    2026-12-13): on an H100 these were the fastest of 11 blockings at every swept shape
-    (ycbv-enc b8 P4 and P16, coco-enc b2 P4), 5-18% ahead of the 2048-element tiles; a
-    4096-element float32 tile took 227 registers a thread (12% occupancy, H200 profile), too
-    few warps to hide the gathers' latency.
+    2026-12-13): on an H100 these were the fastest of 11 blockings, or within 1% of it, at
+    every swept shape (ycbv-enc b8 P4 and P16, coco-enc b2 P4), 2-18% ahead of the
+    2048-element tiles; a 4096-element float32 tile took 227 registers a thread (12%
+    occupancy, H200 profile), too few warps to hide the gathers' latency.
     """
     block_d = _pow2(D)
     block_p = min(_pow2(P), 1 if half else 2, max(1, 1024 // block_d))
