@@ -40,7 +40,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from attnops.deformable import triton as kernels  # noqa: E402
-from attnops.deformable.triton import _program_setup, _sample_geometry  # noqa: E402
+from attnops.deformable.triton import _chunk_samples, _program_setup  # noqa: E402
 from gpu_deformable import DEVICE, DTYPES, SHAPES, do_bench, make_inputs  # noqa: E402
 
 
@@ -67,13 +67,9 @@ def _scatter_only_kernel(shapes_ptr, loc_ptr, attn_ptr, grad_out_ptr, grad_value
         h = tl.load(shapes_ptr + 2 * lvl).to(idt)
         w = tl.load(shapes_ptr + 2 * lvl + 1).to(idt)
         for p0 in range(0, P, BLOCK_P):
-            p = p0 + tl.arange(0, BLOCK_P)
-            valid = q_mask[:, None] & (p < P)[None, :]
-            sample = bqm[:, None] * LP + (lvl * P + p)[None, :]
-            _, _, s00, m00, m01, m10, m11, w00, w01, w10, w11 = _sample_geometry(
-                loc_ptr, sample, valid, h, w, start, cdt, idt
+            sample, valid, a, _, _, s00, m00, m01, m10, m11, w00, w01, w10, w11 = _chunk_samples(
+                loc_ptr, attn_ptr, bqm, q_mask, lvl, p0, P, LP, h, w, start, BLOCK_P, cdt, idt
             )
-            a = tl.load(attn_ptr + sample, mask=valid, other=0.0).to(cdt)
             if HAS_KEEP:
                 m00 = m00 & (tl.load(keep_ptr + 4 * sample, mask=valid, other=0) != 0)
                 m01 = m01 & (tl.load(keep_ptr + 4 * sample + 1, mask=valid, other=0) != 0)

@@ -102,16 +102,22 @@ def _program_setup(n_qblocks, M, BLOCK_Q: tl.constexpr, USE_INT64: tl.constexpr,
 
 
 @triton.jit
-def _sample_geometry(loc_ptr, sample, valid, h, w, start, cdt: tl.constexpr, idt: tl.constexpr):
-    """Bilinear corners of the samples ``sample`` [BQ, BP], all on one level of height ``h``,
-    width ``w`` whose rows start at row ``start`` of S (scalars).
+def _chunk_samples(loc_ptr, attn_ptr, bqm, q_mask, lvl, p0, P, LP, h, w, start, BLOCK_P: tl.constexpr,
+                   cdt: tl.constexpr, idt: tl.constexpr):
+    """The samples of one chunk: points ``p0 .. p0 + BLOCK_P - 1`` of level ``lvl`` (height
+    ``h``, width ``w``, first row ``start`` in S: scalars) of the program's queries.
 
-    Returns the fractional position (fx, fy), the row in S of the top-left corner, one
-    in-bounds mask per corner (y0x0, y0x1, y1x0, y1x1) and-ed with ``valid``, and the four
-    bilinear weights. A corner outside its level is never read (its masked load gives 0); its
-    weight is left as is, so a NaN or infinite location gives NaN, as in the reference.
+    Returns the [BQ, BP] sample indices, their mask, their attention weights (compute dtype),
+    the fractional position (fx, fy), the row in S of the top-left corner, one in-bounds mask
+    per corner (y0x0, y0x1, y1x0, y1x1) and-ed with the sample mask, and the four bilinear
+    weights. A corner outside its level is never read (its masked load gives 0); its weight
+    is left as is, so a NaN or infinite location gives NaN, as in the reference.
     """
+    p = p0 + tl.arange(0, BLOCK_P)
+    valid = q_mask[:, None] & (p < P)[None, :]
+    sample = bqm[:, None] * LP + (lvl * P + p)[None, :]  # [BQ, BP] int64 sample index
     # locations and weights are read once: keep them from evicting value rows out of L2
+    a = tl.load(attn_ptr + sample, mask=valid, other=0.0, eviction_policy="evict_first").to(cdt)
     x = tl.load(loc_ptr + 2 * sample, mask=valid, other=0.0, eviction_policy="evict_first")
     y = tl.load(loc_ptr + 2 * sample + 1, mask=valid, other=0.0, eviction_policy="evict_first")
     x = x.to(cdt)
@@ -139,7 +145,7 @@ def _sample_geometry(loc_ptr, sample, valid, h, w, start, cdt: tl.constexpr, idt
     m11 = valid & in_y1 & in_x1
     gx = 1.0 - fx
     gy = 1.0 - fy
-    return fx, fy, s00, m00, m01, m10, m11, gx * gy, fx * gy, gx * fy, fx * fy
+    return sample, valid, a, fx, fy, s00, m00, m01, m10, m11, gx * gy, fx * gy, gx * fy, fx * fy
 
 
 # Sizes are not specialised on (==1, divisible by 16): alignment comes from the constexpr D,
@@ -189,14 +195,9 @@ def _ms_deform_attn_fwd_kernel(
         h = tl.load(shapes_ptr + 2 * lvl).to(idt)
         w = tl.load(shapes_ptr + 2 * lvl + 1).to(idt)
         for p0 in range(0, P, BLOCK_P):
-            p = p0 + tl.arange(0, BLOCK_P)
-            valid = q_mask[:, None] & (p < P)[None, :]
-            sample = bqm[:, None] * LP + (lvl * P + p)[None, :]  # [BQ, BP] int64 sample index
-            _, _, s00, m00, m01, m10, m11, w00, w01, w10, w11 = _sample_geometry(
-                loc_ptr, sample, valid, h, w, start, cdt, idt
+            _, _, a, _, _, s00, m00, m01, m10, m11, w00, w01, w10, w11 = _chunk_samples(
+                loc_ptr, attn_ptr, bqm, q_mask, lvl, p0, P, LP, h, w, start, BLOCK_P, cdt, idt
             )
-            a = tl.load(attn_ptr + sample, mask=valid, other=0.0, eviction_policy="evict_first")
-            a = a.to(cdt)
             o00 = (s00 * row_stride)[:, :, None] + d3
             o10 = ((s00 + w) * row_stride)[:, :, None] + d3
             v00 = tl.load(value_base + o00, mask=m00[:, :, None] & d_mask3, other=0.0)
@@ -275,14 +276,9 @@ def _ms_deform_attn_bwd_kernel(
         h = tl.load(shapes_ptr + 2 * lvl).to(idt)
         w = tl.load(shapes_ptr + 2 * lvl + 1).to(idt)
         for p0 in range(0, P, BLOCK_P):
-            p = p0 + tl.arange(0, BLOCK_P)
-            valid = q_mask[:, None] & (p < P)[None, :]
-            sample = bqm[:, None] * LP + (lvl * P + p)[None, :]
-            fx, fy, s00, m00, m01, m10, m11, w00, w01, w10, w11 = _sample_geometry(
-                loc_ptr, sample, valid, h, w, start, cdt, idt
+            sample, valid, a, fx, fy, s00, m00, m01, m10, m11, w00, w01, w10, w11 = _chunk_samples(
+                loc_ptr, attn_ptr, bqm, q_mask, lvl, p0, P, LP, h, w, start, BLOCK_P, cdt, idt
             )
-            a = tl.load(attn_ptr + sample, mask=valid, other=0.0, eviction_policy="evict_first")
-            a = a.to(cdt)
             o00 = (s00 * row_stride)[:, :, None] + d3
             o01 = o00 + row_stride
             o10 = ((s00 + w) * row_stride)[:, :, None] + d3
