@@ -409,7 +409,7 @@ def tables(copy_bw):
         lines.append(f"| {r['shape']} | {r['dtype']} | {r['impl']} | {r['fwd_ms']:.3f} | {r['fwd_bwd_ms']:.3f} | "
                      f"{sf} | {sb} | {r['x_floor']:.2f} | {kf} | {kb} |")
     if RESULTS["sweep"]:
-        lines.append("\nblocking sweep (ms; config = queries/program, samples/chunk, warps; * = default)")
+        lines.append("\nblocking sweep (ms; config = queries/program, points/chunk, warps; * = default)")
         groups = {}
         for r in RESULTS["sweep"]:
             groups.setdefault((r["shape"], r["dtype"], r["kernel"]), []).append(r)
