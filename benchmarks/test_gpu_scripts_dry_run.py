@@ -59,3 +59,14 @@ def test_deformable_sass_rejects_a_bad_block():
     proc = subprocess.run([sys.executable, str(HERE / "deformable_sass.py"), "--block", "fwd:fp32:32"],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 2 and "expects KIND:DTYPE:QxP:WARPS" in proc.stderr
+
+
+@pytest.mark.slow
+def test_deformable_prereduce_kernel_sums_like_index_add():
+    out = dry_run("deformable_prereduce.py")
+    rows = [line for line in out.splitlines() if line.startswith("| 128 ") or line.startswith("| 512 ")]
+    assert len(rows) == 2, out
+    for row in rows:
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        assert float(cells[1]) < 1e-5, row  # equals index_add_
+        assert int(cells[3]) > 100, row  # a real compiled kernel
