@@ -54,7 +54,7 @@ case "${1:-}" in
 deformable) tests; deformable ;;
 bench) deformable ;;  # the benchmark, limits and profile alone (kernel tests already run)
 cuda) tests; cuda_paths ;;
-all) BENCH_MD=0 deformable; tests; cuda_paths ;;  # at most 7 files back: within the 8 a call returns
+all) BENCH_MD=0 deformable; tests; cuda_paths ;;  # 8 files back: the most a call returns
 report)
     # the report writes checkpoints beside report.md: keep them on the machine, bring back one archive
     step report_gpu 540 python -m posehead report --quick --device cuda --threads 8 \
