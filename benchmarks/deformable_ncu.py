@@ -43,7 +43,7 @@ def main() -> int:
             kernels.ms_deform_attn_backward_triton(grad_out, value, shapes_t, loc, attn, deterministic=det)
         torch.cuda.synchronize()
         print(f"{shape} {dtype}: forward DRAM floor {input_bytes(value, loc, attn) / 1e6:.1f} MB; "
-              f"forward config {kernels.forward_config(loc.shape[1], P, D, dtype != torch.float32)}, "
+              f"forward config {kernels.forward_config(loc.shape[1], P, D, dtype)}, "
               f"backward config {kernels.backward_config(loc.shape[1], P, D)}")
     return 0
 

@@ -67,6 +67,9 @@ SHAPES = {
     "ycbv-enc b8 P4 uniform": (YCBV, 8, None, 8, 32, 4, "uniform"),
 }
 if os.environ.get("BENCH_SHAPES"):  # a comma-separated subset of the timed shapes
+    _unknown = sorted(set(os.environ["BENCH_SHAPES"].split(",")) - set(SHAPES))
+    if _unknown:
+        raise ValueError(f"BENCH_SHAPES names shapes of {sorted(SHAPES)}, got unknown {_unknown}")
     SHAPES = {name: SHAPES[name] for name in os.environ["BENCH_SHAPES"].split(",")}
 SWEEP = os.environ.get("BENCH_SWEEP", "1") == "1"
 if DRY_RUN:
@@ -347,7 +350,7 @@ def sweep(shape_name, dtype_name, with_backward):
     grad_out = torch.randn(B, loc.shape[1], M * D, device=DEVICE).to(dtype)
     shapes_t = torch.tensor(levels, device=DEVICE)
     ref_out = kernels.ms_deform_attn_forward_triton(value, shapes_t, loc, attn)
-    default_f = kernels.forward_config(loc.shape[1], P, D, dtype in (torch.float16, torch.bfloat16))
+    default_f = kernels.forward_config(loc.shape[1], P, D, dtype)
     default_b = kernels.backward_config(loc.shape[1], P, D)
     for bq, bp, nw in FWD_CONFIGS:
         if time.time() - T0 > BUDGET_S:

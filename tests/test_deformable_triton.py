@@ -418,3 +418,10 @@ def test_interpreter_tests_in_a_fresh_process():
     assert " passed" in summary and "failed" not in summary, tail
     # every interpreter test ran there (none skipped for want of the interpreter)
     assert "interpreter is not usable" not in proc.stdout, tail
+
+
+@pytest.mark.parametrize("field, bad", [("block_q", 3), ("block_p", 0), ("num_warps", -4), ("block_q", 2.0)])
+def test_kernel_config_rejects_blocks_that_are_not_powers_of_two(field, bad):
+    kwargs = {**dict(block_q=16, block_p=2, num_warps=4), field: bad}
+    with pytest.raises(ValueError, match=rf"KernelConfig\.{field} must be a positive power of two, got {bad!r}"):
+        kernels.KernelConfig(**kwargs)

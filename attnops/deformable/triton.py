@@ -350,14 +350,21 @@ class KernelConfig:
     block_p: int
     num_warps: int = 4
 
+    def __post_init__(self):
+        for name in ("block_q", "block_p", "num_warps"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1 or v & (v - 1):
+                raise ValueError(f"KernelConfig.{name} must be a positive power of two, got {v!r}")
+
 
 def _pow2(n: int) -> int:
     return triton.next_power_of_2(max(1, int(n)))
 
 
-def forward_config(Q: int, P: int, D: int, half: bool = False) -> KernelConfig:
-    """Forward blocking: 1024-element [queries, points, channels] tiles on 4 warps, 16 x 2 x 32
-    for float32 (and float64) and 32 x 1 x 32 for float16/bfloat16 (``half``) at D=32.
+def forward_config(Q: int, P: int, D: int, dtype: torch.dtype = torch.float32) -> KernelConfig:
+    """Forward blocking for value of ``dtype``: 1024-element [queries, points, channels] tiles
+    on 4 warps, 16 x 2 x 32 for float32 (and float64) and 32 x 1 x 32 for float16/bfloat16 at
+    D=32.
 
     Chosen from the blocking sweeps of ``benchmarks/gpu_deformable.py`` (benchmarks/RESULTS.md,
     2026-12-13): on an H100 these were the fastest of 11 blockings, or within 1% of it, at
@@ -365,6 +372,7 @@ def forward_config(Q: int, P: int, D: int, half: bool = False) -> KernelConfig:
     2048-element tiles; a 4096-element float32 tile took 227 registers a thread (12%
     occupancy, H200 profile), too few warps to hide the gathers' latency.
     """
+    half = dtype in (torch.float16, torch.bfloat16)
     block_d = _pow2(D)
     block_p = min(_pow2(P), 1 if half else 2, max(1, 1024 // block_d))
     block_q = max(1, min(_pow2(Q), 1024 // (block_p * block_d)))
@@ -415,8 +423,7 @@ def ms_deform_attn_forward_triton(
         return out
     if L * P == 0:
         return out.zero_()
-    half = value.dtype in (torch.float16, torch.bfloat16)
-    cfg = config or forward_config(Q, P, D, half)
+    cfg = config or forward_config(Q, P, D, value.dtype)
     n_qblocks = triton.cdiv(Q, cfg.block_q)
     grid = (n_qblocks * M * B,)
     _ms_deform_attn_fwd_kernel[grid](
