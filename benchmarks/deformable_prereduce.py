@@ -69,15 +69,12 @@ def check(N: int, D: int, device: str) -> float:
 
 
 def sass_size(N: int, D: int) -> dict:
-    from triton.backends.compiler import GPUTarget
-    from triton.compiler import ASTSource
-
-    from deformable_sass import analyse
+    from deformable_sass import analyse, compile_sm90
 
     signature = {"keys_ptr": "*i32", "vals_ptr": "*fp32", "out_ptr": "*fp32", "N": "constexpr", "D": "constexpr",
                  "LOG_N": "constexpr"}
-    src = ASTSource(_prereduced_scatter_kernel, signature, {"N": N, "D": D, "LOG_N": N.bit_length() - 1})
-    return analyse(triton.compile(src, target=GPUTarget("cuda", 90, 32), options={"num_warps": 4}))
+    constants = {"N": N, "D": D, "LOG_N": N.bit_length() - 1}
+    return analyse(compile_sm90(_prereduced_scatter_kernel, signature, constants, num_warps=4))
 
 
 SIZES = (128, 512)

@@ -30,12 +30,12 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 from attnops.deformable import triton as kernels  # noqa: E402
 
 TOOLS = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin")
-_SIZES = {name: "i32" for name in ("S", "Q", "M", "L", "P", "LP", "n_qblocks")}
-_FLAGS = ("D", "BLOCK_Q", "BLOCK_P", "BLOCK_D", "USE_INT64", "IS_F64")
+_SIZES = {name: "i32" for name in kernels._SIZES}  # the kernels' unspecialised size arguments
+_POINTER_TYPES = {"fp32": "*fp32", "bf16": "*bf16", "fp16": "*fp16"}
 
 
 def compile_kernel(kind: str, dtype: str, block_q: int, block_p: int, num_warps: int, D: int = 32):
-    ptr = {"fp32": "*fp32", "bf16": "*bf16", "fp16": "*fp16"}[dtype]
+    ptr = _POINTER_TYPES[dtype]
     if kind == "fwd":
         fn = kernels._ms_deform_attn_fwd_kernel
         pointers = {"value_ptr": ptr, "shapes_ptr": "*i64", "loc_ptr": ptr, "attn_ptr": ptr, "out_ptr": ptr}
@@ -48,8 +48,13 @@ def compile_kernel(kind: str, dtype: str, block_q: int, block_p: int, num_warps:
     constants = dict(D=D, BLOCK_Q=block_q, BLOCK_P=block_p, BLOCK_D=triton.next_power_of_2(D), USE_INT64=False,
                      IS_F64=False, **flags)
     signature = {**pointers, **_SIZES, **{name: "constexpr" for name in constants}}
-    # pointers are 16-byte aligned, as the launcher's tensors are (Triton specialises on it)
-    attrs = {(i,): [["tt.divisibility", 16]] for i in range(len(pointers))}
+    return compile_sm90(fn, signature, constants, num_warps, aligned=len(pointers))
+
+
+def compile_sm90(fn, signature: dict, constants: dict, num_warps: int, aligned: int = 0):
+    """``fn`` compiled for an H100 (sm_90) on this machine; the first ``aligned`` arguments
+    are marked 16-byte aligned, as a launcher's tensors are (Triton specialises on it)."""
+    attrs = {(i,): [["tt.divisibility", 16]] for i in range(aligned)}
     src = ASTSource(fn, signature, constants, attrs=attrs)
     return triton.compile(src, target=GPUTarget("cuda", 90, 32), options={"num_warps": num_warps})
 
@@ -104,9 +109,12 @@ def main(argv=None) -> int:
             kind, dtype, blocks, warps = spec.split(":")
             block_q, block_p = (int(x) for x in blocks.split("x"))
             if kind not in ("fwd", "bwd"):
-                raise ValueError(kind)
-        except ValueError:
-            parser.error(f"--block expects KIND:DTYPE:QxP:WARPS like fwd:fp32:32x4:4, got {spec!r}")
+                raise ValueError(f"KIND is fwd or bwd, not {kind!r}")
+            if dtype not in _POINTER_TYPES:
+                raise ValueError(f"DTYPE is one of {', '.join(_POINTER_TYPES)}, not {dtype!r}")
+            kernels.KernelConfig(block_q, block_p, int(warps))  # powers of two, as the kernels need
+        except ValueError as e:
+            parser.error(f"--block expects KIND:DTYPE:QxP:WARPS like fwd:fp32:32x4:4, got {spec!r} ({e})")
         info = analyse(compile_kernel(kind, dtype, block_q, block_p, int(warps)))
         body = max(info["loops"], key=lambda ops: sum(ops.values()), default=collections.Counter())
         top = ", ".join(f"{op} {n}" for op, n in body.most_common(8))

@@ -21,6 +21,11 @@ def dry_run(script: str) -> str:
     return proc.stdout
 
 
+def table_rows(out: str, *prefixes: str) -> list[list[str]]:
+    """The cells of the markdown table rows of ``out`` that start with one of ``prefixes``."""
+    return [[c.strip() for c in line.strip("|").split("|")] for line in out.splitlines() if line.startswith(prefixes)]
+
+
 @pytest.mark.slow
 def test_gpu_deformable_dry_run_checks_every_variant():
     out = dry_run("gpu_deformable.py")
@@ -33,12 +38,11 @@ def test_gpu_deformable_dry_run_checks_every_variant():
 @pytest.mark.slow
 def test_deformable_limits_probe_does_the_production_atomics():
     out = dry_run("deformable_limits.py")
-    rows = [line for line in out.splitlines() if line.startswith("| ycbv") or line.startswith("| coco")]
+    rows = table_rows(out, "| ycbv", "| coco")
     assert len(rows) == 3, out
-    for row in rows:
-        cells = [c.strip() for c in row.strip("|").split("|")]
-        assert float(cells[-1]) < 1e-6, row  # the scatter-only probe's grad_value = the kernel's
-        assert 0 < float(cells[-2].rstrip("%")) <= 100, row
+    for cells in rows:
+        assert float(cells[-1]) < 1e-6, cells  # the scatter-only probe's grad_value = the kernel's
+        assert 0 < float(cells[-2].rstrip("%")) <= 100, cells
 
 
 @pytest.mark.slow
@@ -48,25 +52,26 @@ def test_deformable_sass_counts_a_loop_body():
         capture_output=True, text=True, timeout=600,
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
-    row = [line for line in proc.stdout.splitlines() if line.startswith("| bwd")]
-    assert len(row) == 1, proc.stdout
-    cells = [c.strip() for c in row[0].strip("|").split("|")]
+    rows = table_rows(proc.stdout, "| bwd")
+    assert len(rows) == 1, proc.stdout
+    cells = rows[0]
     regs, body, per_sample = int(cells[4]), int(cells[5]), float(cells[6])
     assert 0 < regs <= 255 and body > 50 and per_sample == pytest.approx(body * 4 / 32, abs=0.05)
 
 
-def test_deformable_sass_rejects_a_bad_block():
-    proc = subprocess.run([sys.executable, str(HERE / "deformable_sass.py"), "--block", "fwd:fp32:32"],
+@pytest.mark.parametrize("block, reason", [("fwd:fp32:32", "expected 4"), ("fwd:fp64:16x2:4", "not 'fp64'"),
+                                           ("fwd:fp32:12x2:4", "power of two, got 12")])
+def test_deformable_sass_rejects_a_bad_block(block, reason):
+    proc = subprocess.run([sys.executable, str(HERE / "deformable_sass.py"), "--block", block],
                           capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 2 and "expects KIND:DTYPE:QxP:WARPS" in proc.stderr
+    assert proc.returncode == 2 and "expects KIND:DTYPE:QxP:WARPS" in proc.stderr and reason in proc.stderr
 
 
 @pytest.mark.slow
 def test_deformable_prereduce_kernel_sums_like_index_add():
     out = dry_run("deformable_prereduce.py")
-    rows = [line for line in out.splitlines() if line.startswith("| 128 ") or line.startswith("| 512 ")]
+    rows = table_rows(out, "| 128 ", "| 512 ")
     assert len(rows) == 2, out
-    for row in rows:
-        cells = [c.strip() for c in row.strip("|").split("|")]
-        assert float(cells[1]) < 1e-5, row  # equals index_add_
-        assert int(cells[3]) > 100, row  # a real compiled kernel
+    for cells in rows:
+        assert float(cells[1]) < 1e-5, cells  # equals index_add_
+        assert int(cells[3]) > 100, cells  # a real compiled kernel
