@@ -33,34 +33,34 @@ def parse_size(text: str) -> tuple[int, int]:
     return h, w
 
 
-def positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
+def _checked_number(cast, ok, expected: str, name: str):
+    """An argparse ``type``: ``cast(text)``, accepted when ``ok(value)``; either failure says
+    what was expected and what was given."""
+
+    def parse(text: str):
+        try:
+            v = cast(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+        if not ok(v):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {v}")
+        return v
+
+    parse.__name__ = parse.__qualname__ = name  # argparse names the type in some messages
+    return parse
 
 
-def non_negative_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {v}")
-    return v
+positive_int = _checked_number(int, lambda v: v > 0, "a positive integer", "positive_int")
+non_negative_int = _checked_number(int, lambda v: v >= 0, "an integer >= 0", "non_negative_int")
+positive_float = _checked_number(float, lambda v: v > 0, "a positive number", "positive_float")
 
 
-def positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {v}")
-    return v
+def split_key_value(text: str, usage: str) -> tuple[str, str]:
+    """``"KEY=VALUE"`` -> (KEY stripped, VALUE); ``usage`` begins the error for text without '='."""
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"{usage}, got {text!r}")
+    key, value = text.split("=", 1)
+    return key.strip(), value
 
 
 # ----------------------------------------------------------------------------- synth

@@ -780,10 +780,9 @@ def write_report(report: dict, out: str) -> dict[str, str]:
 
 
 def _parse_checkpoint(text: str) -> tuple[str, str]:
-    if "=" not in text:
-        raise argparse.ArgumentTypeError(f"--checkpoint takes MODEL=PATH (e.g. model_b=runs/b/last.pt), got {text!r}")
-    key, path = text.split("=", 1)
-    return key.strip(), path
+    from .cli import split_key_value
+
+    return split_key_value(text, "--checkpoint takes MODEL=PATH (e.g. model_b=runs/b/last.pt)")
 
 
 def add_subparser(subparsers) -> None:

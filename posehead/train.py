@@ -698,14 +698,14 @@ def _synced_seconds(t0: float, device: torch.device, dinfo: _Dist) -> float:
 
 
 def _parse_override(text: str) -> tuple[str, object]:
-    if "=" not in text:
-        raise argparse.ArgumentTypeError(f"--set takes KEY=VALUE (e.g. --set d_model=64), got {text!r}")
-    key, value = text.split("=", 1)
+    from .cli import split_key_value
+
+    key, value = split_key_value(text, "--set takes KEY=VALUE (e.g. --set d_model=64)")
     try:
         parsed = json.loads(value)
     except json.JSONDecodeError:
         parsed = value  # a bare string, e.g. impl=reference
-    return key.strip(), parsed
+    return key, parsed
 
 
 def add_subparser(subparsers) -> None:
