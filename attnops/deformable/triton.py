@@ -61,6 +61,7 @@ every sample that touches it), done one of two ways:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import torch
@@ -361,6 +362,7 @@ def _pow2(n: int) -> int:
     return triton.next_power_of_2(max(1, int(n)))
 
 
+@functools.lru_cache(maxsize=256)  # per launch: no re-validation in the hot path
 def forward_config(Q: int, P: int, D: int, dtype: torch.dtype = torch.float32) -> KernelConfig:
     """Forward blocking for value of ``dtype``: 1024-element [queries, points, channels] tiles
     on 4 warps, 16 x 2 x 32 for float32 (and float64) and 32 x 1 x 32 for float16/bfloat16 at
@@ -379,6 +381,7 @@ def forward_config(Q: int, P: int, D: int, dtype: torch.dtype = torch.float32) -
     return KernelConfig(block_q, block_p, 4)
 
 
+@functools.lru_cache(maxsize=256)  # per launch: no re-validation in the hot path
 def backward_config(Q: int, P: int, D: int) -> KernelConfig:
     """Backward blocking: 1024-element tiles (8 x 4 x 32 at D=32, P=4) on 4 warps: four
     corner tiles and the gradient row are live. The H100 sweeps were flat (within 10% for
