@@ -1,8 +1,23 @@
-"""What bounds the Triton deformable backward: its grad_value atomics, measured alone.
+"""What bounds the Triton deformable kernels: the forward's row gathers and the backward's
+grad_value atomics, each measured alone.
 
-Run on the GPU machine: ``python benchmarks/deformable_limits.py`` (under a minute on an
-H100). For each shape and dtype it times, with CUDA events (``triton.testing.do_bench``,
-median, L2 flushed):
+Run on the GPU machine: ``python benchmarks/deformable_limits.py`` (about a minute on an
+H100). All times are CUDA-event medians (``triton.testing.do_bench``, L2 flushed).
+
+Forward, for each shape and dtype:
+
+* ``forward``: the production forward kernel;
+* ``gathers only``: the same programs, tile and loops reading the same four corner rows of
+  every sample, from a precomputed ``(B, Q, M, L, P, 4)`` int32 table of rows (one 16-byte
+  load a sample), summed without weights: no geometry, no weights, just the row gathers;
+* ``gathers, L1 hits``: the same, with every corner of every sample on its query's own row
+  (an encoder's query is a pixel), so nearly every gather hits L1: what the gathers cost
+  when the rows are already on the SM (the load pipeline's throughput, not the misses).
+
+and the DRAM floor of each (bytes read once and written once, at the measured copy
+bandwidth). Each probe's output is checked against a PyTorch gather of the same rows.
+
+Backward, for each shape and dtype:
 
 * ``backward``: the production float-atomic backward kernel (all three gradients);
 * ``scatter only``: the same programs, geometry and ``grad_value`` atomics, without the
@@ -41,7 +56,9 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from attnops.deformable import triton as kernels  # noqa: E402
 from attnops.deformable.triton import _chunk_samples, _program_setup  # noqa: E402
-from gpu_deformable import DEVICE, DTYPES, SHAPES, do_bench, make_inputs  # noqa: E402
+from gpu_deformable import DEVICE, DTYPES, SHAPES, copy_bandwidth, do_bench, input_bytes, make_inputs  # noqa: E402
+
+SHAPE_NAMES = ("ycbv-enc b8 P4", "coco-enc b2 P4", "ycbv-enc b8 P16")
 
 
 @triton.jit
@@ -50,17 +67,21 @@ def _scatter_only_kernel(shapes_ptr, loc_ptr, attn_ptr, grad_out_ptr, grad_value
                          BLOCK_D: tl.constexpr, HAS_KEEP: tl.constexpr):
     """The production backward with only its grad_value atomics left; with ``HAS_KEEP`` only
     the corner updates that ``keep`` (B, Q, M, L, P, 4) marks are made."""
-    q, m, b, zero = _program_setup(n_qblocks, M, BLOCK_Q, False, False, BLOCK_D)
+    q, m, b, zero, first = _program_setup(n_qblocks, Q, M, BLOCK_Q, False, False, BLOCK_D)
     cdt = zero.dtype
     idt = q.dtype
     q_mask = q < Q
     d = tl.arange(0, BLOCK_D)
     d_mask3 = (d < D)[None, None, :]
     d3 = d[None, None, :]
-    bqm = (b * Q + q) * M + m
+    lrow = tl.arange(0, BLOCK_Q) * M
+    loc_base = loc_ptr + first * (2 * LP)
+    attn_base = attn_ptr + first * LP
+    keep_base = keep_ptr + first * (4 * LP)
     row_stride = M * D
     grad_value_base = grad_value_ptr + (b * S * M + m) * D
-    g = tl.load(grad_out_ptr + bqm[:, None] * D + d[None, :], mask=q_mask[:, None] & (d < D)[None, :], other=0.0)
+    g = tl.load(grad_out_ptr + first * D + (lrow[:, None] * D + d[None, :]), mask=q_mask[:, None] & (d < D)[None, :],
+                other=0.0)
     g3 = g.to(cdt)[:, None, :]
     start = tl.zeros([], dtype=idt)
     for lvl in range(L):
@@ -68,13 +89,13 @@ def _scatter_only_kernel(shapes_ptr, loc_ptr, attn_ptr, grad_out_ptr, grad_value
         w = tl.load(shapes_ptr + 2 * lvl + 1).to(idt)
         for p0 in range(0, P, BLOCK_P):
             sample, valid, a, _, _, s00, m00, m01, m10, m11, w00, w01, w10, w11 = _chunk_samples(
-                loc_ptr, attn_ptr, bqm, q_mask, lvl, p0, P, LP, h, w, start, BLOCK_P, cdt, idt
+                loc_base, attn_base, lrow, q_mask, lvl, p0, P, LP, h, w, start, BLOCK_P, cdt, idt
             )
             if HAS_KEEP:
-                m00 = m00 & (tl.load(keep_ptr + 4 * sample, mask=valid, other=0) != 0)
-                m01 = m01 & (tl.load(keep_ptr + 4 * sample + 1, mask=valid, other=0) != 0)
-                m10 = m10 & (tl.load(keep_ptr + 4 * sample + 2, mask=valid, other=0) != 0)
-                m11 = m11 & (tl.load(keep_ptr + 4 * sample + 3, mask=valid, other=0) != 0)
+                m00 = m00 & (tl.load(keep_base + 4 * sample, mask=valid, other=0) != 0)
+                m01 = m01 & (tl.load(keep_base + 4 * sample + 1, mask=valid, other=0) != 0)
+                m10 = m10 & (tl.load(keep_base + 4 * sample + 2, mask=valid, other=0) != 0)
+                m11 = m11 & (tl.load(keep_base + 4 * sample + 3, mask=valid, other=0) != 0)
             o00 = (s00 * row_stride)[:, :, None] + d3
             o10 = ((s00 + w) * row_stride)[:, :, None] + d3
             tl.atomic_add(grad_value_base + o00, (a * w00)[:, :, None] * g3, mask=m00[:, :, None] & d_mask3,
@@ -86,6 +107,49 @@ def _scatter_only_kernel(shapes_ptr, loc_ptr, attn_ptr, grad_out_ptr, grad_value
             tl.atomic_add(grad_value_base + o10 + row_stride, (a * w11)[:, :, None] * g3,
                           mask=m11[:, :, None] & d_mask3, sem="relaxed")
         start += h * w
+
+
+@triton.jit
+def _gather_rows(value_base, rows, row_stride, d3, d_mask3, cdt: tl.constexpr):
+    """The [BQ, BP, BD] value rows ``rows`` (-1: none, read as zeros), in the compute dtype."""
+    v = tl.load(value_base + (rows * row_stride)[:, :, None] + d3, mask=(rows >= 0)[:, :, None] & d_mask3, other=0.0)
+    return v.to(cdt)
+
+
+@triton.jit
+def _gather_only_kernel(value_ptr, rows_ptr, out_ptr, S, Q, M, L, P, LP, n_qblocks, D: tl.constexpr,
+                        BLOCK_Q: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_D: tl.constexpr):
+    """The production forward's value gathers alone: each sample's four corner rows, from a
+    ``(B, Q, M, L, P, 4)`` int32 table of rows in S (-1: outside its level), summed without
+    weights, with the forward's programs, tile and loops."""
+    q, m, b, zero, first = _program_setup(n_qblocks, Q, M, BLOCK_Q, False, False, BLOCK_D)
+    cdt = zero.dtype
+    q_mask = q < Q
+    d = tl.arange(0, BLOCK_D)
+    d_mask = d < D
+    d3 = d[None, None, :]
+    d_mask3 = d_mask[None, None, :]
+    lrow = tl.arange(0, BLOCK_Q) * M
+    rows_base = rows_ptr + first * (4 * LP)
+    row_stride = M * D
+    value_base = value_ptr + (b * S * M + m) * D
+    acc = zero[:, None, :] + tl.zeros([1, BLOCK_P, 1], dtype=cdt)
+    for lvl in range(L):
+        for p0 in range(0, P, BLOCK_P):
+            p = p0 + tl.arange(0, BLOCK_P)
+            valid = q_mask[:, None] & (p < P)[None, :]
+            sample = lrow[:, None] * LP + (lvl * P + p)[None, :]
+            offsets = 4 * sample[:, :, None] + tl.arange(0, 4)[None, None, :]
+            rows = tl.load(rows_base + offsets, mask=valid[:, :, None], other=-1)  # [BQ, BP, 4]
+            top, bottom = tl.split(tl.reshape(rows, [BLOCK_Q, BLOCK_P, 2, 2]))
+            r00, r01 = tl.split(top)
+            r10, r11 = tl.split(bottom)
+            acc += _gather_rows(value_base, r00, row_stride, d3, d_mask3, cdt)
+            acc += _gather_rows(value_base, r01, row_stride, d3, d_mask3, cdt)
+            acc += _gather_rows(value_base, r10, row_stride, d3, d_mask3, cdt)
+            acc += _gather_rows(value_base, r11, row_stride, d3, d_mask3, cdt)
+    tl.store(out_ptr + first * D + (lrow[:, None] * D + d[None, :]), tl.sum(acc, axis=1).to(out_ptr.dtype.element_ty),
+             mask=q_mask[:, None] & d_mask[None, :])
 
 
 @triton.jit
@@ -104,26 +168,35 @@ def _dense_rows_kernel(out_ptr, n_updates, ROWS: tl.constexpr, D: tl.constexpr, 
         tl.store(out_ptr + offsets, vals, mask=mask)
 
 
-def corner_rows(levels, loc, block_q, block_p):
-    """(in-bounds corner-row updates, how many are distinct within their chunk, and a
-    ``(B, Q, M, L, P, 4)`` bool mask of the first update of each row in its chunk), in fp32."""
+def corner_row_table(levels, loc):
+    """``(B, Q, M, L, P, 4)`` int32: the row in S of each sample's corners (y0x0, y0x1, y1x0,
+    y1x1), -1 where a corner lies outside its level (computed in float32, as the kernels)."""
     B, Q, M, L, P, _ = loc.shape
-    starts = torch.tensor([0] + [h * w for h, w in levels], device=loc.device).cumsum(0)
-    total = distinct = 0
-    first = torch.zeros(B, Q, M, L, P, 4, dtype=torch.bool, device=loc.device)
+    table = torch.empty(B, Q, M, L, P, 4, dtype=torch.int32, device=loc.device)
+    start = 0
     for lvl, (h, w) in enumerate(levels):
         px = loc[:, :, :, lvl, :, 0].float() * w - 0.5
         py = loc[:, :, :, lvl, :, 1].float() * h - 0.5
         x0, y0 = px.floor().long(), py.floor().long()
-        corners = []
-        for dy in (0, 1):
-            for dx in (0, 1):
-                x, y = x0 + dx, y0 + dy
-                inside = (x >= 0) & (x < w) & (y >= 0) & (y < h)
-                corners.append(torch.where(inside, starts[lvl] + y * w + x, -1))
-        rows = torch.stack(corners, -1)  # B, Q, M, P, 4
+        for corner, (dy, dx) in enumerate(((0, 0), (0, 1), (1, 0), (1, 1))):
+            x, y = x0 + dx, y0 + dy
+            inside = (x >= 0) & (x < w) & (y >= 0) & (y < h)
+            table[:, :, :, lvl, :, corner] = torch.where(inside, start + y * w + x, -1).int()
+        start += h * w
+    return table
+
+
+def corner_rows(table, block_q, block_p):
+    """(in-bounds corner-row updates, how many are distinct within their chunk, and a
+    ``(B, Q, M, L, P, 4)`` bool mask of the first update of each row in its chunk) for the
+    backward's chunks of ``block_q`` queries by ``block_p`` points, from ``corner_row_table``."""
+    B, Q, M, L, P, _ = table.shape
+    total = distinct = 0
+    first = torch.zeros(B, Q, M, L, P, 4, dtype=torch.bool, device=table.device)
+    for lvl in range(L):
+        rows = table[:, :, :, lvl].long()  # B, Q, M, P, 4
         nq, npc = triton.cdiv(Q, block_q), triton.cdiv(P, block_p)
-        pad = torch.full((B, nq * block_q, M, npc * block_p, 4), -1, device=loc.device, dtype=torch.long)
+        pad = torch.full((B, nq * block_q, M, npc * block_p, 4), -1, device=table.device, dtype=torch.long)
         pad[:, :Q, :, :P] = rows
         # chunk id (b, query block, head, point chunk), then sort rows inside each chunk
         chunks = pad.view(B, nq, block_q, M, npc, block_p, 4).permute(0, 1, 3, 4, 2, 5, 6)
@@ -139,16 +212,79 @@ def corner_rows(levels, loc, block_q, block_p):
     return total, distinct, first
 
 
+def gathered_sum(value, table, n_queries):
+    """What ``_gather_only_kernel`` computes, for batch 0 and the first ``n_queries`` queries,
+    in float64: ``(n, M * D)``."""
+    rows = table[0, :n_queries].long()  # n, M, L, P, 4
+    M = value.shape[2]
+    heads = torch.arange(M, device=value.device).view(1, M, 1, 1, 1)
+    gathered = value[0].double()[rows.clamp(min=0), heads] * (rows >= 0)[..., None]  # n, M, L, P, 4, D
+    return gathered.sum((2, 3, 4)).reshape(n_queries, -1)
+
+
+def forward_limits(copy_bw) -> None:
+    print("| kernel | shape | dtype | blocking | forward ms | gathers only ms | gathers, L1 hits ms | forward floor ms | "
+          "gathers floor ms | corners in bounds | probe rel err |")
+    print("|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    for shape in SHAPE_NAMES:
+        levels, B, Q, M, D, P, kind = SHAPES[shape]
+        for dtype_name in ("fp32", "bf16") if not DRY_RUN else ("fp32",):
+            value, loc, attn = make_inputs(levels, B, Q, M, D, P, kind, DTYPES[dtype_name])
+            Qn, L, S = loc.shape[1], len(levels), value.shape[1]
+            shapes_t = torch.tensor(levels, device=DEVICE)
+            cfg = kernels.forward_config(Qn, P, D, value.dtype)
+            n_qblocks = triton.cdiv(Qn, cfg.block_q)
+            out = torch.empty(B, Qn, M * D, device=DEVICE, dtype=value.dtype)
+            table = corner_row_table(levels, loc)
+            # every corner on the query's own row: the rows are on the SM after the first read
+            own_rows = (torch.arange(Qn, device=DEVICE, dtype=torch.int32) % S).view(1, Qn, 1, 1, 1, 1)
+            own_table = own_rows.expand(B, Qn, M, L, P, 4).contiguous()
+
+            def forward():
+                kernels.ms_deform_attn_forward_triton(value, shapes_t, loc, attn, out=out)
+
+            def gathers(rows):
+                return lambda: _gather_only_kernel[(n_qblocks * M * B,)](
+                    value, rows, out, S, Qn, M, L, P, L * P, n_qblocks, D=D, BLOCK_Q=cfg.block_q,
+                    BLOCK_P=cfg.block_p, BLOCK_D=triton.next_power_of_2(D), num_warps=cfg.num_warps)
+
+            n_check = min(Qn, 256)
+            err = 0.0
+            for rows in (table, own_table):  # each probe must read exactly the rows it claims
+                out.fill_(float("nan"))
+                gathers(rows)()
+                want = gathered_sum(value, rows, n_check)
+                got = out[0, :n_check].double()
+                err = max(err, ((got - want).norm() / want.norm()).item())
+            times = [do_bench(fn) for fn in (forward, gathers(table), gathers(own_table))]
+            floors = [input_bytes(value, loc, attn) / copy_bw * 1e3,
+                      sum(t.numel() * t.element_size() for t in (value, table, out)) / copy_bw * 1e3]
+            in_bounds = (table >= 0).float().mean().item()
+            print(f"| forward | {shape} | {dtype_name} | {cfg.block_q}x{cfg.block_p}, {cfg.num_warps} warps | "
+                  + " | ".join(f"{t:.3f}" for t in times + floors) + f" | {in_bounds:.1%} | {err:.1e} |", flush=True)
+            del value, loc, attn, out, table, own_table
+            if torch.cuda.is_available():
+                torch.cuda.empty_cache()
+
+
 def main() -> int:
     if not torch.cuda.is_available() and not DRY_RUN:
         print("no CUDA device: nothing to do (BENCH_DRY_RUN=1 smoke-tests the script on a CPU)")
         return 1
     name = "CPU (dry run)" if DRY_RUN else torch.cuda.get_device_name()
-    print(f"{name}, torch {torch.__version__}, triton {triton.__version__}")
+    copy_bw = copy_bandwidth()
+    print(f"{name}, torch {torch.__version__}, triton {triton.__version__}, copy bandwidth {copy_bw / 1e9:.0f} GB/s")
+    forward_limits(copy_bw)
+    print()
+    backward_limits()
+    return 0
+
+
+def backward_limits() -> None:
     print("| shape | dtype | backward ms | scatter only ms | distinct rows only ms | dense atomics ms | dense stores ms | "
           "row updates | distinct per chunk | probe grad_value rel err |")
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
-    for shape in ("ycbv-enc b8 P4", "coco-enc b2 P4", "ycbv-enc b8 P16"):
+    for shape in SHAPE_NAMES:
         levels, B, Q, M, D, P, kind = SHAPES[shape]
         for dtype_name in ("fp32", "bf16") if not DRY_RUN else ("fp32",):
             value, loc, attn = make_inputs(levels, B, Q, M, D, P, kind, DTYPES[dtype_name])
@@ -163,7 +299,7 @@ def main() -> int:
             def backward():
                 kernels.ms_deform_attn_backward_triton(grad_out, value, shapes_t, loc, attn, deterministic=False)
 
-            total, distinct, first = corner_rows(levels, loc, cfg.block_q, cfg.block_p)
+            total, distinct, first = corner_rows(corner_row_table(levels, loc), cfg.block_q, cfg.block_p)
             keep = first.to(torch.uint8)
 
             def scatter_only(has_keep=False):
@@ -194,7 +330,6 @@ def main() -> int:
             if torch.cuda.is_available():
                 torch.cuda.empty_cache()
     print(f"backward blocking: {kernels.backward_config(6380, 4, 32)} (ycbv P4); dense rows: {4096 // 32} per program")
-    return 0
 
 
 if __name__ == "__main__":

@@ -36,12 +36,17 @@ def test_gpu_deformable_dry_run_checks_every_variant():
 
 
 @pytest.mark.slow
-def test_deformable_limits_probe_does_the_production_atomics():
+def test_deformable_limits_probes_do_the_production_work():
     out = dry_run("deformable_limits.py")
     rows = table_rows(out, "| ycbv", "| coco")
     assert len(rows) == 3, out
     for cells in rows:
         assert float(cells[-1]) < 1e-6, cells  # the scatter-only probe's grad_value = the kernel's
+        assert 0 < float(cells[-2].rstrip("%")) <= 100, cells
+    forward_rows = table_rows(out, "| forward")
+    assert len(forward_rows) == 3, out
+    for cells in forward_rows:
+        assert float(cells[-1]) < 1e-6, cells  # the gather probes read the rows of their tables
         assert 0 < float(cells[-2].rstrip("%")) <= 100, cells
 
 

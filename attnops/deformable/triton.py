@@ -83,44 +83,51 @@ _INT32_SAFE_NUMEL = 2**30
 # --------------------------------------------------------------------------- helpers
 # (few and coarse: under the interpreter every jit-function call costs ~2 ms)
 @triton.jit
-def _program_setup(n_qblocks, M, BLOCK_Q: tl.constexpr, USE_INT64: tl.constexpr, IS_F64: tl.constexpr,
+def _program_setup(n_qblocks, Q, M, BLOCK_Q: tl.constexpr, USE_INT64: tl.constexpr, IS_F64: tl.constexpr,
                    BLOCK_D: tl.constexpr):
-    """Queries, head and batch of this program (from the folded 1-D program id), and a zero
-    of the compute dtype (float32 or float64) shaped like the [BLOCK_Q, BLOCK_D] output."""
+    """Queries, head and batch of this program (from the folded 1-D program id), a zero of
+    the compute dtype (float32 or float64) shaped like the [BLOCK_Q, BLOCK_D] output, and
+    ``first``, the (b, q, m) row of the program's first query (int64 scalar): per-sample
+    pointers are offsets from it, small enough for int32 arithmetic."""
     pid = tl.program_id(0)
     qb = pid % n_qblocks
     rest = pid // n_qblocks
     m = (rest % M).to(tl.int64)
     b = (rest // M).to(tl.int64)
     q = qb * BLOCK_Q + tl.arange(0, BLOCK_Q)
+    first = (b * Q + qb * BLOCK_Q) * M + m
     if USE_INT64:
         q = q.to(tl.int64)
     if IS_F64:
         zero = tl.zeros([BLOCK_Q, BLOCK_D], dtype=tl.float64)
     else:
         zero = tl.zeros([BLOCK_Q, BLOCK_D], dtype=tl.float32)
-    return q, m, b, zero
+    return q, m, b, zero, first
 
 
 @triton.jit
-def _chunk_samples(loc_ptr, attn_ptr, bqm, q_mask, lvl, p0, P, LP, h, w, start, BLOCK_P: tl.constexpr,
+def _chunk_samples(loc_ptr, attn_ptr, lrow, q_mask, lvl, p0, P, LP, h, w, start, BLOCK_P: tl.constexpr,
                    cdt: tl.constexpr, idt: tl.constexpr):
     """The samples of one chunk: points ``p0 .. p0 + BLOCK_P - 1`` of level ``lvl`` (height
     ``h``, width ``w``, first row ``start`` in S: scalars) of the program's queries.
 
-    Returns the [BQ, BP] sample indices, their mask, their attention weights (compute dtype),
-    the fractional position (fx, fy), the row in S of the top-left corner, one in-bounds mask
+    ``loc_ptr`` and ``attn_ptr`` point at the program's first (b, q, m) row and ``lrow``
+    [BQ] holds each query's row relative to it (``(q - q_first) * M``).
+
+    Returns the [BQ, BP] sample offsets (from those pointers), their mask, their attention
+    weights (compute dtype), the fractional position (fx, fy), the row in S of the top-left corner, one in-bounds mask
     per corner (y0x0, y0x1, y1x0, y1x1) and-ed with the sample mask, and the four bilinear
     weights. A corner outside its level is never read (its masked load gives 0); its weight
     is left as is, so a NaN or infinite location gives NaN, as in the reference.
     """
     p = p0 + tl.arange(0, BLOCK_P)
     valid = q_mask[:, None] & (p < P)[None, :]
-    sample = bqm[:, None] * LP + (lvl * P + p)[None, :]  # [BQ, BP] int64 sample index
+    sample = lrow[:, None] * LP + (lvl * P + p)[None, :]  # [BQ, BP] offset from the first row
     # locations and weights are read once: keep them from evicting value rows out of L2
     a = tl.load(attn_ptr + sample, mask=valid, other=0.0, eviction_policy="evict_first").to(cdt)
-    x = tl.load(loc_ptr + 2 * sample, mask=valid, other=0.0, eviction_policy="evict_first")
-    y = tl.load(loc_ptr + 2 * sample + 1, mask=valid, other=0.0, eviction_policy="evict_first")
+    xy_offsets = 2 * sample[:, :, None] + tl.arange(0, 2)[None, None, :]  # one 8-byte (x, y) load
+    xy = tl.load(loc_ptr + xy_offsets, mask=valid[:, :, None], other=0.0, eviction_policy="evict_first")
+    x, y = tl.split(xy)
     x = x.to(cdt)
     y = y.to(cdt)
     wf = w.to(cdt)
@@ -176,7 +183,7 @@ def _ms_deform_attn_fwd_kernel(
     USE_INT64: tl.constexpr,
     IS_F64: tl.constexpr,
 ):
-    q, m, b, zero = _program_setup(n_qblocks, M, BLOCK_Q, USE_INT64, IS_F64, BLOCK_D)
+    q, m, b, zero, first = _program_setup(n_qblocks, Q, M, BLOCK_Q, USE_INT64, IS_F64, BLOCK_D)
     cdt = zero.dtype
     idt = q.dtype
     q_mask = q < Q
@@ -184,7 +191,9 @@ def _ms_deform_attn_fwd_kernel(
     d_mask = d < D
     d3 = d[None, None, :]
     d_mask3 = d_mask[None, None, :]
-    bqm = (b * Q + q) * M + m  # [BQ] int64: row of the (b, q, m) output / sample block
+    lrow = tl.arange(0, BLOCK_Q) * M  # [BQ] (b, q, m) row of each query, from the program's first
+    loc_base = loc_ptr + first * (2 * LP)
+    attn_base = attn_ptr + first * LP
     row_stride = M * D  # elements between value rows s and s + 1
     value_base = value_ptr + (b * S * M + m) * D  # row (b, 0, m)
     # the [BQ, BP, BD] products are summed over BP once, after the loop (no per-chunk
@@ -196,26 +205,31 @@ def _ms_deform_attn_fwd_kernel(
         h = tl.load(shapes_ptr + 2 * lvl).to(idt)
         w = tl.load(shapes_ptr + 2 * lvl + 1).to(idt)
         for p0 in range(0, P, BLOCK_P):
-            _, _, a, _, _, s00, m00, m01, m10, m11, w00, w01, w10, w11 = _chunk_samples(
-                loc_ptr, attn_ptr, bqm, q_mask, lvl, p0, P, LP, h, w, start, BLOCK_P, cdt, idt
+            _, _, a, fx, fy, s00, m00, m01, m10, m11, _, _, _, _ = _chunk_samples(
+                loc_base, attn_base, lrow, q_mask, lvl, p0, P, LP, h, w, start, BLOCK_P, cdt, idt
             )
+            # attention weight times the bilinear weights, in six products instead of eight
+            a0 = a * (1.0 - fy)
+            a1 = a * fy
+            w00 = (a0 * (1.0 - fx))[:, :, None]
+            w01 = (a0 * fx)[:, :, None]
+            w10 = (a1 * (1.0 - fx))[:, :, None]
+            w11 = (a1 * fx)[:, :, None]
             o00 = (s00 * row_stride)[:, :, None] + d3
             o10 = ((s00 + w) * row_stride)[:, :, None] + d3
             v00 = tl.load(value_base + o00, mask=m00[:, :, None] & d_mask3, other=0.0)
             v01 = tl.load(value_base + o00 + row_stride, mask=m01[:, :, None] & d_mask3, other=0.0)
             v10 = tl.load(value_base + o10, mask=m10[:, :, None] & d_mask3, other=0.0)
             v11 = tl.load(value_base + o10 + row_stride, mask=m11[:, :, None] & d_mask3, other=0.0)
-            acc += (
-                (a * w00)[:, :, None] * v00.to(cdt)
-                + (a * w01)[:, :, None] * v01.to(cdt)
-                + (a * w10)[:, :, None] * v10.to(cdt)
-                + (a * w11)[:, :, None] * v11.to(cdt)
-            )
+            # one fused multiply-add per corner and channel, straight into the accumulator
+            acc += w00 * v00.to(cdt)
+            acc += w01 * v01.to(cdt)
+            acc += w10 * v10.to(cdt)
+            acc += w11 * v11.to(cdt)
         start += h * w
 
-    out_offsets = bqm[:, None] * D + d[None, :]
     tl.store(
-        out_ptr + out_offsets,
+        out_ptr + first * D + (lrow[:, None] * D + d[None, :]),
         tl.sum(acc, axis=1).to(out_ptr.dtype.element_ty),
         mask=q_mask[:, None] & d_mask[None, :],
     )
@@ -248,7 +262,7 @@ def _ms_deform_attn_bwd_kernel(
     IS_F64: tl.constexpr,
     FIXED_POINT: tl.constexpr,
 ):
-    q, m, b, zero = _program_setup(n_qblocks, M, BLOCK_Q, USE_INT64, IS_F64, BLOCK_D)
+    q, m, b, zero, first = _program_setup(n_qblocks, Q, M, BLOCK_Q, USE_INT64, IS_F64, BLOCK_D)
     cdt = zero.dtype
     idt = q.dtype
     q_mask = q < Q
@@ -256,7 +270,11 @@ def _ms_deform_attn_bwd_kernel(
     d_mask = d < D
     d3 = d[None, None, :]
     d_mask3 = d_mask[None, None, :]
-    bqm = (b * Q + q) * M + m
+    lrow = tl.arange(0, BLOCK_Q) * M  # [BQ] (b, q, m) row of each query, from the program's first
+    loc_base = loc_ptr + first * (2 * LP)
+    attn_base = attn_ptr + first * LP
+    grad_loc_base = grad_loc_ptr + first * (2 * LP)
+    grad_attn_base = grad_attn_ptr + first * LP
     row_stride = M * D
     row0 = (b * S * M + m) * D
     value_base = value_ptr + row0
@@ -265,7 +283,7 @@ def _ms_deform_attn_bwd_kernel(
         scale = tl.load(scale_ptr)
 
     g = tl.load(
-        grad_out_ptr + bqm[:, None] * D + d[None, :],
+        grad_out_ptr + first * D + (lrow[:, None] * D + d[None, :]),
         mask=q_mask[:, None] & d_mask[None, :],
         other=0.0,
         eviction_policy="evict_first",
@@ -278,7 +296,7 @@ def _ms_deform_attn_bwd_kernel(
         w = tl.load(shapes_ptr + 2 * lvl + 1).to(idt)
         for p0 in range(0, P, BLOCK_P):
             sample, valid, a, fx, fy, s00, m00, m01, m10, m11, w00, w01, w10, w11 = _chunk_samples(
-                loc_ptr, attn_ptr, bqm, q_mask, lvl, p0, P, LP, h, w, start, BLOCK_P, cdt, idt
+                loc_base, attn_base, lrow, q_mask, lvl, p0, P, LP, h, w, start, BLOCK_P, cdt, idt
             )
             o00 = (s00 * row_stride)[:, :, None] + d3
             o01 = o00 + row_stride
@@ -301,10 +319,10 @@ def _ms_deform_attn_bwd_kernel(
             # d sample / d px = (1-fy)(v01 - v00) + fy (v11 - v10), d px / d x = W; same for y
             grad_x = a * w.to(cdt) * ((1.0 - fy) * (d01 - d00) + fy * (d11 - d10))
             grad_y = a * h.to(cdt) * ((1.0 - fx) * (d10 - d00) + fx * (d11 - d01))
-            tl.store(grad_attn_ptr + sample, grad_a.to(grad_attn_ptr.dtype.element_ty), mask=valid)
-            tl.store(grad_loc_ptr + 2 * sample, grad_x.to(grad_loc_ptr.dtype.element_ty), mask=valid)
+            tl.store(grad_attn_base + sample, grad_a.to(grad_attn_ptr.dtype.element_ty), mask=valid)
+            tl.store(grad_loc_base + 2 * sample, grad_x.to(grad_loc_ptr.dtype.element_ty), mask=valid)
             tl.store(
-                grad_loc_ptr + 2 * sample + 1, grad_y.to(grad_loc_ptr.dtype.element_ty), mask=valid
+                grad_loc_base + 2 * sample + 1, grad_y.to(grad_loc_ptr.dtype.element_ty), mask=valid
             )
             # grad_value[corner row] += a * w_corner * grad_out row
             c00 = (a * w00)[:, :, None] * g3
