@@ -55,6 +55,15 @@ def _check_integer_tensor(name: str, t: torch.Tensor) -> None:
 
 def _shapes_from_sequence(spatial_shapes: Sequence[Sequence[int]]) -> tuple[tuple[int, int], ...]:
     """Validate a list of (H, W) pairs and return it as a tuple of int pairs."""
+    # fast path (every call with a list): lists/tuples of two positive Python ints
+    try:
+        pairs = tuple((h, w) for h, w in spatial_shapes)
+    except (TypeError, ValueError):
+        pairs = None
+    if pairs and all(type(h) is int and type(w) is int and h > 0 and w > 0 for h, w in pairs) and all(
+        type(pair) in (tuple, list) for pair in spatial_shapes
+    ):
+        return pairs
     pairs = []
     for level, pair in enumerate(spatial_shapes):
         if isinstance(pair, torch.Tensor) or not isinstance(pair, Sequence) or len(pair) != 2:
