@@ -40,6 +40,7 @@ deformable() {
     BENCH_BUDGET_S=${BENCH_BUDGET_S:-240} TAIL_LINES=80 step gpu_deformable 300 python benchmarks/gpu_deformable.py
     TAIL_LINES=20 step limits 150 python benchmarks/deformable_limits.py
     TAIL_LINES=30 step host 60 python benchmarks/deformable_host.py
+    TAIL_LINES=45 step scratch 90 python benchmarks/deformable_scratch.py
     step ncu 60 ncu --kernel-name regex:_ms_deform_attn --section SpeedOfLight --section MemoryWorkloadAnalysis \
         --section Occupancy --section LaunchStats --section WarpStateStats python benchmarks/deformable_ncu.py
 }

@@ -90,3 +90,10 @@ def test_deformable_host_times_every_step():
                          "public forward+backward"}, out
     assert all(t > 0 for t in rows.values()), rows
     assert "attnops::ms_deform_attn" in out  # the profiler table saw the op
+
+
+@pytest.mark.slow
+def test_deformable_scratch_forward_matches_the_production_forward():
+    out = dry_run("deformable_scratch.py")
+    found = re.search(r"worst relative error ([0-9.e+-]+)", out)
+    assert found and float(found.group(1)) < 1e-6, out
