@@ -10,19 +10,21 @@ holds the host back), and the GPU time of the two kernels (CUDA events):
 * ``validate``: :func:`attnops.deformable.check_ms_deform_inputs` (metadata checks);
 * ``select``: the registry's choice of implementation for the inputs;
 * ``launch forward`` / ``launch backward``: the Triton launchers called directly;
-* ``op forward``: ``torch.ops.attnops.ms_deform_attn`` under ``no_grad`` (dispatch, the
-  op's own validation, the launch);
+* ``op forward`` / ``op backward``: ``torch.ops.attnops.ms_deform_attn`` under ``no_grad``
+  (dispatch, the op's own validation, the launch), and the backward op called directly;
 * ``public forward`` / ``public forward+backward``: the whole call, and with
   ``torch.autograd.grad``.
 
 Then the top entries of a ``torch.profiler`` table of the public forward+backward (self CPU
-time). ``BENCH_DRY_RUN=1`` smoke-tests it on a CPU under the Triton interpreter (tiny
+time), and of a ``cProfile`` of it (Python functions, internal time). ``BENCH_DRY_RUN=1`` smoke-tests it on a CPU under the Triton interpreter (tiny
 shapes; the numbers mean nothing).
 """
 
 from __future__ import annotations
 
+import cProfile
 import os
+import pstats
 import sys
 import time
 
@@ -94,6 +96,7 @@ def main() -> int:
         "launch backward": lambda: kernels.ms_deform_attn_backward_triton(
             grad_out, value, shapes_t, loc, attn, deterministic=False),
         "op forward": op_forward,
+        "op backward": lambda: torch.ops.attnops.ms_deform_attn_backward(grad_out, value, shapes_t, loc, attn, False),
         "public forward": public_forward,
         "public forward+backward": public_forward_backward,
     }
@@ -114,6 +117,13 @@ def main() -> int:
         for _ in range(calls):
             public_forward_backward()
     print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
+
+    profile = cProfile.Profile()
+    profile.enable()
+    for _ in range(calls):
+        public_forward_backward()
+    profile.disable()
+    pstats.Stats(profile, stream=sys.stdout).sort_stats("tottime").print_stats(20)
     return 0
 
 

@@ -86,8 +86,8 @@ def test_deformable_prereduce_kernel_sums_like_index_add():
 def test_deformable_host_times_every_step():
     out = dry_run("deformable_host.py")
     rows = {cells[0]: float(cells[1]) for cells in table_rows(out, "| ") if cells[0] not in ("step", "---")}
-    assert set(rows) == {"validate", "select", "launch forward", "launch backward", "op forward", "public forward",
-                         "public forward+backward"}, out
+    assert set(rows) == {"validate", "select", "launch forward", "launch backward", "op forward", "op backward",
+                         "public forward", "public forward+backward"}, out
     assert all(t > 0 for t in rows.values()), rows
     assert "attnops::ms_deform_attn" in out  # the profiler table saw the op
 
