@@ -55,17 +55,16 @@ def _check_integer_tensor(name: str, t: torch.Tensor) -> None:
 
 def _shapes_from_sequence(spatial_shapes: Sequence[Sequence[int]]) -> tuple[tuple[int, int], ...]:
     """Validate a list of (H, W) pairs and return it as a tuple of int pairs."""
+    items = tuple(spatial_shapes)  # read once: the fast path and the checks see the same pairs
     # fast path (every call with a list): lists/tuples of two positive Python ints
-    try:
-        pairs = tuple((h, w) for h, w in spatial_shapes)
-    except (TypeError, ValueError):
-        pairs = None
-    if pairs and all(type(h) is int and type(w) is int and h > 0 and w > 0 for h, w in pairs) and all(
-        type(pair) in (tuple, list) for pair in spatial_shapes
+    if items and all(
+        type(pair) in (tuple, list) and len(pair) == 2 and type(pair[0]) is int and type(pair[1]) is int
+        and pair[0] > 0 and pair[1] > 0
+        for pair in items
     ):
-        return pairs
+        return tuple((h, w) for h, w in items)
     pairs = []
-    for level, pair in enumerate(spatial_shapes):
+    for level, pair in enumerate(items):
         if isinstance(pair, torch.Tensor) or not isinstance(pair, Sequence) or len(pair) != 2:
             raise ValueError(
                 f"spatial_shapes[{level}] must be an (H, W) pair of ints, got {pair!r}"
