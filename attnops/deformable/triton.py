@@ -115,10 +115,11 @@ def _chunk_samples(loc_ptr, attn_ptr, lrow, q_mask, lvl, p0, P, LP, h, w, start,
     [BQ] holds each query's row relative to it (``(q - q_first) * M``).
 
     Returns the [BQ, BP] sample offsets (from those pointers), their mask, their attention
-    weights (compute dtype), the fractional position (fx, fy), the row in S of the top-left corner, one in-bounds mask
-    per corner (y0x0, y0x1, y1x0, y1x1) and-ed with the sample mask, and the four bilinear
-    weights. A corner outside its level is never read (its masked load gives 0); its weight
-    is left as is, so a NaN or infinite location gives NaN, as in the reference.
+    weights (compute dtype), the fractional position (fx, fy), the row in S of the top-left
+    corner, one in-bounds mask per corner (y0x0, y0x1, y1x0, y1x1) and-ed with the sample
+    mask, and the four bilinear weights. A corner outside its level is never read (its masked
+    load gives 0); its weight is left as is, so a NaN or infinite location gives NaN, as in
+    the reference.
     """
     p = p0 + tl.arange(0, BLOCK_P)
     valid = q_mask[:, None] & (p < P)[None, :]
