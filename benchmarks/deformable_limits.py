@@ -56,7 +56,9 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from attnops.deformable import triton as kernels  # noqa: E402
 from attnops.deformable.triton import _chunk_samples, _program_setup  # noqa: E402
-from gpu_deformable import DEVICE, DTYPES, SHAPES, copy_bandwidth, do_bench, input_bytes, make_inputs  # noqa: E402
+from gpu_deformable import (  # noqa: E402
+    DEVICE, DTYPES, SHAPES, copy_bandwidth, do_bench, empty_cache, input_bytes, make_inputs, rel_err,
+)
 
 SHAPE_NAMES = ("ycbv-enc b8 P4", "coco-enc b2 P4", "ycbv-enc b8 P16")
 
@@ -222,49 +224,101 @@ def gathered_sum(value, table, n_queries):
     return gathered.sum((2, 3, 4)).reshape(n_queries, -1)
 
 
+def cases():
+    """(shape, dtype name, its spec, value, locations, weights) for every timed shape and
+    dtype (fp32 only in a dry run); the cache is emptied after the caller is done with each."""
+    for shape in SHAPE_NAMES:
+        spec = SHAPES[shape]
+        levels, B, Q, M, D, P, kind = spec
+        for dtype_name in ("fp32", "bf16") if not DRY_RUN else ("fp32",):
+            yield shape, dtype_name, spec, *make_inputs(levels, B, Q, M, D, P, kind, DTYPES[dtype_name])
+            empty_cache()
+
+
 def forward_limits(copy_bw) -> None:
     print("| kernel | shape | dtype | blocking | forward ms | gathers only ms | gathers, L1 hits ms | forward floor ms | "
           "gathers floor ms | corners in bounds | probe rel err |")
     print("|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|")
-    for shape in SHAPE_NAMES:
-        levels, B, Q, M, D, P, kind = SHAPES[shape]
-        for dtype_name in ("fp32", "bf16") if not DRY_RUN else ("fp32",):
-            value, loc, attn = make_inputs(levels, B, Q, M, D, P, kind, DTYPES[dtype_name])
-            Qn, L, S = loc.shape[1], len(levels), value.shape[1]
-            shapes_t = torch.tensor(levels, device=DEVICE)
-            cfg = kernels.forward_config(Qn, P, D, value.dtype)
-            n_qblocks = triton.cdiv(Qn, cfg.block_q)
-            out = torch.empty(B, Qn, M * D, device=DEVICE, dtype=value.dtype)
-            table = corner_row_table(levels, loc)
-            # every corner on the query's own row: the rows are on the SM after the first read
-            own_rows = (torch.arange(Qn, device=DEVICE, dtype=torch.int32) % S).view(1, Qn, 1, 1, 1, 1)
-            own_table = own_rows.expand(B, Qn, M, L, P, 4).contiguous()
+    for shape, dtype_name, (levels, B, _, M, D, P, _), value, loc, attn in cases():
+        Qn, L, S = loc.shape[1], len(levels), value.shape[1]
+        shapes_t = torch.tensor(levels, device=DEVICE)
+        cfg = kernels.forward_config(Qn, P, D, value.dtype)
+        n_qblocks = triton.cdiv(Qn, cfg.block_q)
+        out = torch.empty(B, Qn, M * D, device=DEVICE, dtype=value.dtype)
+        table = corner_row_table(levels, loc)
+        # every corner on the query's own row: the rows are on the SM after the first read
+        own_rows = (torch.arange(Qn, device=DEVICE, dtype=torch.int32) % S).view(1, Qn, 1, 1, 1, 1)
+        own_table = own_rows.expand(B, Qn, M, L, P, 4).contiguous()
 
-            def forward():
-                kernels.ms_deform_attn_forward_triton(value, shapes_t, loc, attn, out=out)
+        def forward():
+            kernels.ms_deform_attn_forward_triton(value, shapes_t, loc, attn, out=out)
 
-            def gathers(rows):
-                return lambda: _gather_only_kernel[(n_qblocks * M * B,)](
-                    value, rows, out, S, Qn, M, L, P, L * P, n_qblocks, D=D, BLOCK_Q=cfg.block_q,
-                    BLOCK_P=cfg.block_p, BLOCK_D=triton.next_power_of_2(D), num_warps=cfg.num_warps)
+        def gathers(rows):
+            return lambda: _gather_only_kernel[(n_qblocks * M * B,)](
+                value, rows, out, S, Qn, M, L, P, L * P, n_qblocks, D=D, BLOCK_Q=cfg.block_q,
+                BLOCK_P=cfg.block_p, BLOCK_D=triton.next_power_of_2(D), num_warps=cfg.num_warps)
 
-            n_check = min(Qn, 256)
-            err = 0.0
-            for rows in (table, own_table):  # each probe must read exactly the rows it claims
-                out.fill_(float("nan"))
-                gathers(rows)()
-                want = gathered_sum(value, rows, n_check)
-                got = out[0, :n_check].double()
-                err = max(err, ((got - want).norm() / want.norm()).item())
-            times = [do_bench(fn) for fn in (forward, gathers(table), gathers(own_table))]
-            floors = [input_bytes(value, loc, attn) / copy_bw * 1e3,
-                      sum(t.numel() * t.element_size() for t in (value, table, out)) / copy_bw * 1e3]
-            in_bounds = (table >= 0).float().mean().item()
-            print(f"| forward | {shape} | {dtype_name} | {cfg.block_q}x{cfg.block_p}, {cfg.num_warps} warps | "
-                  + " | ".join(f"{t:.3f}" for t in times + floors) + f" | {in_bounds:.1%} | {err:.1e} |", flush=True)
-            del value, loc, attn, out, table, own_table
-            if torch.cuda.is_available():
-                torch.cuda.empty_cache()
+        n_check = min(Qn, 256)
+        err = 0.0
+        for rows in (table, own_table):  # each probe must read exactly the rows it claims
+            out.fill_(float("nan"))
+            gathers(rows)()
+            want = gathered_sum(value, rows, n_check)
+            got = out[0, :n_check].double()
+            err = max(err, rel_err(got, want))
+        times = [do_bench(fn) for fn in (forward, gathers(table), gathers(own_table))]
+        floors = [input_bytes(value, loc, attn) / copy_bw * 1e3,
+                  sum(t.numel() * t.element_size() for t in (value, table, out)) / copy_bw * 1e3]
+        in_bounds = (table >= 0).float().mean().item()
+        print(f"| forward | {shape} | {dtype_name} | {cfg.block_q}x{cfg.block_p}, {cfg.num_warps} warps | "
+              + " | ".join(f"{t:.3f}" for t in times + floors) + f" | {in_bounds:.1%} | {err:.1e} |", flush=True)
+        del value, loc, attn, out, table, own_table
+
+
+def backward_limits() -> None:
+    print("| shape | dtype | backward ms | scatter only ms | distinct rows only ms | dense atomics ms | dense stores ms | "
+          "row updates | distinct per chunk | probe grad_value rel err |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for shape, dtype_name, (levels, B, _, M, D, P, _), value, loc, attn in cases():
+        Qn, L, S = loc.shape[1], len(levels), value.shape[1]
+        grad_out = torch.randn(B, Qn, M * D, device=DEVICE).to(value.dtype)
+        shapes_t = torch.tensor(levels, device=DEVICE)
+        cfg = kernels.backward_config(Qn, P, D)
+        n_qblocks = triton.cdiv(Qn, cfg.block_q)
+        acc = torch.zeros(value.shape, device=DEVICE, dtype=torch.float32)
+
+        def backward():
+            kernels.ms_deform_attn_backward_triton(grad_out, value, shapes_t, loc, attn, deterministic=False)
+
+        total, distinct, first = corner_rows(corner_row_table(levels, loc), cfg.block_q, cfg.block_p)
+        keep = first.to(torch.uint8)
+
+        def scatter_only(has_keep=False):
+            _scatter_only_kernel[(n_qblocks * M * B,)](
+                shapes_t, loc, attn, grad_out, acc, keep, S, Qn, M, L, P, L * P, n_qblocks,
+                D=D, BLOCK_Q=cfg.block_q, BLOCK_P=cfg.block_p, BLOCK_D=triton.next_power_of_2(D),
+                HAS_KEEP=has_keep, num_warps=cfg.num_warps,
+            )
+
+        n_updates = total  # the in-bounds corner-row updates the backward makes
+        block_r = 4096 // D
+        dense_rows = 2**17 if not DRY_RUN else 2**4  # 16 MB of float32 rows at D=32: stays in L2
+        dense_buf = torch.zeros(dense_rows, D, device=DEVICE)
+
+        def dense(atomic):
+            return lambda: _dense_rows_kernel[(triton.cdiv(n_updates, block_r),)](
+                dense_buf, n_updates, ROWS=dense_rows, D=D, BLOCK_R=block_r, ATOMIC=atomic, num_warps=4)
+
+        # the probe must do the production kernel's atomics: same grad_value
+        scatter_only()
+        want = kernels.ms_deform_attn_backward_triton(grad_out, value, shapes_t, loc, attn, deterministic=False)[0]
+        probe_err = rel_err(acc, want)
+        times = [do_bench(fn) for fn in (backward, scatter_only, lambda: scatter_only(True), dense(True),
+                                         dense(False))]
+        print(f"| {shape} | {dtype_name} | " + " | ".join(f"{t:.3f}" for t in times)
+              + f" | {total} | {distinct / max(total, 1):.1%} | {probe_err:.1e} |", flush=True)
+        del value, loc, attn, grad_out, acc, dense_buf
+    print(f"backward blocking: {kernels.backward_config(6380, 4, 32)} (ycbv P4); dense rows: {4096 // 32} per program")
 
 
 def main() -> int:
@@ -278,58 +332,6 @@ def main() -> int:
     print()
     backward_limits()
     return 0
-
-
-def backward_limits() -> None:
-    print("| shape | dtype | backward ms | scatter only ms | distinct rows only ms | dense atomics ms | dense stores ms | "
-          "row updates | distinct per chunk | probe grad_value rel err |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
-    for shape in SHAPE_NAMES:
-        levels, B, Q, M, D, P, kind = SHAPES[shape]
-        for dtype_name in ("fp32", "bf16") if not DRY_RUN else ("fp32",):
-            value, loc, attn = make_inputs(levels, B, Q, M, D, P, kind, DTYPES[dtype_name])
-            Qn, L = loc.shape[1], len(levels)
-            S = value.shape[1]
-            grad_out = torch.randn(B, Qn, M * D, device=DEVICE).to(value.dtype)
-            shapes_t = torch.tensor(levels, device=DEVICE)
-            cfg = kernels.backward_config(Qn, P, D)
-            n_qblocks = triton.cdiv(Qn, cfg.block_q)
-            acc = torch.zeros(value.shape, device=DEVICE, dtype=torch.float32)
-
-            def backward():
-                kernels.ms_deform_attn_backward_triton(grad_out, value, shapes_t, loc, attn, deterministic=False)
-
-            total, distinct, first = corner_rows(corner_row_table(levels, loc), cfg.block_q, cfg.block_p)
-            keep = first.to(torch.uint8)
-
-            def scatter_only(has_keep=False):
-                _scatter_only_kernel[(n_qblocks * M * B,)](
-                    shapes_t, loc, attn, grad_out, acc, keep, S, Qn, M, L, P, L * P, n_qblocks,
-                    D=D, BLOCK_Q=cfg.block_q, BLOCK_P=cfg.block_p, BLOCK_D=triton.next_power_of_2(D),
-                    HAS_KEEP=has_keep, num_warps=cfg.num_warps,
-                )
-
-            n_updates = total  # the in-bounds corner-row updates the backward makes
-            block_r = 4096 // D
-            dense_rows = 2**17 if not DRY_RUN else 2**4  # 16 MB of float32 rows at D=32: stays in L2
-            dense_buf = torch.zeros(dense_rows, D, device=DEVICE)
-
-            def dense(atomic):
-                return lambda: _dense_rows_kernel[(triton.cdiv(n_updates, block_r),)](
-                    dense_buf, n_updates, ROWS=dense_rows, D=D, BLOCK_R=block_r, ATOMIC=atomic, num_warps=4)
-
-            # the probe must do the production kernel's atomics: same grad_value
-            scatter_only()
-            want = kernels.ms_deform_attn_backward_triton(grad_out, value, shapes_t, loc, attn, deterministic=False)[0]
-            probe_err = ((acc - want.float()).norm() / want.float().norm()).item()
-            times = [do_bench(fn) for fn in (backward, scatter_only, lambda: scatter_only(True), dense(True),
-                                             dense(False))]
-            print(f"| {shape} | {dtype_name} | " + " | ".join(f"{t:.3f}" for t in times)
-                  + f" | {total} | {distinct / max(total, 1):.1%} | {probe_err:.1e} |", flush=True)
-            del value, loc, attn, grad_out, acc, dense_buf
-            if torch.cuda.is_available():
-                torch.cuda.empty_cache()
-    print(f"backward blocking: {kernels.backward_config(6380, 4, 32)} (ycbv P4); dense rows: {4096 // 32} per program")
 
 
 if __name__ == "__main__":

@@ -32,7 +32,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from attnops.deformable import triton as kernels  # noqa: E402
 from attnops.deformable.triton import _SIZES  # noqa: E402
-from gpu_deformable import DEVICE, DTYPES, SHAPES, do_bench, make_inputs  # noqa: E402
+from gpu_deformable import DEVICE, DTYPES, SHAPES, do_bench, make_inputs, rel_err  # noqa: E402
 
 
 @triton.jit(do_not_specialize=_SIZES + ["n_tiles"])
@@ -155,10 +155,6 @@ def forward_scratch(value, shapes, loc, attn, block_q=16, block_p=2, num_warps=4
                                       D=D, BLOCK_Q=block_q, BLOCK_P=block_p, BLOCK_D=triton.next_power_of_2(D),
                                       LP_POW2=lpp, num_warps=num_warps)
     return out
-
-
-def rel_err(x, ref):
-    return ((x.double() - ref.double()).norm() / ref.double().norm()).item()
 
 
 def main() -> int:

@@ -38,15 +38,11 @@ def test_gpu_deformable_dry_run_checks_every_variant():
 @pytest.mark.slow
 def test_deformable_limits_probes_do_the_production_work():
     out = dry_run("deformable_limits.py")
-    rows = table_rows(out, "| ycbv", "| coco")
-    assert len(rows) == 3, out
-    for cells in rows:
-        assert float(cells[-1]) < 1e-6, cells  # the scatter-only probe's grad_value = the kernel's
-        assert 0 < float(cells[-2].rstrip("%")) <= 100, cells
-    forward_rows = table_rows(out, "| forward")
-    assert len(forward_rows) == 3, out
-    for cells in forward_rows:
-        assert float(cells[-1]) < 1e-6, cells  # the gather probes read the rows of their tables
+    backward_rows, forward_rows = table_rows(out, "| ycbv", "| coco"), table_rows(out, "| forward")
+    assert len(backward_rows) == 3 and len(forward_rows) == 3, out
+    for cells in backward_rows + forward_rows:
+        # the scatter-only probe's grad_value is the kernel's; the gather probes read their tables' rows
+        assert float(cells[-1]) < 1e-6, cells
         assert 0 < float(cells[-2].rstrip("%")) <= 100, cells
 
 
