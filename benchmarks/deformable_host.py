@@ -32,8 +32,6 @@ DRY_RUN = os.environ.get("BENCH_DRY_RUN") == "1"
 if DRY_RUN:
     os.environ["TRITON_INTERPRET"] = "1"
 
-os.environ.pop("BENCH_SHAPES", None)  # gpu_deformable's shape filter: this script times its own shape
-
 import torch  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))

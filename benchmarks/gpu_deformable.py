@@ -66,11 +66,12 @@ SHAPES = {
     "ycbv-dec b8 Q60": (YCBV, 8, 60, 8, 32, 4, "decoder"),
     "ycbv-enc b8 P4 uniform": (YCBV, 8, None, 8, 32, 4, "uniform"),
 }
-if os.environ.get("BENCH_SHAPES"):  # a comma-separated subset of the timed shapes
-    _unknown = sorted(set(os.environ["BENCH_SHAPES"].split(",")) - set(SHAPES))
-    if _unknown:
-        raise ValueError(f"BENCH_SHAPES names shapes of {sorted(SHAPES)}, got unknown {_unknown}")
-    SHAPES = {name: SHAPES[name] for name in os.environ["BENCH_SHAPES"].split(",")}
+# the shapes this script times (BENCH_SHAPES: a comma-separated subset); SHAPES itself stays
+# whole, for the scripts that import it and time shapes of their own
+TIMED_SHAPES = os.environ["BENCH_SHAPES"].split(",") if os.environ.get("BENCH_SHAPES") else list(SHAPES)
+_unknown = sorted(set(TIMED_SHAPES) - set(SHAPES))
+if _unknown:
+    raise ValueError(f"BENCH_SHAPES names shapes of {sorted(SHAPES)}, got unknown {_unknown}")
 SWEEP = os.environ.get("BENCH_SWEEP", "1") == "1"
 if DRY_RUN:
     DTYPES = {"fp32": torch.float32}
@@ -460,7 +461,7 @@ def main():
             guarded(f"check {label} {dtype_name}", check_case, label, *spec, dtype_name, impls)
     guarded("determinism", determinism_check)
 
-    for shape_name in SHAPES:
+    for shape_name in TIMED_SHAPES:
         for dtype_name in DTYPES:
             for impl in impls:
                 if shape_name.endswith("uniform") and impl in ("reference", "torch"):
@@ -473,7 +474,7 @@ def main():
               ("ycbv-enc b8 P16", "bf16", False), ("ycbv-enc b8 P16", "fp32", False),
               ("coco-enc b2 P4", "fp32", False), ("coco-enc b2 P4", "bf16", False)]
     for shape_name, dtype_name, with_backward in sweeps:
-        if dtype_name not in DTYPES or shape_name not in SHAPES or not SWEEP:
+        if dtype_name not in DTYPES or shape_name not in TIMED_SHAPES or not SWEEP:
             continue
         if time.time() - T0 > BUDGET_S:
             log("time budget reached: sweep cut short")
