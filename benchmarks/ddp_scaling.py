@@ -33,7 +33,7 @@ ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
 
 import posehead  # noqa: E402
-from posehead.cli import positive_float, positive_int  # noqa: E402
+from posehead.cli import non_negative_int, positive_float, positive_int  # noqa: E402
 MULTICAST_OFF = {"NCCL_NVLS_ENABLE": "0", "TORCH_SYMM_MEM_DISABLE_MULTICAST": "1", "NVSHMEM_DISABLE_NVLS": "1"}
 
 
@@ -222,7 +222,7 @@ def main(argv=None) -> int:
     p.add_argument("--preset", default="model_b", choices=posehead.list_presets())
     p.add_argument("--per-gpu-batch", type=positive_int, default=16)
     p.add_argument("--steps", type=positive_int, default=120)
-    p.add_argument("--warmup-steps", type=int, default=20)
+    p.add_argument("--warmup-steps", type=non_negative_int, default=20)
     p.add_argument("--image-size", default="240x320")
     p.add_argument("--eval-images", type=positive_int, default=8)
     p.add_argument("--amp", default="bf16", choices=["auto", "bf16", "fp16", "off"])
