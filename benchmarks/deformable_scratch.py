@@ -139,6 +139,9 @@ def _fwd_scratch_kernel(value_ptr, shapes_ptr, loc_ptr, attn_ptr, out_ptr, wscr_
 
 def forward_scratch(value, shapes, loc, attn, block_q=16, block_p=2, num_warps=4, programs=None):
     """(B, Q, M * D) in value's dtype; ``programs`` persistent programs (default one per tile)."""
+    kernels.KernelConfig(block_q, block_p, num_warps)  # powers of two, or a ValueError saying so
+    if programs is not None and (isinstance(programs, bool) or not isinstance(programs, int) or programs < 1):
+        raise ValueError(f"programs must be a positive int or None, got {programs!r}")
     B, S, M, D = value.shape
     Q, L, P = loc.shape[1], loc.shape[3], loc.shape[4]
     LP = L * P
