@@ -103,7 +103,7 @@ class ShapeSpec:
         return int(self.batch.get(device, self.batch.get("default", 1)))
 
 
-_YCBV_LEVELS = ((60, 80), (30, 40), (15, 20), (8, 10))  # 640x480 at strides 8, 16, 32, 64
+YCBV_LEVELS = ((60, 80), (30, 40), (15, 20), (8, 10))  # 640x480 at strides 8, 16, 32, 64
 _COCO_LEVELS = ((100, 167), (50, 84), (25, 42), (13, 21))  # ~800x1333 at strides 8..64
 _CPU1_GPU8 = {"cpu": 1, "cuda": 8, "default": 1}
 
@@ -131,13 +131,13 @@ SHAPES: dict[str, dict[str, ShapeSpec]] = {
     "deformable": {
         "small": ShapeSpec("deformable", "small", dict(levels=((8, 8), (4, 4)), Q=None, heads=4, d=16, points=4),
                            {"default": 2}, "2 levels (8x8, 4x4), S=Q=80, 4 heads x 16, 4 points"),
-        "ycbv": ShapeSpec("deformable", "ycbv", dict(levels=_YCBV_LEVELS, Q=None, heads=8, d=32, points=4),
+        "ycbv": ShapeSpec("deformable", "ycbv", dict(levels=YCBV_LEVELS, Q=None, heads=8, d=32, points=4),
                           _CPU1_GPU8, "= ycbv-enc"),
-        "ycbv-enc": ShapeSpec("deformable", "ycbv-enc", dict(levels=_YCBV_LEVELS, Q=None, heads=8, d=32, points=4),
+        "ycbv-enc": ShapeSpec("deformable", "ycbv-enc", dict(levels=YCBV_LEVELS, Q=None, heads=8, d=32, points=4),
                               _CPU1_GPU8, "YCB-V encoder: 640x480 at strides 8-64, S=Q=6380, 8 heads x 32, 4 levels x 4 points"),
         "coco-enc": ShapeSpec("deformable", "coco-enc", dict(levels=_COCO_LEVELS, Q=None, heads=8, d=32, points=4),
                               {"default": 2}, "COCO encoder: ~1333x800 at strides 8-64, S=Q=22223, 8 heads x 32"),
-        "dec": ShapeSpec("deformable", "dec", dict(levels=_YCBV_LEVELS, Q=60, heads=8, d=32, points=4),
+        "dec": ShapeSpec("deformable", "dec", dict(levels=YCBV_LEVELS, Q=60, heads=8, d=32, points=4),
                          {"default": 8}, "decoder cross-attention: 60 queries over the YCB-V encoder memory"),
     },
 }
