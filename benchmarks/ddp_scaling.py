@@ -3,7 +3,7 @@
 Each measurement is a real ``torchrun --standalone --nproc_per_node=N -m posehead train`` run
 on the embedded synthetic benchmark (NCCL on GPUs, gloo on CPU), with NVLink multicast off::
 
-    python benchmarks/ddp_scaling.py --gpus 1 --gpus 2 --gpus 8 --loss-check --kill-resume
+    python -m benchmarks.ddp_scaling --gpus 1 --gpus 2 --gpus 8 --loss-check --kill-resume
 
 * **scaling**: images/s for each process count at the same per-process batch, from the
   training log (``elapsed_s`` is synchronised over ranks and excludes evaluation), over the
@@ -29,11 +29,13 @@ import subprocess
 import sys
 import time
 
-ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
-sys.path.insert(0, ROOT)
+import posehead
 
-import posehead  # noqa: E402
-from posehead.cli import non_negative_int, positive_float, positive_int  # noqa: E402
+from .common import non_negative_int, positive_float, positive_int
+
+# the repository root: the training runs start there, with it first on their PYTHONPATH, so
+# they train this checkout's posehead
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MULTICAST_OFF = {"NCCL_NVLS_ENABLE": "0", "TORCH_SYMM_MEM_DISABLE_MULTICAST": "1", "NVSHMEM_DISABLE_NVLS": "1"}
 
 

@@ -8,9 +8,9 @@ samples around its own pixel, a few pixels out) or, with ``--locations uniform``
 Both implementations are timed in one process and interleaved (one reference run, one torch
 run, ...), so a change in machine load hits both alike; the ratio is of the medians::
 
-    python benchmarks/deformable_cpu.py                 # 2 threads, points 4 and 16
-    python benchmarks/deformable_cpu.py --threads 1 --points 4 --rounds 5
-    python benchmarks/deformable_cpu.py --repeat 3    # each timed warm, after a run of itself
+    python -m benchmarks.deformable_cpu                  # 2 threads, points 4 and 16
+    python -m benchmarks.deformable_cpu --threads 1 --points 4 --rounds 5
+    python -m benchmarks.deformable_cpu --repeat 3       # each timed warm, after a run of itself
 """
 
 from __future__ import annotations
@@ -21,33 +21,9 @@ import time
 
 import torch
 
-from attnops.deformable import ms_deform_attn
 from attnops.timing import environment
 
-YCBV_ENC = [(60, 80), (30, 40), (15, 20), (8, 10)]
-
-
-def make_inputs(points: int, locations: str, batch: int = 1, heads: int = 8, head_dim: int = 32, seed: int = 0):
-    g = torch.Generator().manual_seed(seed)
-    shapes = torch.tensor(YCBV_ENC)
-    L = len(YCBV_ENC)
-    S = sum(h * w for h, w in YCBV_ENC)
-    value = torch.randn(batch, S, heads, head_dim, generator=g)
-    if locations == "uniform":
-        loc = torch.rand(batch, S, heads, L, points, 2, generator=g)
-    else:
-        # each query's reference point is its own pixel centre; points spread a few pixels
-        centres = torch.cat(
-            [
-                torch.stack(torch.meshgrid((torch.arange(w) + 0.5) / w, (torch.arange(h) + 0.5) / h, indexing="xy"), -1).view(-1, 2)
-                for h, w in YCBV_ENC
-            ]
-        )  # (S, 2) as (x, y)
-        wh = shapes.flip(-1).float().view(1, 1, 1, L, 1, 2)
-        loc = centres.view(1, S, 1, 1, 1, 2) + 2.0 * torch.randn(batch, S, heads, L, points, 2, generator=g) / wh
-    weights = torch.rand(batch, S, heads, L, points, generator=g).softmax(-1)
-    starts = torch.cat([torch.zeros(1, dtype=torch.long), (shapes[:, 0] * shapes[:, 1]).cumsum(0)[:-1]])
-    return value, shapes, starts, loc, weights
+from .common import YCBV_LEVELS, deformable_calls, encoder_inputs, positive_int
 
 
 def interleaved_medians(calls: dict, rounds: int, warmup: int = 1, repeat: int = 1) -> dict:
@@ -74,11 +50,11 @@ def interleaved_medians(calls: dict, rounds: int, warmup: int = 1, repeat: int =
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--points", type=int, nargs="+", default=[4, 16])
-    parser.add_argument("--rounds", type=int, default=7)
+    parser.add_argument("--threads", type=positive_int, default=2)
+    parser.add_argument("--points", type=positive_int, nargs="+", default=[4, 16])
+    parser.add_argument("--rounds", type=positive_int, default=7)
     parser.add_argument("--locations", choices=["encoder", "uniform"], default="encoder")
-    parser.add_argument("--repeat", type=int, default=1,
+    parser.add_argument("--repeat", type=positive_int, default=1,
                         help="runs of each implementation back to back per round, the first dropped "
                              "(default 1: strictly alternating, 'cold')")
     parser.add_argument("--profile", action="store_true", help="also print torch.profiler's op table for 'torch'")
@@ -93,27 +69,10 @@ def main(argv: list[str] | None = None) -> None:
     )
     print(f"{'points':>6} {'pass':<17} {'reference ms':>12} {'torch ms':>9} {'torch/ref':>9} {'speed-up':>8}")
     for points in args.points:
-        value, shapes, starts, loc, weights = make_inputs(points, args.locations)
-
-        def forward(impl):
-            def run():
-                with torch.no_grad():
-                    return ms_deform_attn(value, shapes, starts, loc, weights, impl=impl)
-
-            return run
-
-        leaves = [t.clone().requires_grad_() for t in (value, loc, weights)]
-        grad_out = torch.randn(value.shape[0], loc.shape[1], value.shape[2] * value.shape[3])
-
-        def forward_backward(impl):
-            def run():
-                out = ms_deform_attn(leaves[0], shapes, starts, leaves[1], leaves[2], impl=impl)
-                return torch.autograd.grad(out, leaves, grad_out)
-
-            return run
-
-        for label, make in (("forward", forward), ("forward+backward", forward_backward)):
-            med = interleaved_medians({impl: make(impl) for impl in ("reference", "torch")}, args.rounds,
+        inputs = encoder_inputs(YCBV_LEVELS, heads=8, head_dim=32, points=points, locations=args.locations)
+        calls = {impl: deformable_calls(*inputs, impl) for impl in ("reference", "torch")}
+        for pass_, label in enumerate(("forward", "forward+backward")):
+            med = interleaved_medians({impl: pair[pass_] for impl, pair in calls.items()}, args.rounds,
                                       repeat=args.repeat)
             ratio = med["torch"] / med["reference"]
             print(
@@ -124,7 +83,7 @@ def main(argv: list[str] | None = None) -> None:
                 from torch.profiler import profile
 
                 with profile() as prof:
-                    make("torch")()
+                    calls["torch"][pass_]()
                 print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
 
 

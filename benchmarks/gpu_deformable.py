@@ -1,7 +1,7 @@
 """Deformable attention on one GPU: correctness of every variant, then timings.
 
-Run on the GPU machine: ``python benchmarks/gpu_deformable.py`` (about 5 minutes on an
-H100). Steps, each variant guarded (a failure is printed and the rest goes on):
+Run on the GPU machine, from the repository root: ``python -m benchmarks.gpu_deformable``
+(about 5 minutes on an H100). Steps, each variant guarded (a failure is printed and the rest goes on):
 
 1. measured device-to-device copy bandwidth (the DRAM roofline used below);
 2. correctness: every implementation x dtype, forward and the three gradients against the
@@ -15,7 +15,10 @@ H100). Steps, each variant guarded (a failure is printed and the rest goes on):
    bandwidth);
 4. a sweep of Triton blockings (queries x points per program, warps).
 
-``BENCH_SHAPES=name,name`` times a subset of the shapes; ``BENCH_SWEEP=0`` skips the sweep.
+``BENCH_SHAPES=name,name`` times a subset of the shapes; ``BENCH_SWEEP=0`` skips the sweep;
+``BENCH_BUDGET_S`` (default 420) is the time after which optional work (the sweep, the slow
+implementations' timings) is skipped; ``BENCH_DRY_RUN=1`` smoke-tests the script on a CPU.
+The level tables are ``attnops.bench``'s (the ``ycbv-enc`` and ``coco-enc`` shapes).
 
 Sampling locations are encoder-like (each query a pixel, its points a few pixels around
 it, as a trained Deformable DETR's are), plus one uniform-random case for contrast. The
@@ -38,17 +41,16 @@ DRY_RUN = os.environ.get("BENCH_DRY_RUN") == "1"
 if DRY_RUN:
     os.environ["TRITON_INTERPRET"] = "1"
 
+# the imports below come after TRITON_INTERPRET is set: Triton reads it as the kernels are defined
 import torch  # noqa: E402
-
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-
 import triton  # noqa: E402
 from triton.testing import do_bench as _triton_do_bench  # noqa: E402
 
 import attnops  # noqa: E402
-from attnops.deformable import op  # noqa: E402,F401
 from attnops.deformable import triton as kernels  # noqa: E402
 from attnops.deformable.reference import ms_deform_attn_reference, near_bilinear_kink  # noqa: E402
+
+from .common import COCO_LEVELS, YCBV_LEVELS, pixel_centres, rel_err  # noqa: E402
 
 DEVICE = "cpu" if DRY_RUN else "cuda"
 T0 = time.time()
@@ -56,8 +58,7 @@ BUDGET_S = float(os.environ.get("BENCH_BUDGET_S", 7 * 60))  # stop optional work
 F64 = torch.float64
 DTYPES = {"fp32": torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16}
 REL_TOL = {"fp32": 1e-5, "fp16": 2e-3, "bf16": 1e-2}
-YCBV = [(60, 80), (30, 40), (15, 20), (8, 10)]
-COCO = [(100, 167), (50, 84), (25, 42), (13, 21)]
+YCBV, COCO = YCBV_LEVELS, COCO_LEVELS
 SHAPES = {
     # name: (levels, batch, queries (None = one per pixel), heads, head dim, points, locations)
     "ycbv-enc b8 P4": (YCBV, 8, None, 8, 32, 4, "encoder"),
@@ -66,8 +67,7 @@ SHAPES = {
     "ycbv-dec b8 Q60": (YCBV, 8, 60, 8, 32, 4, "decoder"),
     "ycbv-enc b8 P4 uniform": (YCBV, 8, None, 8, 32, 4, "uniform"),
 }
-# the shapes this script times (BENCH_SHAPES: a comma-separated subset); SHAPES itself stays
-# whole, for the scripts that import it and time shapes of their own
+# the shapes this script times (BENCH_SHAPES: a comma-separated subset)
 TIMED_SHAPES = os.environ["BENCH_SHAPES"].split(",") if os.environ.get("BENCH_SHAPES") else list(SHAPES)
 _unknown = sorted(set(TIMED_SHAPES) - set(SHAPES))
 if _unknown:
@@ -119,13 +119,7 @@ def make_inputs(levels, B, Q, M, D, P, kind, dtype, seed=0):
     L, S = len(levels), sum(h * w for h, w in levels)
     size = torch.tensor([[w, h] for h, w in levels], device=DEVICE, dtype=torch.float32)
     if kind in ("encoder", "uniform", "uniform-wide"):
-        refs = []
-        for h, w in levels:
-            ys, xs = torch.meshgrid(
-                (torch.arange(h, device=DEVICE) + 0.5) / h, (torch.arange(w, device=DEVICE) + 0.5) / w, indexing="ij"
-            )
-            refs.append(torch.stack([xs, ys], -1).view(-1, 2))
-        ref = torch.cat(refs)
+        ref = pixel_centres(levels, DEVICE)
     else:  # decoder: learned reference points anywhere
         ref = torch.rand(Q, 2, device=DEVICE, generator=gen)
     Qn = ref.shape[0]
@@ -177,11 +171,6 @@ class deterministic_mode:
     def __exit__(self, *exc):
         torch.use_deterministic_algorithms(self.was)
         torch.utils.deterministic.fill_uninitialized_memory = self.fill
-
-
-def rel_err(x, ref):
-    x, ref = x.to(F64), ref.to(F64)
-    return ((x - ref).norm() / ref.norm().clamp_min(1e-300)).item()
 
 
 # ----------------------------------------------------------------------------- 1. bandwidth

@@ -1,4 +1,4 @@
-"""The GPU benchmark scripts, smoke-tested on a CPU (``BENCH_DRY_RUN=1``: Triton interpreter,
+"""The GPU benchmark tool, smoke-tested on a CPU (``BENCH_DRY_RUN=1``: Triton interpreter,
 tiny shapes): every code path they take on the GPU runs, and their own checks pass."""
 
 from __future__ import annotations
@@ -11,19 +11,21 @@ from pathlib import Path
 
 import pytest
 
-HERE = Path(__file__).resolve().parent
+ROOT = Path(__file__).resolve().parent.parent
 
 
-def dry_run(script: str) -> str:
+def dry_run(module: str) -> str:
+    """stdout of ``python -m module`` run from the repository root as a dry run."""
     env = dict(os.environ, BENCH_DRY_RUN="1", TRITON_INTERPRET="1", OUT="")
-    proc = subprocess.run([sys.executable, str(HERE / script)], env=env, capture_output=True, text=True, timeout=600)
+    proc = subprocess.run([sys.executable, "-m", module], env=env, cwd=ROOT, capture_output=True, text=True,
+                          timeout=600)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     return proc.stdout
 
 
 @pytest.mark.slow
 def test_gpu_deformable_dry_run_checks_every_variant():
-    out = dry_run("gpu_deformable.py")
+    out = dry_run("benchmarks.gpu_deformable")
     found = re.search(r"correctness: (\d+)/(\d+) variants ok", out)
     assert found, out[-2000:]
     assert found.group(1) == found.group(2) and int(found.group(2)) >= 20

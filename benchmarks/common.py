@@ -1,0 +1,103 @@
+"""What the benchmark tools and suites share: the level tables, encoder-like deformable inputs,
+the timed calls, the relative error and the argument checks.
+
+The level tables are ``attnops.bench``'s (the shapes behind ``attnops bench``), so every
+benchmark times the same YCB-V and COCO shapes. Run the tools from the repository root as
+modules (``python -m benchmarks.deformable_cpu``), so this package imports without any
+``sys.path`` edits.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+
+from attnops.bench import SHAPES, YCBV_LEVELS
+from attnops.deformable import level_start_index_from_shapes, ms_deform_attn
+
+# the tools' number arguments say what was expected and what was given, like posehead's CLI
+from posehead.cli import non_negative_int, positive_float, positive_int
+
+__all__ = [
+    "COCO_LEVELS",
+    "YCBV_LEVELS",
+    "deformable_calls",
+    "encoder_inputs",
+    "non_negative_int",
+    "pixel_centres",
+    "positive_float",
+    "positive_int",
+    "rel_err",
+]
+
+#: COCO encoder levels, ~800x1333 at strides 8..64 (``attnops bench --shape coco-enc``)
+COCO_LEVELS = SHAPES["deformable"]["coco-enc"].params["levels"]
+
+Levels = Sequence[tuple[int, int]]
+
+
+def rel_err(x: torch.Tensor, ref: torch.Tensor) -> float:
+    """Relative norm error ``|x - ref| / |ref|``, computed in float64."""
+    x, ref = x.to(torch.float64), ref.to(torch.float64)
+    return ((x - ref).norm() / ref.norm().clamp_min(1e-300)).item()
+
+
+def pixel_centres(levels: Levels, device: str | torch.device = "cpu") -> torch.Tensor:
+    """Every pixel centre of every level in [0, 1], as (x, y), level by level in row-major
+    order: the reference points of an encoder whose queries are the pixels. ``(S, 2)``."""
+    centres = []
+    for h, w in levels:
+        ys, xs = torch.meshgrid(
+            (torch.arange(h, device=device) + 0.5) / h, (torch.arange(w, device=device) + 0.5) / w, indexing="ij"
+        )
+        centres.append(torch.stack([xs, ys], -1).view(-1, 2))
+    return torch.cat(centres)
+
+
+def encoder_inputs(levels: Levels, heads: int, head_dim: int, points: int, batch: int = 1,
+                   locations: str = "encoder", seed: int = 0):
+    """CPU float32 inputs of a deformable encoder layer whose every pixel is a query.
+
+    ``locations="encoder"``: each query samples around its own pixel centre, points a few
+    pixels out (normal, sd 2 px); ``"uniform"``: anywhere in [0, 1]. Returns
+    ``value (B,S,M,D), spatial_shapes (L,2), level_start_index (L,), sampling_locations
+    (B,S,M,L,P,2), attention_weights (B,S,M,L,P)``.
+    """
+    g = torch.Generator().manual_seed(seed)
+    shapes = torch.tensor(levels)
+    L, S = len(levels), sum(h * w for h, w in levels)
+    value = torch.randn(batch, S, heads, head_dim, generator=g)
+    if locations == "uniform":
+        loc = torch.rand(batch, S, heads, L, points, 2, generator=g)
+    elif locations == "encoder":
+        wh = shapes.flip(-1).float().view(1, 1, 1, L, 1, 2)
+        jitter = 2.0 * torch.randn(batch, S, heads, L, points, 2, generator=g) / wh
+        loc = pixel_centres(levels).view(1, S, 1, 1, 1, 2) + jitter
+    else:
+        raise ValueError(f"locations must be 'encoder' or 'uniform', got {locations!r}")
+    weights = torch.rand(batch, S, heads, L, points, generator=g).softmax(-1)
+    starts = level_start_index_from_shapes(shapes, shapes.device)
+    return value, shapes, starts, loc, weights
+
+
+def deformable_calls(value, shapes, starts, loc, weights, impl: str) -> tuple[Callable, Callable]:
+    """``(forward, forward_backward)`` closures of ``ms_deform_attn(..., impl=impl)``.
+
+    ``forward`` runs under ``no_grad``; ``forward_backward`` returns the three input gradients
+    through ``torch.autograd.grad`` (nothing accumulates between runs) for a fixed random
+    output gradient, on leaf copies of ``value``, ``loc`` and ``weights``.
+    """
+    leaves = [t.detach().clone().requires_grad_() for t in (value, loc, weights)]
+    grad_out = torch.randn(value.shape[0], loc.shape[1], value.shape[2] * value.shape[3],
+                           generator=torch.Generator().manual_seed(1)).to(value)
+
+    def forward():
+        with torch.no_grad():
+            return ms_deform_attn(value, shapes, starts, loc, weights, impl=impl)
+
+    def forward_backward():
+        out = ms_deform_attn(leaves[0], shapes, starts, leaves[1], leaves[2], impl=impl)
+        return torch.autograd.grad(out, leaves, grad_out)
+
+    return forward, forward_backward
