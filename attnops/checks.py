@@ -1,16 +1,68 @@
-"""Input checks shared by every operator family.
+"""Input checks shared by every operator family, and the base of each family's Inputs.
 
 Each check reads tensor metadata only (never values, so no GPU→CPU sync) and raises
 ``ValueError`` naming the argument, what was expected and what was given.
+
+Each family validates its public call's arguments once, into one small frozen
+:class:`Inputs` object (xformers' ``Inputs.validate_inputs()``); ``select()`` reads the
+capabilities it needs from that object, and the implementation is called with its fields
+(``fn(**inputs)``) and trusts them.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import dataclasses
+from collections.abc import Iterator, Sequence
+from typing import Any
 
 import torch
 
-__all__ = ["check_floating", "check_ndim", "check_same_device", "check_shape", "check_positive_int"]
+__all__ = [
+    "Inputs",
+    "check_floating",
+    "check_ndim",
+    "check_same_device",
+    "check_shape",
+    "check_positive_int",
+]
+
+
+class Inputs:
+    """Base of a family's validated inputs: subclasses are frozen dataclasses whose fields are
+    the functional core's arguments, in its order (the first tensor decides device and dtype).
+
+    Read like a read-only mapping of argument name to value (``inputs["value"]``,
+    ``inputs.values()``, ``fn(**inputs)``), so ``select()``, implementation checks and the
+    implementations take it where they took a dict of the same names.
+    """
+
+    __slots__ = ()
+
+    def keys(self) -> tuple[str, ...]:
+        return tuple(f.name for f in dataclasses.fields(self))  # type: ignore[arg-type]
+
+    def values(self) -> tuple[Any, ...]:
+        return tuple(getattr(self, name) for name in self.keys())
+
+    def items(self) -> tuple[tuple[str, Any], ...]:
+        return tuple((name, getattr(self, name)) for name in self.keys())
+
+    def get(self, name: str, default: Any = None) -> Any:
+        return getattr(self, name) if name in self.keys() else default
+
+    def __getitem__(self, name: str) -> Any:
+        if name not in self.keys():
+            raise KeyError(name)
+        return getattr(self, name)
+
+    def __contains__(self, name: object) -> bool:
+        return name in self.keys()
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.keys())
+
+    def __len__(self) -> int:
+        return len(self.keys())
 
 
 def check_ndim(name: str, t: object, ndim: int, layout: str) -> torch.Tensor:

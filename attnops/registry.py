@@ -12,8 +12,18 @@ returns readable reasons. Dispatch is then data-driven:
 * an unknown name raises :class:`UnknownImplementationError` (a ``KeyError`` *and* a
   ``ValueError``) naming the known ones.
 
+An implementation is declared where it is defined, with the :func:`implementation`
+decorator (timm's ``@register_model``)::
+
+    @implementation("deformable", "torch", priority={"cpu": 10, "cuda": 5}, tolerances=TOLERANCES)
+    def ms_deform_attn_torch(value, spatial_shapes, level_start_index, sampling_locations,
+                             attention_weights): ...
+
+It is called with the family's validated inputs as keyword arguments (``fn(**inputs)``).
+
 Third-party packages add operators or implementations through the entry-point group
-``attnops.operators``: each entry point is a ``register(registry)`` callable. Plugins are
+``attnops.operators``: each entry point is a ``register(registry)`` callable; it declares its
+functions with ``implementation(..., registry=registry)``. Plugins are
 loaded lazily, once, on the first lookup; one that fails is reported (``attnops list``, a
 warning and :attr:`Registry.plugin_errors`), never fatal. Nothing can replace a built-in.
 """
@@ -36,6 +46,8 @@ __all__ = [
     "Registry",
     "UnknownImplementationError",
     "UnknownOperatorError",
+    "implementation",
+    "operator_module",
     "registry",
 ]
 
@@ -69,14 +81,16 @@ class Implementation:
     Attributes:
         operator: the family name this implements.
         name: short name used for ``impl=...`` (``"reference"``, ``"sdpa"``, ``"triton"``).
-        fn: the functional core; called with the operator's arguments.
+        fn: the functional core; called with the family's validated inputs as keyword
+            arguments, ``fn(**inputs)`` (it trusts them: no second validation).
         devices: device types it can run on (``"cpu"``, ``"cuda"``).
         dtypes: floating dtypes of the main input it accepts.
         priority: ``{device_type: priority}`` for ``impl="auto"``: the highest wins; a device
             that is runnable but missing here is never auto-chosen (e.g. Triton under the CPU
             interpreter).
         differentiable: whether autograd through ``fn`` is supported.
-        check: optional ``check(inputs) -> list[str]`` for further limits (shapes, options).
+        check: optional ``check(inputs) -> list[str]`` for further limits (shapes, options);
+            ``inputs`` is the family's Inputs object (or a dict of the same names).
             It must read only tensor metadata: it runs on every call.
         available: optional ``available() -> str | None``; a string says why the
             implementation cannot run on this machine at all (a missing package).
@@ -110,8 +124,9 @@ class Implementation:
     def not_supported_reasons(self, inputs: Mapping[str, Any]) -> list[str]:
         """Readable reasons why this implementation can't run ``inputs``; empty = it can.
 
-        ``inputs`` maps argument names to values; the first tensor among them decides the
-        device and dtype checked against the declared capabilities.
+        ``inputs`` maps argument names to values (a family's Inputs object or a dict); the
+        first tensor among them decides the device and dtype checked against the declared
+        capabilities.
         """
         reasons: list[str] = []
         missing = self.unavailable_reason()
@@ -336,7 +351,55 @@ class Registry:
 
 
 #: The process-wide registry the built-in operators register into.
-registry = Registry()
+registry = _BUILTIN = Registry()
+
+
+def implementation(
+    operator: str,
+    name: str,
+    *,
+    devices: tuple[str, ...] = ("cpu", "cuda"),
+    dtypes: tuple[torch.dtype, ...] = FLOAT_DTYPES,
+    priority: Mapping[str, int] | None = None,
+    differentiable: bool = True,
+    check: Callable[[Mapping[str, Any]], list[str]] | None = None,
+    available: Callable[[], str | None] | None = None,
+    tolerances: Mapping[torch.dtype, tuple[float, float]] | None = None,
+    description: str = "",
+    registry: Registry | None = None,
+) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """Declare the decorated function as implementation ``name`` of family ``operator``.
+
+    The keywords are the :class:`Implementation` fields (capabilities as data); the record
+    is added to ``registry`` (the process-wide one by default; a plugin passes the registry
+    its ``register(registry)`` receives) and the function is returned unchanged.
+    """
+    fields: dict[str, Any] = dict(devices=devices, dtypes=dtypes, priority=dict(priority or {}),
+                                  differentiable=differentiable, check=check, available=available,
+                                  description=description)
+    if tolerances is not None:
+        fields["tolerances"] = tolerances
+    target = _BUILTIN if registry is None else registry
+
+    def declare(fn: Callable[..., Any]) -> Callable[..., Any]:
+        target.register_implementation(Implementation(operator, name, fn, **fields))
+        return fn
+
+    return declare
+
+
+def operator_module(operator: str, registry: Registry | None = None) -> Callable[[type], type]:
+    """Class decorator: the ``nn.Module`` of family ``operator`` (its :attr:`Operator.module`).
+
+    The module calls the family's functional core, so it is defined after the operator is
+    registered (in ``functional.py``) and attaches itself here.
+    """
+
+    def attach(cls: type) -> type:
+        (_BUILTIN if registry is None else registry).get(operator).module = cls
+        return cls
+
+    return attach
 
 
 def register_operator(operator: Operator) -> Operator:
