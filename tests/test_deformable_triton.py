@@ -42,7 +42,7 @@ pytest.importorskip("triton")
 
 import attnops  # noqa: E402,F401
 from attnops.deformable import op  # noqa: E402
-from attnops.deformable import triton as kernels  # noqa: E402
+from attnops.deformable import triton_kernels as kernels  # noqa: E402
 from attnops.deformable.reference import ms_deform_attn_reference  # noqa: E402
 from attnops.flops import ms_deform_attn_flops  # noqa: E402
 from attnops.registry import registry  # noqa: E402

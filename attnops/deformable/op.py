@@ -23,7 +23,7 @@ custom op keeps one kernel per device, and Inductor gains nothing from seeing th
 
 Kernels:
 
-* ``cuda``: the Triton kernels of :mod:`attnops.deformable.triton`.
+* ``cuda``: the Triton kernels of :mod:`attnops.deformable.triton_kernels`.
 * ``cpu``: forward = the ``"torch"`` implementation (``embedding_bag``); backward = a plain
   PyTorch formula here (gather the four corner rows, dot products, ``index_add_``, which is
   sequential and so deterministic on CPU), processed in chunks so memory stays bounded. (Not
@@ -90,7 +90,7 @@ def triton_unavailable_reason() -> str | None:
 
 
 def _kernels():
-    from . import triton as kernels  # imports the triton package: only when a kernel runs
+    from . import triton_kernels as kernels  # imports the triton package: only when a kernel runs
 
     return kernels
 
@@ -106,7 +106,7 @@ def kernels_interpreted() -> bool:
 
     ``@triton.jit`` picks compiled or interpreted when a module is imported, so this needs
     ``TRITON_INTERPRET=1`` set before ``triton.language`` (whose ``tl.sum``, ``tl.zeros``
-    are jit functions too) and before :mod:`attnops.deformable.triton` were first imported.
+    are jit functions too) and before :mod:`attnops.deformable.triton_kernels` were first imported.
     """
     if triton_unavailable_reason() is not None:
         return False

@@ -29,7 +29,7 @@ REL_TOL = {torch.float32: 1e-5, torch.float16: 2e-3, torch.bfloat16: 1e-2}
 
 
 def kernels():
-    from attnops.deformable import triton as k
+    from attnops.deformable import triton_kernels as k
 
     return k
 
