@@ -1,7 +1,12 @@
-"""Shared test settings: hypothesis profiles and a fixed thread count."""
+"""Shared test settings: hypothesis profiles, a fixed thread count, and the one ``gpu`` skip.
+
+Cases generated from the registry (every implementation, plugins included) are built by
+:mod:`registry_cases`.
+"""
 
 import os
 
+import pytest
 import torch
 from hypothesis import HealthCheck, settings
 
@@ -18,3 +23,13 @@ settings.register_profile("dev", max_examples=200, deadline=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 torch.set_num_threads(min(2, torch.get_num_threads()))
+
+
+def pytest_collection_modifyitems(config, items):
+    """``@pytest.mark.gpu`` tests are skipped, here and only here, without a CUDA device."""
+    if torch.cuda.is_available():
+        return
+    skip = pytest.mark.skip(reason="needs a CUDA device")
+    for item in items:
+        if item.get_closest_marker("gpu") is not None:
+            item.add_marker(skip)

@@ -10,15 +10,16 @@ from hypothesis import strategies as st
 
 from attnops.early_fusion import EarlyFusionAttention, EarlyFusionBlock, early_fusion_attention
 from attnops.global_attention import GlobalAttention, global_attention
-from attnops.registry import UnknownImplementationError, registry, select
+from attnops.registry import UnknownImplementationError, select
+from registry_cases import implementations, optimised, require
+from registry_cases import tolerance as registry_tolerance
 from attnops.shifted_window import ShiftedWindowAttention
 
-IMPLS = ["reference", "sdpa"]
+IMPLS = implementations("early_fusion")  # every registered implementation, plugins included
 
 
 def tolerance(impl: str, dtype: torch.dtype) -> dict[str, float]:
-    atol, rtol = registry.implementation("early_fusion", impl).tolerances[dtype]
-    return {"atol": atol, "rtol": rtol}
+    return registry_tolerance("early_fusion", impl, dtype)
 
 
 @st.composite
@@ -61,18 +62,21 @@ def global_attention_over_concatenated_keys(q_obj, k_patch, v_patch, k_obj, v_ob
 @given(p=problems())
 def test_equals_global_attention_over_concatenated_keys(impl, p):
     args = make_inputs(p)
+    require("early_fusion", impl, args)
     out = early_fusion_attention(**args, impl=impl)
     expected = global_attention_over_concatenated_keys(**args)
     torch.testing.assert_close(out, expected, **tolerance(impl, torch.float64))
 
 
+@pytest.mark.parametrize("impl", optimised("early_fusion"))
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @given(p=problems())
-def test_sdpa_matches_reference(dtype, p):
+def test_matches_reference(impl, dtype, p):
     args = make_inputs(p, dtype)
-    out = early_fusion_attention(**args, impl="sdpa")
+    require("early_fusion", impl, args)
+    out = early_fusion_attention(**args, impl=impl)
     expected = early_fusion_attention(**args, impl="reference")
-    torch.testing.assert_close(out, expected, **tolerance("sdpa", dtype))
+    torch.testing.assert_close(out, expected, **tolerance(impl, dtype))
 
 
 @pytest.mark.parametrize("impl", IMPLS)
@@ -83,6 +87,7 @@ def test_masked_patches_do_not_matter(impl, p):
     if mask is None:
         mask = args["patch_padding_mask"] = torch.zeros(p["B"], p["Np"], dtype=torch.bool)
     mask[:, 0] = True
+    require("early_fusion", impl, args)
     expected = early_fusion_attention(**args, impl=impl)
     hidden = mask[:, None, :, None]
     scale = 1e3 * torch.rand(mask.shape, dtype=torch.float64)[:, None, :, None] + 1.0
@@ -98,6 +103,7 @@ def test_gradcheck(impl, mask):
     mask_tensor = args.pop("patch_padding_mask")
     names = list(args)
     tensors = [args[n].requires_grad_() for n in names]
+    require("early_fusion", impl, dict(zip(names, tensors)))
 
     def fn(*tensors):
         return early_fusion_attention(**dict(zip(names, tensors)), patch_padding_mask=mask_tensor, impl=impl)
@@ -105,6 +111,7 @@ def test_gradcheck(impl, mask):
     assert torch.autograd.gradcheck(fn, tensors)
 
 
+@pytest.mark.parametrize("impl", IMPLS)
 @pytest.mark.parametrize(
     "name, bad",
     [
@@ -122,13 +129,13 @@ def test_gradcheck(impl, mask):
         ("patch_padding_mask", torch.zeros(5, dtype=torch.bool)),  # rank
     ],
 )
-def test_bad_input_raises_value_error_naming_the_argument(name, bad):
+def test_bad_input_raises_value_error_naming_the_argument(impl, name, bad):
     args = make_inputs(dict(B=2, heads=2, No=3, Np=5, d=4, mask="some", seed=0))
     args[name] = bad
     # the message starts with the argument's name (a device mix names every tensor's device)
     pattern = rf"{name} on meta" if getattr(bad, "is_meta", False) else rf"^{name} "
     with pytest.raises(ValueError, match=pattern) as info:
-        early_fusion_attention(**args)
+        early_fusion_attention(**args, impl=impl)
     assert "got" in str(info.value)
 
 
@@ -157,19 +164,21 @@ def tokens(B=2, H=5, W=7, No=4, C=12, seed=0):
             torch.randn(B, No, C, generator=gen, dtype=torch.float64))
 
 
+@pytest.mark.parametrize("impl", optimised("early_fusion"))
 @pytest.mark.parametrize("window_size, shift_size", WINDOWS)
 @pytest.mark.parametrize("make", [EarlyFusionAttention, EarlyFusionBlock])
-def test_module_reference_and_sdpa_agree(make, window_size, shift_size):
+def test_module_reference_and_optimised_agree(impl, make, window_size, shift_size):
     torch.manual_seed(0)
     model = make(12, 3, window_size=window_size, shift_size=shift_size).double()
     patches, queries = tokens()
+    require("early_fusion", impl, make_inputs(dict(B=1, heads=1, No=1, Np=1, d=1, mask="none", seed=0)))
     set_impl(model, "reference")
     expected = model(patches, queries)
-    set_impl(model, "sdpa")
+    set_impl(model, impl)
     out = model(patches, queries)
     assert out[0].shape == patches.shape and out[1].shape == queries.shape
     for a, b in zip(out, expected):
-        torch.testing.assert_close(a, b, **tolerance("sdpa", torch.float64))
+        torch.testing.assert_close(a, b, **tolerance(impl, torch.float64))
 
 
 @pytest.mark.parametrize("window_size, shift_size", WINDOWS)
@@ -242,7 +251,7 @@ def test_module_rejects_bad_configuration_and_input():
 
 # ----------------------------------------------------------------------------- CUDA
 @pytest.mark.gpu
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("impl", optimised("early_fusion"))
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
 @pytest.mark.parametrize(
     "p",
@@ -251,10 +260,11 @@ def test_module_rejects_bad_configuration_and_input():
         dict(B=2, heads=8, No=60, Np=1200, d=32, mask="some", seed=2),  # YCB-V-like
     ],
 )
-def test_cuda_sdpa_matches_reference_forward_and_backward(dtype, p):
+def test_cuda_matches_reference_forward_and_backward(impl, dtype, p):
     args = {n: (t.cuda() if t is not None else None) for n, t in make_inputs(p, dtype).items()}
-    out = early_fusion_attention(**args, impl="sdpa")
-    torch.testing.assert_close(out, early_fusion_attention(**args, impl="reference"), **tolerance("sdpa", dtype))
+    require("early_fusion", impl, args)
+    out = early_fusion_attention(**args, impl=impl)
+    torch.testing.assert_close(out, early_fusion_attention(**args, impl="reference"), **tolerance(impl, dtype))
     if dtype == torch.float32:
         mask = args.pop("patch_padding_mask")
         names = list(args)
@@ -264,7 +274,7 @@ def test_cuda_sdpa_matches_reference_forward_and_backward(dtype, p):
             torch.autograd.grad(
                 early_fusion_attention(**dict(zip(names, inputs)), patch_padding_mask=mask, impl=i), inputs, grad_out
             )
-            for i in IMPLS
+            for i in ("reference", impl)
         ]
         for a, b in zip(*grads):
-            torch.testing.assert_close(a, b, **tolerance("sdpa", dtype))
+            torch.testing.assert_close(a, b, **tolerance(impl, dtype))

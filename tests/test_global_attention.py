@@ -11,14 +11,22 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from attnops.global_attention import GlobalAttention, global_attention
-from attnops.registry import UnknownImplementationError, registry, select
+from attnops.registry import UnknownImplementationError, select
+from registry_cases import implementations, optimised, require
+from registry_cases import tolerance as registry_tolerance
 
-IMPLS = ["reference", "sdpa"]
+IMPLS = implementations("global")  # every registered implementation, plugins included
 
 
 def tolerance(impl: str, dtype: torch.dtype) -> dict[str, float]:
-    atol, rtol = registry.implementation("global", impl).tolerances[dtype]
-    return {"atol": atol, "rtol": rtol}
+    return registry_tolerance("global", impl, dtype)
+
+
+def supported(impl, q, k, v, mask=None):
+    """Skip unless ``impl`` runs these inputs (its own reasons); returns them as a dict."""
+    inputs = dict(q=q, k=k, v=v, key_padding_mask=mask)
+    require("global", impl, inputs)
+    return inputs
 
 
 @st.composite
@@ -67,17 +75,20 @@ def per_query_definition(q, k, v, mask):
 @given(p=problems())
 def test_matches_per_query_definition(impl, p):
     q, k, v, mask = make_inputs(p)
+    supported(impl, q, k, v, mask)
     out = global_attention(q, k, v, mask, impl=impl)
     torch.testing.assert_close(out, per_query_definition(q, k, v, mask), **tolerance(impl, torch.float64))
 
 
+@pytest.mark.parametrize("impl", optimised("global"))
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @given(p=problems())
-def test_sdpa_matches_reference(dtype, p):
+def test_matches_reference(impl, dtype, p):
     q, k, v, mask = make_inputs(p, dtype)
-    out = global_attention(q, k, v, mask, impl="sdpa")
+    supported(impl, q, k, v, mask)
+    out = global_attention(q, k, v, mask, impl=impl)
     expected = global_attention(q, k, v, mask, impl="reference")
-    torch.testing.assert_close(out, expected, **tolerance("sdpa", dtype))
+    torch.testing.assert_close(out, expected, **tolerance(impl, dtype))
 
 
 @pytest.mark.parametrize("impl", IMPLS)
@@ -87,6 +98,7 @@ def test_all_padding_image_gives_zeros_and_zero_gradients(impl):
     mask[1] = True
     mask[2] = False
     q, k, v = (t.requires_grad_() for t in (q, k, v))
+    supported(impl, q, k, v, mask)
     out = global_attention(q, k, v, mask, impl=impl)
     assert torch.equal(out[1], torch.zeros_like(out[1]))
     assert out.isfinite().all()
@@ -104,6 +116,7 @@ def test_masked_keys_do_not_matter(impl, p):
     if mask is None:
         mask = torch.zeros(p["B"], p["Nk"], dtype=torch.bool)
     mask[:, 0] = True  # at least one masked key per image
+    supported(impl, q, k, v, mask)
     expected = global_attention(q, k, v, mask, impl=impl)
     scale = 1e3 * torch.rand(mask.shape, dtype=q.dtype)[:, None, :, None] + 1.0
     hidden = mask[:, None, :, None]
@@ -117,6 +130,7 @@ def test_gradcheck(impl, mask):
     p = dict(B=2, heads=2, Nq=2, Nk=4, d=2, mask=mask, seed=11)
     q, k, v, key_padding_mask = make_inputs(p)
     args = [t.requires_grad_() for t in (q, k, v)]
+    supported(impl, *args, key_padding_mask)
     assert torch.autograd.gradcheck(
         lambda q, k, v: global_attention(q, k, v, key_padding_mask, impl=impl), args
     )
@@ -128,6 +142,7 @@ def good_args():
     return dict(q=q, k=k, v=v, key_padding_mask=mask)
 
 
+@pytest.mark.parametrize("impl", IMPLS)
 @pytest.mark.parametrize(
     "name, bad",
     [
@@ -145,13 +160,13 @@ def good_args():
         ("key_padding_mask", torch.zeros(2, 1, 5, dtype=torch.bool)),  # rank
     ],
 )
-def test_bad_input_raises_value_error_naming_the_argument(name, bad):
+def test_bad_input_raises_value_error_naming_the_argument(impl, name, bad):
     args = good_args()
     args[name] = bad
     # the message starts with the argument's name (a device mix names every tensor's device)
     pattern = rf"{name} on meta" if getattr(bad, "is_meta", False) else rf"^{name} "
     with pytest.raises(ValueError, match=pattern) as info:
-        global_attention(**args)
+        global_attention(**args, impl=impl)
     assert "got" in str(info.value)  # says what was given
 
 
@@ -175,17 +190,19 @@ def make_module(d_model=12, n_heads=3, seed=0):
     return module
 
 
-def test_module_reference_and_sdpa_agree():
+@pytest.mark.parametrize("impl", optimised("global"))
+def test_module_reference_and_optimised_agree(impl):
     module = make_module()
     query, memory = torch.randn(2, 5, 12, dtype=torch.float64), torch.randn(2, 7, 12, dtype=torch.float64)
     mask = torch.rand(2, 7) < 0.5
     mask[:, 0] = False
+    supported(impl, *(torch.empty(2, 3, 5, 4, dtype=torch.float64, requires_grad=True) for _ in range(3)), mask)
     module.impl = "reference"
     expected = module(query, memory, key_padding_mask=mask), module(query)
-    module.impl = "sdpa"
+    module.impl = impl
     out = module(query, memory, key_padding_mask=mask), module(query)
     for a, b in zip(out, expected):
-        torch.testing.assert_close(a, b, **tolerance("sdpa", torch.float64))
+        torch.testing.assert_close(a, b, **tolerance(impl, torch.float64))
 
 
 @pytest.mark.parametrize("impl", IMPLS)
@@ -193,6 +210,7 @@ def test_module_matches_nn_multihead_attention(impl):
     """Same weights in torch's nn.MultiheadAttention: same outputs, same mask convention."""
     module = make_module()
     module.impl = impl
+    supported(impl, *(torch.empty(2, 3, 5, 4, dtype=torch.float64, requires_grad=True) for _ in range(3)))
     mha = torch.nn.MultiheadAttention(12, 3, batch_first=True).double()
     with torch.no_grad():
         mha.in_proj_weight.copy_(torch.cat([module.q_proj.weight, module.k_proj.weight, module.v_proj.weight]))
@@ -226,7 +244,7 @@ def test_module_rejects_bad_input():
 
 # ----------------------------------------------------------------------------- CUDA
 @pytest.mark.gpu
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("impl", optimised("global"))
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
 @pytest.mark.parametrize(
     "p",
@@ -236,13 +254,15 @@ def test_module_rejects_bad_input():
         dict(B=1, heads=8, Nq=60, Nk=1200, d=32, mask="none", seed=3),  # decoder cross-attention
     ],
 )
-def test_cuda_sdpa_matches_reference_forward_and_backward(dtype, p):
+def test_cuda_matches_reference_forward_and_backward(impl, dtype, p):
     q, k, v, mask = (t.cuda() if t is not None else None for t in make_inputs(p, dtype))
-    out = global_attention(q, k, v, mask, impl="sdpa")
-    torch.testing.assert_close(out, global_attention(q, k, v, mask, impl="reference"), **tolerance("sdpa", dtype))
+    supported(impl, q, k, v, mask)
+    out = global_attention(q, k, v, mask, impl=impl)
+    torch.testing.assert_close(out, global_attention(q, k, v, mask, impl="reference"), **tolerance(impl, dtype))
     if dtype == torch.float32:
         inputs = [t.requires_grad_() for t in (q, k, v)]
         grad_out = torch.randn_like(out)
-        grads = [torch.autograd.grad(global_attention(*inputs, mask, impl=i), inputs, grad_out) for i in IMPLS]
+        grads = [torch.autograd.grad(global_attention(*inputs, mask, impl=i), inputs, grad_out)
+                 for i in ("reference", impl)]
         for a, b in zip(*grads):
-            torch.testing.assert_close(a, b, **tolerance("sdpa", dtype))
+            torch.testing.assert_close(a, b, **tolerance(impl, dtype))

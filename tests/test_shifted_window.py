@@ -11,7 +11,9 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from attnops.registry import UnknownImplementationError, registry, select
+from attnops.registry import UnknownImplementationError, select
+from registry_cases import implementations, optimised, require
+from registry_cases import tolerance as registry_tolerance
 from attnops.shifted_window.sdpa import _cached_tables
 from attnops.shifted_window import (
     PatchMerging,
@@ -21,12 +23,11 @@ from attnops.shifted_window import (
     shifted_window_attention,
 )
 
-IMPLS = ["reference", "sdpa"]
+IMPLS = implementations("shifted_window")  # every registered implementation, plugins included
 
 
 def tolerance(impl: str, dtype: torch.dtype) -> dict[str, float]:
-    atol, rtol = registry.implementation("shifted_window", impl).tolerances[dtype]
-    return {"atol": atol, "rtol": rtol}
+    return registry_tolerance("shifted_window", impl, dtype)
 
 
 def make_inputs(B, heads, H, W, d, window, bias, seed, dtype=torch.float64):
@@ -78,6 +79,7 @@ def window_problems(draw, max_side=9, max_window=5):
 
 def run(impl, p, dtype=torch.float64):
     q, k, v, table = make_inputs(p["B"], p["heads"], p["H"], p["W"], p["d"], p["window"], p["bias"], p["seed"], dtype)
+    require("shifted_window", impl, dict(q=q, k=k, v=v, rel_pos_bias=table))
     return shifted_window_attention(q, k, v, p["window"], p["shift"], table, impl=impl), (q, k, v, table)
 
 
@@ -89,12 +91,13 @@ def test_matches_per_position_definition(impl, p):
     torch.testing.assert_close(out, expected, **tolerance(impl, torch.float64))
 
 
+@pytest.mark.parametrize("impl", optimised("shifted_window"))
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @given(p=window_problems(max_side=16, max_window=7))
-def test_sdpa_matches_reference(dtype, p):
-    out, _ = run("sdpa", p, dtype)
+def test_matches_reference(impl, dtype, p):
+    out, _ = run(impl, p, dtype)
     expected, _ = run("reference", p, dtype)
-    torch.testing.assert_close(out, expected, **tolerance("sdpa", dtype))
+    torch.testing.assert_close(out, expected, **tolerance(impl, dtype))
 
 
 @pytest.mark.parametrize("impl", IMPLS)
@@ -104,6 +107,7 @@ def test_sdpa_matches_reference(dtype, p):
 )
 def test_window_as_large_as_the_map_is_taken_literally(impl, H, W, window, shift):
     q, k, v, table = make_inputs(2, 2, H, W, 3, window, True, seed=H * 100 + W * 10 + window)
+    require("shifted_window", impl, dict(q=q, k=k, v=v, rel_pos_bias=table))
     out = shifted_window_attention(q, k, v, window, shift, table, impl=impl)
     expected = per_position_definition(q, k, v, window, shift, table)
     torch.testing.assert_close(out, expected, **tolerance(impl, torch.float64))
@@ -137,6 +141,7 @@ def test_real_outputs_do_not_depend_on_the_padding(impl, p):
 def test_gradcheck(impl, H, W, window, shift, fast_mode):
     q, k, v, table = make_inputs(1, 2, H, W, 2, window, True, seed=7 * H + W)
     args = [t.requires_grad_() for t in (q, k, v, table)]
+    require("shifted_window", impl, dict(zip(("q", "k", "v", "rel_pos_bias"), args)))
 
     def fn(q, k, v, table):
         return shifted_window_attention(q, k, v, window, shift, table, impl=impl)
@@ -164,6 +169,7 @@ def good_args():
     return dict(q=q, k=k, v=v, window_size=3, shift_size=1, rel_pos_bias=table)
 
 
+@pytest.mark.parametrize("impl", IMPLS)
 @pytest.mark.parametrize(
     "name, bad",
     [
@@ -186,13 +192,13 @@ def good_args():
         ("rel_pos_bias", torch.ones(2, 25, dtype=torch.long)),
     ],
 )
-def test_bad_input_raises_value_error_naming_the_argument(name, bad):
+def test_bad_input_raises_value_error_naming_the_argument(impl, name, bad):
     args = good_args()
     args[name] = bad
     # the message starts with the argument's name (a device mix names every tensor's device)
     pattern = rf"{name} on meta" if getattr(bad, "is_meta", False) else rf"^{name} "
     with pytest.raises(ValueError, match=pattern) as info:
-        shifted_window_attention(**args)
+        shifted_window_attention(**args, impl=impl)
     assert "got" in str(info.value)  # says what was given
 
 
@@ -225,16 +231,19 @@ def set_impl(model: torch.nn.Module, impl: str) -> None:
         (lambda: SwinStages(6, dims=(8, 16), depths=(2, 2), heads=(2, 4), window_size=3), (1, 7, 10, 6)),
     ],
 )
-def test_module_reference_and_sdpa_agree(make, shape):
+@pytest.mark.parametrize("impl", optimised("shifted_window"))
+def test_module_reference_and_optimised_agree(impl, make, shape):
     torch.manual_seed(0)
     model = make().double()
     x = torch.randn(shape, dtype=torch.float64)
+    probe = torch.empty(1, 1, 2, 2, 1, dtype=torch.float64, requires_grad=True)
+    require("shifted_window", impl, dict(q=probe, k=probe, v=probe))
     set_impl(model, "reference")
     expected = model(x)
-    set_impl(model, "sdpa")
+    set_impl(model, impl)
     out = model(x)
     for a, b in zip(out if isinstance(out, list) else [out], expected if isinstance(expected, list) else [expected]):
-        torch.testing.assert_close(a, b, **tolerance("sdpa", torch.float64))
+        torch.testing.assert_close(a, b, **tolerance(impl, torch.float64))
 
 
 def test_attention_layer_shapes_and_bias_table_learns():
@@ -288,7 +297,7 @@ def test_swin_stages_rejects_inconsistent_config():
 
 # ----------------------------------------------------------------------------- CUDA
 @pytest.mark.gpu
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("impl", optimised("shifted_window"))
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
 @pytest.mark.parametrize(
     "p",
@@ -298,13 +307,14 @@ def test_swin_stages_rejects_inconsistent_config():
         dict(B=1, heads=4, H=28, W=28, d=32, window=7, shift=0, bias=False, seed=3),  # no mask
     ],
 )
-def test_cuda_sdpa_matches_reference_forward_and_backward(dtype, p):
+def test_cuda_matches_reference_forward_and_backward(impl, dtype, p):
     q, k, v, table = (t.cuda() for t in make_inputs(p["B"], p["heads"], p["H"], p["W"], p["d"], p["window"], True, p["seed"], dtype))
     table = table * 0.1 if p["bias"] else None
     w, s = p["window"], p["shift"]
-    out = shifted_window_attention(q, k, v, w, s, table, impl="sdpa")
+    require("shifted_window", impl, dict(q=q, k=k, v=v, rel_pos_bias=table))
+    out = shifted_window_attention(q, k, v, w, s, table, impl=impl)
     expected = shifted_window_attention(q, k, v, w, s, table, impl="reference")
-    torch.testing.assert_close(out, expected, **tolerance("sdpa", dtype))
+    torch.testing.assert_close(out, expected, **tolerance(impl, dtype))
     if dtype == torch.float32:
         inputs = [t.requires_grad_() for t in (q, k, v) + ((table,) if table is not None else ())]
         grad_out = torch.randn_like(out)
@@ -313,6 +323,6 @@ def test_cuda_sdpa_matches_reference_forward_and_backward(dtype, p):
             out = shifted_window_attention(*inputs[:3], w, s, inputs[3] if table is not None else None, impl=impl)
             return torch.autograd.grad(out, inputs, grad_out)
 
-        for a, b in zip(grads("sdpa"), grads("reference")):
+        for a, b in zip(grads(impl), grads("reference")):
             # the bias gradient sums over every window and image: compare it relative to its size
             torch.testing.assert_close(a, b, atol=1e-4 * b.abs().max().item() + 1e-5, rtol=1e-4)

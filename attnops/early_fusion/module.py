@@ -7,14 +7,15 @@ from torch import nn
 
 from ..checks import check_ndim, check_positive_int
 from ..global_attention import global_attention
-from ..registry import registry
+from ..registry import operator_module, registry
 from ..shifted_window import check_window_args, shifted_window_attention
 from ..shifted_window.module import block_mlp
-from . import early_fusion_attention
+from .functional import OPERATOR, early_fusion_attention
 
 __all__ = ["EarlyFusionAttention", "EarlyFusionBlock"]
 
 
+@operator_module(OPERATOR)
 class EarlyFusionAttention(nn.Module):
     """ViDT's RAM: patch tokens and object-query tokens through ONE shared qkv projection.
 

@@ -6,7 +6,14 @@ import math
 
 import torch
 
+from ..registry import implementation
+from ..tolerances import REFERENCE_TOLERANCES
 
+
+@implementation(
+    "early_fusion", "reference", priority={"cpu": 0, "cuda": 0}, tolerances=REFERENCE_TOLERANCES,
+    description="two score blocks, one explicit softmax; readable ground truth",
+)
 def early_fusion_attention_reference(
     q_obj: torch.Tensor,
     k_patch: torch.Tensor,

@@ -5,7 +5,14 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from ..registry import implementation
+from ..tolerances import SDPA_TOLERANCES
 
+
+@implementation(
+    "early_fusion", "sdpa", priority={"cpu": 10, "cuda": 10}, tolerances=SDPA_TOLERANCES,
+    description="F.scaled_dot_product_attention over concatenated patch + query keys",
+)
 def early_fusion_attention_sdpa(
     q_obj: torch.Tensor,
     k_patch: torch.Tensor,

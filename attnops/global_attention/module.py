@@ -6,12 +6,13 @@ import torch
 from torch import nn
 
 from ..checks import check_ndim, check_positive_int
-from ..registry import registry
-from . import global_attention
+from ..registry import operator_module, registry
+from .functional import OPERATOR, global_attention
 
 __all__ = ["GlobalAttention"]
 
 
+@operator_module(OPERATOR)
 class GlobalAttention(nn.Module):
     """Multi-head attention with q/k/v/output projections (``nn.MultiheadAttention``-like,
     batch first), computed by the ``"global"`` operator.

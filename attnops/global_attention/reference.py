@@ -6,7 +6,14 @@ import math
 
 import torch
 
+from ..registry import implementation
+from ..tolerances import REFERENCE_TOLERANCES
 
+
+@implementation(
+    "global", "reference", priority={"cpu": 0, "cuda": 0}, tolerances=REFERENCE_TOLERANCES,
+    description="explicit softmax in the input dtype; readable ground truth",
+)
 def global_attention_reference(
     q: torch.Tensor,
     k: torch.Tensor,

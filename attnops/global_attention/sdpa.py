@@ -9,7 +9,14 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from ..registry import implementation
+from ..tolerances import SDPA_TOLERANCES
 
+
+@implementation(
+    "global", "sdpa", priority={"cpu": 10, "cuda": 10}, tolerances=SDPA_TOLERANCES,
+    description="F.scaled_dot_product_attention (flash / memory-efficient / CPU kernels)",
+)
 def global_attention_sdpa(
     q: torch.Tensor,
     k: torch.Tensor,

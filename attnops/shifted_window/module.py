@@ -6,12 +6,14 @@ import torch
 from torch import nn
 
 from ..checks import check_ndim, check_positive_int
-from ..registry import registry
-from . import check_window_args, shifted_window_attention
+from ..registry import operator_module, registry
+from .functional import OPERATOR, shifted_window_attention
+from .inputs import check_window_args
 
 __all__ = ["ShiftedWindowAttention", "SwinBlock"]
 
 
+@operator_module(OPERATOR)
 class ShiftedWindowAttention(nn.Module):
     """Swin's window attention layer on a (B, H, W, C) map.
 

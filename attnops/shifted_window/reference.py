@@ -14,6 +14,9 @@ import math
 import torch
 import torch.nn.functional as F
 
+from ..registry import implementation
+from ..tolerances import REFERENCE_TOLERANCES
+
 
 def padded_size(n: int, window_size: int) -> int:
     """``n`` rounded up to a multiple of the window."""
@@ -104,6 +107,10 @@ def window_attention_allowed(
     return same_region & (real[0, :, None, :] | itself)
 
 
+@implementation(
+    "shifted_window", "reference", priority={"cpu": 0, "cuda": 0}, tolerances=REFERENCE_TOLERANCES,
+    description="pad, roll, window partition, explicit masked softmax; readable ground truth",
+)
 def shifted_window_attention_reference(
     q: torch.Tensor,
     k: torch.Tensor,

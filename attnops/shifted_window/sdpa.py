@@ -22,6 +22,8 @@ import functools
 import torch
 import torch.nn.functional as F
 
+from ..registry import implementation
+from ..tolerances import SDPA_TOLERANCES
 from .reference import padded_size, relative_position_index, window_attention_allowed
 
 
@@ -78,6 +80,10 @@ def _tables(H: int, W: int, w: int, s: int, device: torch.device, dtype: torch.d
     return _cached_tables(H, W, w, s, device, dtype)
 
 
+@implementation(
+    "shifted_window", "sdpa", priority={"cpu": 10, "cuda": 10}, tolerances=SDPA_TOLERANCES,
+    description="reference windowing + one F.scaled_dot_product_attention with an additive mask",
+)
 def shifted_window_attention_sdpa(
     q: torch.Tensor,
     k: torch.Tensor,

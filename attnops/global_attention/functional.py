@@ -1,0 +1,48 @@
+"""``global_attention``: the global family's functional core, and its operator record."""
+
+from __future__ import annotations
+
+import torch
+
+from ..registry import Operator, register_operator, select
+from .inputs import GlobalInputs
+
+__all__ = ["OPERATOR", "global_attention"]
+
+OPERATOR = "global"
+
+
+def global_attention(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    key_padding_mask: torch.Tensor | None = None,
+    impl: str = "auto",
+) -> torch.Tensor:
+    """Multi-head attention ``softmax(q kᵀ / √d) v`` over all keys.
+
+    Args:
+        q: (B, heads, Nq, d) queries.
+        k: (B, heads, Nk, d) keys, same dtype and device as q.
+        v: (B, heads, Nk, d) values.
+        key_padding_mask: (B, Nk) bool, True = ignore that key; or None.
+        impl: ``"auto"`` (fastest that supports the inputs), ``"reference"`` or ``"sdpa"``.
+
+    Returns:
+        (B, heads, Nq, d). An image whose keys are all masked gets zeros (see the module doc).
+
+    Raises:
+        ValueError: malformed inputs (the message names the argument), or a named
+            implementation that cannot run them.
+    """
+    inputs = GlobalInputs.validate(q, k, v, key_padding_mask)
+    return select(OPERATOR, impl, inputs).fn(**inputs)
+
+
+register_operator(
+    Operator(
+        name=OPERATOR,
+        description="dense multi-head attention softmax(QKᵀ/√d)V with key padding mask",
+        function=global_attention,
+    )
+)
