@@ -160,7 +160,6 @@ def test_environment_records_what_timings_depend_on():
 
 
 @pytest.mark.gpu
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_events_and_graphs():
     x = torch.randn(256, 256, device="cuda")
     t = timing.measure(lambda: x @ x, "cuda", warmup=2, min_runs=3, max_seconds=0.05, memory=True)

@@ -14,15 +14,25 @@ from torch.utils._python_dispatch import TorchDispatchMode
 
 import attnops
 from attnops.deformable import MSDeformAttn, ms_deform_attn, ms_deform_attn_reference
-from attnops.deformable.validate import check_ms_deform_inputs, level_start_index_from_shapes
+from attnops.deformable.inputs import check_ms_deform_inputs, level_start_index_from_shapes
+from registry_cases import implementations, optimised, require, tolerance
 
-IMPLS = ["reference", "torch"]
-cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+IMPLS = implementations("deformable")  # every registered implementation, plugins included
 
 
 def tolerances(impl: str, dtype: torch.dtype) -> dict:
-    atol, rtol = attnops.registry.implementation("deformable", impl).tolerances[dtype]
-    return {"atol": atol, "rtol": rtol}
+    return tolerance("deformable", impl, dtype)
+
+
+def supported(impl, value, shapes, starts, locations, weights, grad=True):
+    """Skip unless ``impl`` runs these inputs (with its own reasons)."""
+    inputs = dict(value=value, spatial_shapes=shapes, level_start_index=starts,
+                  sampling_locations=locations, attention_weights=weights)
+    with torch.set_grad_enabled(grad):
+        if grad:
+            inputs = {k: v.detach().requires_grad_() if isinstance(v, torch.Tensor) and v.is_floating_point() else v
+                      for k, v in inputs.items()}
+        require("deformable", impl, inputs)
 
 
 # --------------------------------------------------------------------------- inputs
@@ -93,31 +103,33 @@ def test_torch_matches_reference_float64(p):
         torch.testing.assert_close(g, w, **tol, msg=lambda m: f"grad {name}: {m}")
 
 
+@pytest.mark.parametrize("impl", IMPLS)
 @given(problems())
-def test_float32_matches_float64_reference(p):
+def test_float32_matches_float64_reference(impl, p):
     inputs64 = make_inputs(**p)
     want, want_grads = forward_and_grads("reference", *inputs64)
     inputs32 = [t.float() if t.is_floating_point() else t for t in inputs64]
-    for impl in IMPLS:
-        got, got_grads = forward_and_grads(impl, *inputs32)
-        assert got.dtype == torch.float32
-        tol = tolerances(impl, torch.float32)
-        torch.testing.assert_close(got.double(), want, **tol)
-        # location gradients scale with the level size (d pix / d loc = W): relative tolerance
-        for g, w in zip(got_grads, want_grads):
-            torch.testing.assert_close(g.double(), w, atol=tol["atol"] * 10, rtol=tol["rtol"] * 10)
+    supported(impl, *inputs32)
+    got, got_grads = forward_and_grads(impl, *inputs32)
+    assert got.dtype == torch.float32
+    tol = tolerances(impl, torch.float32)
+    torch.testing.assert_close(got.double(), want, **tol)
+    # location gradients scale with the level size (d pix / d loc = W): relative tolerance
+    for g, w in zip(got_grads, want_grads):
+        torch.testing.assert_close(g.double(), w, atol=tol["atol"] * 10, rtol=tol["rtol"] * 10)
 
 
+@pytest.mark.parametrize("impl", IMPLS)
 @settings(max_examples=6)
 @given(problems(max_side=4))
-def test_gradcheck_float64(p):
+def test_gradcheck_float64(impl, p):
     p = {**p, "Q": min(p["Q"], 3), "D": min(p["D"], 3)}
     value, shapes, starts, locations, weights = make_inputs(**p, grid_aligned=True)
-    for impl in IMPLS:
-        args = [t.clone().requires_grad_() for t in (value, locations, weights)]
-        assert torch.autograd.gradcheck(
-            lambda v, l, w: ms_deform_attn(v, shapes, starts, l, w, impl=impl), args
-        ), impl
+    supported(impl, value, shapes, starts, locations, weights)
+    args = [t.clone().requires_grad_() for t in (value, locations, weights)]
+    assert torch.autograd.gradcheck(
+        lambda v, l, w: ms_deform_attn(v, shapes, starts, l, w, impl=impl), args
+    ), impl
 
 
 def test_gradcheck_torch_out_of_range_points():
@@ -129,15 +141,16 @@ def test_gradcheck_torch_out_of_range_points():
     assert all(torch.count_nonzero(g) == 0 for g in grads)
 
 
+@pytest.mark.parametrize("impl", IMPLS)
 @given(problems())
-def test_spatial_shapes_list_tensor_and_missing_start_index_agree(p):
+def test_spatial_shapes_list_tensor_and_missing_start_index_agree(impl, p):
     value, shapes, starts, locations, weights = make_inputs(**p)
     as_list = [tuple(s) for s in shapes.tolist()]
-    for impl in IMPLS:
-        want = ms_deform_attn(value, shapes, starts, locations, weights, impl=impl)
-        for shapes_form, starts_form in ((as_list, starts), (as_list, None), (tuple(as_list), None), (shapes, None)):
-            got = ms_deform_attn(value, shapes_form, starts_form, locations, weights, impl=impl)
-            torch.testing.assert_close(got, want, atol=0, rtol=0)
+    supported(impl, value, shapes, starts, locations, weights, grad=False)
+    want = ms_deform_attn(value, shapes, starts, locations, weights, impl=impl)
+    for shapes_form, starts_form in ((as_list, starts), (as_list, None), (tuple(as_list), None), (shapes, None)):
+        got = ms_deform_attn(value, shapes_form, starts_form, locations, weights, impl=impl)
+        torch.testing.assert_close(got, want, atol=0, rtol=0)
 
 
 @pytest.mark.parametrize("impl", IMPLS)
@@ -147,6 +160,7 @@ def test_low_precision_value_with_float32_locations(impl, dtype):
     value, shapes, starts, locations, weights = make_inputs([(5, 7), (3, 3)], 2, 9, 2, 8, 3, seed=2)
     want = ms_deform_attn_reference(value, shapes, starts, locations, weights)
     inputs = [value.to(dtype).requires_grad_(), locations.float().requires_grad_(), weights.float().requires_grad_()]
+    supported(impl, inputs[0], shapes, starts, inputs[1], inputs[2])
     got = ms_deform_attn(inputs[0], shapes, starts, inputs[1], inputs[2], impl=impl)
     assert got.dtype == dtype
     torch.testing.assert_close(got.double(), want, **tolerances(impl, dtype))
@@ -166,7 +180,7 @@ def test_torch_low_precision_matches_float64_reference(dtype):
 
 def test_torch_int64_index_path(monkeypatch):
     # Tables or corner counts past 2**31 switch to int64 indices; force it on a small problem.
-    from attnops.deformable import torch_cpu
+    from attnops.deformable import torch as torch_cpu  # the "torch" implementation's module
 
     monkeypatch.setattr(torch_cpu, "_INT32_LIMIT", 10)
     torch_cpu._geometry.cache_clear()
@@ -185,7 +199,7 @@ def test_torch_int64_index_path(monkeypatch):
 def test_torch_pieces_agree_with_reference(monkeypatch, queries_per_piece):
     # The index arithmetic runs in pieces of whole queries (several batch elements per piece
     # when Q is small); force small pieces so every split is exercised, with and without grad.
-    from attnops.deformable import torch_cpu
+    from attnops.deformable import torch as torch_cpu  # the "torch" implementation's module
 
     shapes, B, Q, M, D, P = [(4, 5), (2, 3)], 3, 2 if queries_per_piece == 5 else 5, 2, 3, 2
     monkeypatch.setattr(torch_cpu, "_CHUNK_ENTRIES", queries_per_piece * M * 4 * len(shapes) * P)
@@ -210,6 +224,7 @@ def test_torch_backward_is_deterministic():
 @pytest.mark.parametrize("impl", IMPLS)
 def test_no_queries(impl):
     value, shapes, starts, locations, weights = make_inputs([(3, 4)], 2, 0, 2, 3, 2, seed=15)
+    supported(impl, value, shapes, starts, locations, weights)
     out, grads = forward_and_grads(impl, value, shapes, starts, locations, weights)
     assert out.shape == (2, 0, 6) and torch.count_nonzero(grads[0]) == 0
 
@@ -309,15 +324,16 @@ BAD_INPUTS = {
 }
 
 
+@pytest.mark.parametrize("impl", IMPLS)
 @pytest.mark.parametrize("case", sorted(BAD_INPUTS))
-def test_bad_inputs_raise_value_error_naming_the_argument(case):
+def test_bad_inputs_raise_value_error_naming_the_argument(case, impl):
     mutate, name = BAD_INPUTS[case]
     args = mutate(_good())
     with pytest.raises(ValueError, match=r"(?i)" + name.replace("[", r"\[").replace("]", r"\]")) as err:
         check_ms_deform_inputs(*args)
     assert "got" in str(err.value)  # says what was given
     with pytest.raises(ValueError):
-        ms_deform_attn(*args)
+        ms_deform_attn(*args, impl=impl)
 
 
 # --------------------------------------------------------------------------- module
@@ -387,20 +403,23 @@ def test_module_matches_deformable_detr_formula(ref_dim):
     torch.testing.assert_close(out, want)
 
 
+@pytest.mark.parametrize("impl", optimised("deformable"))
 @pytest.mark.parametrize("ref_dim", [2, 4])
-def test_module_impl_swap_gives_same_output_and_grads(ref_dim):
+def test_module_impl_swap_gives_same_output_and_grads(ref_dim, impl):
     inputs = _module_inputs(ref_dim)
+    probe = make_inputs([(5, 6), (3, 3)], 2, 7, 3, 4, 2, seed=9)
+    supported(impl, *probe)
     results = []
-    for impl in IMPLS:
-        m = MSDeformAttn(d_model=12, n_levels=2, n_heads=3, n_points=2, impl=impl).double()
+    for impl_name in ("reference", impl):
+        m = MSDeformAttn(d_model=12, n_levels=2, n_heads=3, n_points=2, impl=impl_name).double()
         _randomise(m)
         out = m(*inputs)
         grads = torch.autograd.grad(out.square().sum(), list(m.parameters()))
         results.append((out, grads))
     (out_a, grads_a), (out_b, grads_b) = results
-    torch.testing.assert_close(out_a, out_b, **tolerances("torch", torch.float64))
+    torch.testing.assert_close(out_a, out_b, **tolerances(impl, torch.float64))
     for a, b in zip(grads_a, grads_b):
-        torch.testing.assert_close(a, b, **tolerances("torch", torch.float64))
+        torch.testing.assert_close(a, b, **tolerances(impl, torch.float64))
 
 
 def test_module_accepts_list_shapes_and_no_start_index():
@@ -434,7 +453,6 @@ def test_module_impl_is_read_once():
 
 
 # --------------------------------------------------------------------------- CUDA
-@cuda
 @pytest.mark.gpu
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 def test_torch_on_cuda_matches_reference(dtype):
@@ -449,7 +467,6 @@ def test_torch_on_cuda_matches_reference(dtype):
         torch.testing.assert_close(g.double(), w, atol=tol["atol"] * 10, rtol=tol["rtol"] * 10)
 
 
-@cuda
 @pytest.mark.gpu
 def test_no_host_sync_on_cuda_with_list_shapes():
     value, shapes, starts, locations, weights = make_inputs([(9, 11), (5, 6)], 1, 8, 2, 4, 2, seed=12, device="cuda")

@@ -41,18 +41,23 @@ import torch  # noqa: E402
 pytest.importorskip("triton")
 
 import attnops  # noqa: E402,F401
-from attnops.deformable import op  # noqa: E402
+from attnops.deformable import triton as triton_impl  # noqa: E402  (registers "triton")
 from attnops.deformable import triton_kernels as kernels  # noqa: E402
 from attnops.deformable.reference import ms_deform_attn_reference  # noqa: E402
 from attnops.flops import ms_deform_attn_flops  # noqa: E402
 from attnops.registry import registry  # noqa: E402
 
-INTERPRETED = op.kernels_interpreted()
-needs_interpreter = pytest.mark.skipif(
+INTERPRETED = triton_impl.kernels_interpreted()
+_interpreter_usable = pytest.mark.skipif(
     not INTERPRETED,
     reason="the Triton interpreter is not usable in this process (triton was imported before "
     "TRITON_INTERPRET=1, or a GPU is present): test_interpreter_tests_in_a_fresh_process runs these",
 )
+
+
+def needs_interpreter(test):
+    """Runs the Triton kernels under the interpreter: slow (every program in Python)."""
+    return pytest.mark.slow(_interpreter_usable(test))
 not_in_child = pytest.mark.skipif(_CHILD, reason="ran in the parent process")
 
 F64 = torch.float64
@@ -236,18 +241,18 @@ def test_fixed_point_scale_bounds_grad_value():
 
 
 # ----------------------------------------------------------------------------- the ops
-@pytest.fixture(params=["torch", "triton"])
-def cpu_backend(request):
-    """The ops' CPU kernels: plain PyTorch, or the Triton kernels under the interpreter."""
+@pytest.fixture(params=["torch", pytest.param("triton", marks=pytest.mark.slow)])
+def cpu_kernel(request):
+    """The ops' CPU kernels, the op's ``cpu_kernel`` argument (no global switch): plain
+    PyTorch, or the Triton kernels under the interpreter (what ``impl="triton"`` runs)."""
     if request.param == "triton" and not INTERPRETED:
         pytest.skip("the Triton interpreter is not usable in this process (see the module docstring)")
     if request.param == "torch" and _CHILD:
         pytest.skip("ran in the parent process")
-    with op.cpu_backend(request.param):
-        yield request.param
+    return request.param
 
 
-def test_op_autograd_matches_reference(cpu_backend):
+def test_op_autograd_matches_reference(cpu_kernel):
     """Through ``attnops::ms_deform_attn`` and its registered autograd, with shapes as a list
     (cached device tensor) and as a tensor."""
     c = CASES["odd_d5_L3_P3"]
@@ -256,20 +261,20 @@ def test_op_autograd_matches_reference(cpu_backend):
     ref, ref_grads = reference_with_grads(value, c["shapes"], loc, attn, grad_out)
     for shapes in (c["shapes"], torch.tensor(c["shapes"])):
         v, l, a = (t.clone().requires_grad_() for t in (value, loc, attn))
-        out = op.ms_deform_attn_triton(v, shapes, None, l, a)
+        out = triton_impl.ms_deform_attn_triton(v, shapes, None, l, a, cpu_kernel=cpu_kernel)
         torch.testing.assert_close(out, ref, atol=1e-12, rtol=1e-10)
         for got, want in zip(torch.autograd.grad(out, (v, l, a), grad_out), ref_grads):
             torch.testing.assert_close(got, want, atol=1e-11, rtol=1e-9)
 
 
-def test_gradcheck_fp64(cpu_backend):
+def test_gradcheck_fp64(cpu_kernel):
     """torch.autograd.gradcheck of the op in float64, float-atomic and fixed-point grad_value."""
     shapes = torch.tensor([[2, 2], [1, 3]])
     value, loc, attn = make_inputs([(2, 2), (1, 3)], B=1, M=2, D=2, Q=2, P=1, seed=7, spread=0.1)
     inputs = tuple(t.requires_grad_() for t in (value, loc, attn))
 
     def f(v, l, a):
-        return torch.ops.attnops.ms_deform_attn(v, shapes, l, a)
+        return torch.ops.attnops.ms_deform_attn(v, shapes, l, a, cpu_kernel)
 
     assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5)
     was = torch.are_deterministic_algorithms_enabled()
@@ -280,18 +285,18 @@ def test_gradcheck_fp64(cpu_backend):
         torch.use_deterministic_algorithms(was)
 
 
-def test_opcheck(cpu_backend):
+def test_opcheck(cpu_kernel):
     """torch.library.opcheck: schema, fake tensors, autograd registration, AOT dispatch."""
     c = CASES["one_head_d8"]
     value, loc, attn = make_inputs(**c)
     shapes = torch.tensor(c["shapes"])
-    args = (value.requires_grad_(), shapes, loc.requires_grad_(), attn.requires_grad_())
+    args = (value.requires_grad_(), shapes, loc.requires_grad_(), attn.requires_grad_(), cpu_kernel)
     torch.library.opcheck(torch.ops.attnops.ms_deform_attn.default, args)
     grad_out = torch.randn(c["B"], c["Q"], c["M"] * c["D"], dtype=F64)
     for deterministic in (False, True):
         torch.library.opcheck(
             torch.ops.attnops.ms_deform_attn_backward.default,
-            (grad_out, value.detach(), shapes, loc.detach(), attn.detach(), deterministic),
+            (grad_out, value.detach(), shapes, loc.detach(), attn.detach(), deterministic, cpu_kernel),
         )
 
 
@@ -302,20 +307,20 @@ def test_cpu_torch_backward_chunked_matches_reference():
     value, loc, attn = make_inputs(**c)
     grad_out = torch.randn(c["B"], c["Q"], c["M"] * c["D"], dtype=F64)
     _, ref_grads = reference_with_grads(value, c["shapes"], loc, attn, grad_out)
-    grads = op.ms_deform_attn_backward_cpu(
+    grads = triton_impl.ms_deform_attn_backward_cpu(
         grad_out, value, torch.tensor(c["shapes"]), loc, attn, chunk_elements=64
     )
     for got, want in zip(grads, ref_grads):
         torch.testing.assert_close(got, want, atol=1e-11, rtol=1e-9)
 
 
-def test_flop_counter_counts_the_formula(cpu_backend):
+def test_flop_counter_counts_the_formula(cpu_kernel):
     c = CASES["odd_d5_L3_P3"]
     value, loc, attn = (t.requires_grad_() for t in make_inputs(**c))
     from torch.utils.flop_counter import FlopCounterMode
 
     with FlopCounterMode(display=False) as counter:
-        out = op.ms_deform_attn_triton(value, c["shapes"], None, loc, attn)
+        out = triton_impl.ms_deform_attn_triton(value, c["shapes"], None, loc, attn, cpu_kernel=cpu_kernel)
     sizes = dict(B=c["B"], Q=c["Q"], M=c["M"], L=len(c["shapes"]), P=c["P"], D=c["D"])
     forward = ms_deform_attn_flops(**sizes)
     assert forward == 10 * c["B"] * c["Q"] * c["M"] * len(c["shapes"]) * c["P"] * c["D"]
@@ -326,14 +331,14 @@ def test_flop_counter_counts_the_formula(cpu_backend):
 
 
 @not_in_child
-def test_torch_compile_fullgraph_cpu():
+def test_torch_compile_fullgraph_cpu(cpu_kernel):
     """The op and the registry function trace with fullgraph=True (no graph break), list
     shapes becoming a graph constant; forward and backward match eager."""
     c = CASES["one_head_d8"]
     value, loc, attn = make_inputs(**c)
 
     def f(v, l, a):
-        return op.ms_deform_attn_triton(v, c["shapes"], None, l, a).square().sum()
+        return triton_impl.ms_deform_attn_triton(v, c["shapes"], None, l, a, cpu_kernel=cpu_kernel).square().sum()
 
     compiled = torch.compile(f, fullgraph=True, backend="aot_eager")
     eager_inputs = [t.clone().requires_grad_() for t in (value, loc, attn)]
@@ -360,16 +365,16 @@ def test_op_validates_inputs():
     with pytest.raises(ValueError, match="spatial_shapes"):
         torch.ops.attnops.ms_deform_attn(value, shapes.float(), loc, attn)
     with pytest.raises(ValueError, match="spatial_shapes"):
-        op.ms_deform_attn_triton(value, 3, None, loc, attn)
+        triton_impl.ms_deform_attn_triton(value, 3, None, loc, attn)
 
 
 @not_in_child
 def test_spatial_shapes_list_is_cached_on_device():
-    first = op._shapes_on_device([(2, 3), (1, 1)], torch.device("cpu"))
+    first = triton_impl._shapes_on_device([(2, 3), (1, 1)], torch.device("cpu"))
     assert first.dtype == torch.int64 and first.tolist() == [[2, 3], [1, 1]]
-    assert op._shapes_on_device(((2, 3), (1, 1)), torch.device("cpu")) is first
+    assert triton_impl._shapes_on_device(((2, 3), (1, 1)), torch.device("cpu")) is first
     t = torch.tensor([[4, 4]])
-    assert op._shapes_on_device(t, torch.device("cpu")) is t
+    assert triton_impl._shapes_on_device(t, torch.device("cpu")) is t
 
 
 # ----------------------------------------------------------------------------- registry
@@ -383,7 +388,7 @@ def test_registry_entry():
     value, loc, attn = make_inputs(**c)
     inputs = dict(value=value, sampling_locations=loc, attention_weights=attn)
     assert attnops.select("deformable", "auto", inputs).name != "triton"
-    if op._INTERPRET:
+    if triton_impl._INTERPRET:
         assert impl.devices == ("cuda", "cpu")
         out = attnops.ms_deform_attn(value, c["shapes"], None, loc, attn, impl="triton")
         torch.testing.assert_close(out, ms_deform_attn_reference(value, c["shapes"], None, loc, attn))
@@ -396,8 +401,8 @@ def test_registry_entry():
 @not_in_child
 def test_unavailable_without_triton(monkeypatch):
     """Without the triton package the op module still imports; the registry says why."""
-    monkeypatch.setattr(op, "_TRITON_MISSING", True)
-    assert op.triton_unavailable_reason() == "triton is not installed"
+    monkeypatch.setattr(triton_impl, "_TRITON_MISSING", True)
+    assert triton_impl.triton_unavailable_reason() == "triton is not installed"
     c = CASES["one_head_d8"]
     value, loc, attn = make_inputs(**c)
     with pytest.raises(ValueError, match="triton is not installed"):
@@ -405,6 +410,7 @@ def test_unavailable_without_triton(monkeypatch):
     assert attnops.ms_deform_attn(value, c["shapes"], None, loc, attn).shape == (c["B"], c["Q"], c["M"] * c["D"])
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(INTERPRETED or _CHILD, reason="the interpreter tests ran in this process")
 def test_interpreter_tests_in_a_fresh_process():
     """Runs this file's interpreter tests in a child pytest that sets TRITON_INTERPRET=1

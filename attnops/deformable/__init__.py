@@ -2,27 +2,31 @@
 
 Functional core ``ms_deform_attn(value, spatial_shapes, level_start_index,
 sampling_locations, attention_weights, impl="auto")`` with Deformable DETR's tensor
-semantics, and ``MSDeformAttn``, the module that owns the projections. Implementations:
+semantics (:mod:`.functional`, inputs checked once into :class:`MSDeformInputs`), and
+``MSDeformAttn``, the module that owns the projections (:mod:`.module`). Implementations,
+one file each:
 
-* ``"reference"``: one ``grid_sample`` per level, Deformable DETR's ``ms_deform_attn_core_pytorch``;
-* ``"torch"``: ``embedding_bag`` gather-sum with a hand-written backward, the fast CPU path;
-* ``"triton"``: Triton kernels behind ``torch.library`` (CUDA), registered by ``op.py``.
+* ``"reference"`` (:mod:`.reference`): one ``grid_sample`` per level, Deformable DETR's
+  ``ms_deform_attn_core_pytorch``;
+* ``"torch"`` (:mod:`.torch`): ``embedding_bag`` gather-sum with a hand-written backward, the
+  fast CPU path;
+* ``"triton"`` (:mod:`.triton`): Triton kernels (:mod:`.triton_kernels`) behind
+  ``torch.library`` ops (CUDA; CPU tensors under the Triton interpreter).
 """
 
-import importlib.util
-
-from ..registry import Implementation, Operator, register_implementation, register_operator
+# functional first: it registers the operator the implementations below add themselves to
 from .functional import ms_deform_attn
-from .module import MSDeformAttn
-from .reference import ms_deform_attn_reference
-from .torch_cpu import TOLERANCES as _TORCH_TOLERANCES
-from .torch_cpu import ms_deform_attn_torch
-from .validate import (
+from .inputs import (
+    MSDeformInputs,
     check_ms_deform_inputs,
     level_start_index_from_shapes,
     shapes_as_list,
     shapes_as_tensor,
 )
+from .module import MSDeformAttn
+from .reference import ms_deform_attn_reference
+from .torch import ms_deform_attn_torch
+from .triton import ms_deform_attn_triton
 
 __all__ = [
     "ms_deform_attn",
@@ -31,37 +35,3 @@ __all__ = [
     "ms_deform_attn_torch",
     "check_ms_deform_inputs",
 ]
-
-register_operator(
-    Operator(
-        "deformable",
-        "multi-scale deformable attention (Deformable DETR MSDA): bilinear samples at "
-        "learned offsets, weighted per query",
-        function=ms_deform_attn,
-        module=MSDeformAttn,
-    )
-)
-register_implementation(
-    Implementation(
-        operator="deformable",
-        name="reference",
-        fn=ms_deform_attn_reference,
-        devices=("cpu", "cuda"),
-        priority={"cpu": 0, "cuda": 0},
-        description="grid_sample per level (Deformable DETR's ms_deform_attn_core_pytorch); the ground truth",
-    )
-)
-register_implementation(
-    Implementation(
-        operator="deformable",
-        name="torch",
-        fn=ms_deform_attn_torch,
-        devices=("cpu", "cuda"),
-        priority={"cpu": 10, "cuda": 5},
-        tolerances=_TORCH_TOLERANCES,
-        description="embedding_bag gather-sum, hand-written sort-based backward; fp16/bf16 computed in fp32",
-    )
-)
-
-if importlib.util.find_spec(__name__ + ".op"):
-    from . import op  # noqa: F401  (Triton / torch.library implementation)

@@ -1,13 +1,19 @@
-"""``ms_deform_attn``: the deformable family's functional core, dispatched through the registry."""
+"""``ms_deform_attn``: the deformable family's functional core, and its operator record.
+
+The call validates once (:class:`~.inputs.MSDeformInputs`), selects an implementation from
+what that object says, and runs it with the validated fields.
+"""
 
 from __future__ import annotations
 
 import torch
 
-from ..registry import select
-from .validate import SpatialShapes, check_ms_deform_inputs, level_start_index_from_shapes
+from ..registry import Operator, register_operator, select
+from .inputs import MSDeformInputs, SpatialShapes
 
-__all__ = ["ms_deform_attn"]
+__all__ = ["OPERATOR", "ms_deform_attn"]
+
+OPERATOR = "deformable"
 
 
 def ms_deform_attn(
@@ -40,20 +46,17 @@ def ms_deform_attn(
         ValueError: inputs that don't fit together (the message names the argument), or an
             implementation that cannot run them (the message lists why).
     """
-    check_ms_deform_inputs(
+    inputs = MSDeformInputs.validate(
         value, spatial_shapes, level_start_index, sampling_locations, attention_weights
     )
-    if not isinstance(spatial_shapes, torch.Tensor):
-        # a validated, hashable form: ((H_0, W_0), ...) of Python ints
-        spatial_shapes = tuple((int(h), int(w)) for h, w in spatial_shapes)
-    if level_start_index is None:
-        level_start_index = level_start_index_from_shapes(spatial_shapes, value.device)
-    inputs = {
-        "value": value,
-        "sampling_locations": sampling_locations,
-        "attention_weights": attention_weights,
-        "spatial_shapes": spatial_shapes,
-        "level_start_index": level_start_index,
-    }
-    chosen = select("deformable", impl, inputs)
-    return chosen.fn(value, spatial_shapes, level_start_index, sampling_locations, attention_weights)
+    return select(OPERATOR, impl, inputs).fn(**inputs)
+
+
+register_operator(
+    Operator(
+        OPERATOR,
+        "multi-scale deformable attention (Deformable DETR MSDA): bilinear samples at "
+        "learned offsets, weighted per query",
+        function=ms_deform_attn,
+    )
+)

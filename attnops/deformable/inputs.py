@@ -1,4 +1,4 @@
-"""Input checks and spatial-shape helpers for multi-scale deformable attention.
+"""The deformable family's inputs: :class:`MSDeformInputs`, its checks and spatial-shape helpers.
 
 The functional core keeps Deformable DETR's ``MSDeformAttnFunction`` tensor semantics::
 
@@ -19,18 +19,24 @@ is free: for a list, or for a CPU tensor. For ``spatial_shapes`` on CUDA it is s
 ``level_start_index`` values are never read: every implementation in this package derives
 the level offsets from ``spatial_shapes`` (as ``ms_deform_attn_core_pytorch`` does), so the
 index is only checked for shape, dtype and device.
+
+:meth:`MSDeformInputs.validate` runs the checks once per public call and keeps the
+normalised form (a tuple of int pairs or the tensor; a computed ``level_start_index``); the
+implementations, the custom op and the launchers trust it.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import operator
 from collections.abc import Sequence
 
 import torch
 
-from ..checks import check_floating, check_ndim, check_same_device, check_shape
+from ..checks import Inputs, check_floating, check_ndim, check_same_device, check_shape
 
 __all__ = [
+    "MSDeformInputs",
     "SpatialShapes",
     "to_device_without_sync",
     "check_ms_deform_inputs",
@@ -115,10 +121,19 @@ def shapes_as_tensor(spatial_shapes: SpatialShapes, device: torch.device) -> tor
 def level_start_index_from_shapes(spatial_shapes: SpatialShapes, device: torch.device) -> torch.Tensor:
     """``[0, H_0*W_0, H_0*W_0 + H_1*W_1, ...]`` as an ``(L,)`` int64 tensor on ``device``."""
     if isinstance(spatial_shapes, torch.Tensor):
-        areas = spatial_shapes[:, 0].long() * spatial_shapes[:, 1].long()
-        return torch.cat([areas.new_zeros(1), areas.cumsum(0)[:-1]]).to(device)
+        return _starts_of_tensor(spatial_shapes, device)
+    return _starts_of_pairs(_shapes_from_sequence(spatial_shapes), device)
+
+
+def _starts_of_tensor(spatial_shapes: torch.Tensor, device: torch.device) -> torch.Tensor:
+    areas = spatial_shapes[:, 0].long() * spatial_shapes[:, 1].long()
+    return torch.cat([areas.new_zeros(1), areas.cumsum(0)[:-1]]).to(device)
+
+
+def _starts_of_pairs(pairs: tuple[tuple[int, int], ...], device: torch.device) -> torch.Tensor:
+    """Level offsets of validated (H, W) pairs (no second validation)."""
     starts, offset = [], 0
-    for h, w in _shapes_from_sequence(spatial_shapes):
+    for h, w in pairs:
         starts.append(offset)
         offset += h * w
     return to_device_without_sync(torch.tensor(starts, dtype=torch.int64), device)
@@ -130,13 +145,16 @@ def check_ms_deform_inputs(
     level_start_index: torch.Tensor | None,
     sampling_locations: torch.Tensor,
     attention_weights: torch.Tensor,
-) -> None:
+) -> torch.Tensor | tuple[tuple[int, int], ...]:
     """Raise ``ValueError`` naming the argument if the inputs don't fit together.
 
     Reads metadata only (see the module docstring for the one value check and when it
     runs). ``sampling_locations`` and ``attention_weights`` may have another floating
     dtype than ``value`` (fp32 locations with a bf16 value, as autocast produces); the
     output then has ``value``'s dtype.
+
+    Returns:
+        ``spatial_shapes`` normalised: the tensor itself, or a tuple of (H, W) int pairs.
     """
     check_ndim("value", value, 4, "(B, S, M, D)")
     check_ndim("sampling_locations", sampling_locations, 6, "(B, Q, M, L, P, 2)")
@@ -172,10 +190,11 @@ def check_ms_deform_inputs(
                     f"spatial_shapes must be positive (H, W), got {spatial_shapes.tolist()}"
                 )
             total = int((spatial_shapes[:, 0].long() * spatial_shapes[:, 1].long()).sum())
+        shapes: torch.Tensor | tuple[tuple[int, int], ...] = spatial_shapes
     elif isinstance(spatial_shapes, Sequence) and not isinstance(spatial_shapes, (str, bytes)):
-        pairs = _shapes_from_sequence(spatial_shapes)
-        L = len(pairs)
-        total = sum(h * w for h, w in pairs)
+        shapes = _shapes_from_sequence(spatial_shapes)
+        L = len(shapes)
+        total = sum(h * w for h, w in shapes)
     else:
         raise ValueError(
             "spatial_shapes must be an (L, 2) integer tensor or a list of (H, W) pairs, "
@@ -210,3 +229,41 @@ def check_ms_deform_inputs(
         (B, Q, M, L, P),
         "(B, Q, M, L, P) matching sampling_locations (B, Q, M, L, P, 2)",
     )
+    return shapes
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class MSDeformInputs(Inputs):
+    """Validated, normalised inputs of one deformable-attention call (shapes in the module doc).
+
+    ``spatial_shapes`` is the ``(L, 2)`` integer tensor as given, or a tuple of (H, W) Python
+    int pairs (hashable, never read back from a device); ``level_start_index`` is the given
+    ``(L,)`` tensor or the one computed from ``spatial_shapes``.
+    """
+
+    value: torch.Tensor
+    spatial_shapes: torch.Tensor | tuple[tuple[int, int], ...]
+    level_start_index: torch.Tensor
+    sampling_locations: torch.Tensor
+    attention_weights: torch.Tensor
+
+    @classmethod
+    def validate(
+        cls,
+        value: torch.Tensor,
+        spatial_shapes: SpatialShapes,
+        level_start_index: torch.Tensor | None,
+        sampling_locations: torch.Tensor,
+        attention_weights: torch.Tensor,
+    ) -> MSDeformInputs:
+        """Check the arguments (``ValueError`` naming the argument, see
+        :func:`check_ms_deform_inputs`) and normalise them, once."""
+        shapes = check_ms_deform_inputs(
+            value, spatial_shapes, level_start_index, sampling_locations, attention_weights
+        )
+        if level_start_index is None:
+            if isinstance(shapes, torch.Tensor):
+                level_start_index = _starts_of_tensor(shapes, value.device)
+            else:
+                level_start_index = _starts_of_pairs(shapes, value.device)
+        return cls(value, shapes, level_start_index, sampling_locations, attention_weights)

@@ -9,13 +9,14 @@ from torch import nn
 from torch.nn import functional as F
 
 from ..checks import check_ndim, check_positive_int
-from ..registry import registry
-from .functional import ms_deform_attn
-from .validate import SpatialShapes, shapes_as_tensor
+from ..registry import operator_module, registry
+from .functional import OPERATOR, ms_deform_attn
+from .inputs import SpatialShapes, shapes_as_tensor
 
 __all__ = ["MSDeformAttn"]
 
 
+@operator_module(OPERATOR)
 class MSDeformAttn(nn.Module):
     """Multi-scale deformable attention, parameter for parameter as in Deformable DETR.
 

@@ -10,11 +10,16 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from .validate import SpatialShapes, shapes_as_list
+from ..registry import implementation
+from .inputs import SpatialShapes, shapes_as_list
 
 __all__ = ["ms_deform_attn_reference", "near_bilinear_kink"]
 
 
+@implementation(
+    "deformable", "reference", priority={"cpu": 0, "cuda": 0},
+    description="grid_sample per level (Deformable DETR's ms_deform_attn_core_pytorch); the ground truth",
+)
 def ms_deform_attn_reference(
     value: torch.Tensor,
     spatial_shapes: SpatialShapes,

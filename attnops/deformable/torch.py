@@ -46,7 +46,8 @@ import warnings
 import torch
 import torch.nn.functional as F
 
-from .validate import SpatialShapes, to_device_without_sync, shapes_as_list
+from ..registry import implementation
+from .inputs import SpatialShapes, shapes_as_list, to_device_without_sync
 
 __all__ = ["ms_deform_attn_torch", "TOLERANCES"]
 
@@ -385,6 +386,10 @@ def _point_grads(grad_rows, table, idx, frac, weights, grad_pix, grad_weight) ->
 
 # Opaque to torch.compile (one graph break): the index arithmetic uses out= views and
 # host-side caches that dynamo would otherwise split into many graphs.
+@implementation(
+    "deformable", "torch", priority={"cpu": 10, "cuda": 5}, tolerances=TOLERANCES,
+    description="embedding_bag gather-sum, hand-written sort-based backward; fp16/bf16 computed in fp32",
+)
 @torch.compiler.disable
 def ms_deform_attn_torch(
     value: torch.Tensor,

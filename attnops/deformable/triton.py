@@ -4,12 +4,13 @@ Two operators, so ``torch.compile`` (``fullgraph=True``), ``FlopCounterMode`` an
 ``torch.library.opcheck`` all see them::
 
     attnops::ms_deform_attn(Tensor value, Tensor spatial_shapes, Tensor sampling_locations,
-                            Tensor attention_weights) -> Tensor
+                            Tensor attention_weights, str cpu_kernel="torch",
+                            bool validated=False) -> Tensor
     attnops::ms_deform_attn_backward(Tensor grad_output, Tensor value, Tensor spatial_shapes,
                             Tensor sampling_locations, Tensor attention_weights,
-                            bool deterministic) -> (Tensor, Tensor, Tensor)
+                            bool deterministic, str cpu_kernel="torch") -> (Tensor, Tensor, Tensor)
 
-Shapes as in :mod:`attnops.deformable.validate`; ``spatial_shapes`` is an ``(L, 2)`` integer
+Shapes as in :mod:`attnops.deformable.inputs`; ``spatial_shapes`` is an ``(L, 2)`` integer
 tensor *on value's device*, read only by the kernels, so a call never syncs.
 ``level_start_index`` is not an argument: like every implementation in this package, the
 kernels derive the level offsets from ``spatial_shapes``. The registry function
@@ -24,14 +25,20 @@ custom op keeps one kernel per device, and Inductor gains nothing from seeing th
 Kernels:
 
 * ``cuda``: the Triton kernels of :mod:`attnops.deformable.triton_kernels`.
-* ``cpu``: forward = the ``"torch"`` implementation (``embedding_bag``); backward = a plain
-  PyTorch formula here (gather the four corner rows, dot products, ``index_add_``, which is
-  sequential and so deterministic on CPU), processed in chunks so memory stays bounded. (Not
-  autograd through the ``"torch"`` forward: autograd is off inside an op's kernel.)
-  With ``TRITON_INTERPRET=1`` in the environment when this module is imported, the CPU
-  kernels run the Triton kernels under the interpreter instead (slow; for tests), see
-  :func:`cpu_backend`.
+* ``cpu``, chosen by the op's ``cpu_kernel`` argument (no global switch):
+
+  - ``"torch"`` (the default for a direct call): forward = the ``"torch"`` implementation
+    (``embedding_bag``); backward = a plain PyTorch formula here (gather the four corner rows,
+    dot products, ``index_add_``, which is sequential and so deterministic on CPU), processed
+    in chunks so memory stays bounded. (Not autograd through the ``"torch"`` forward:
+    autograd is off inside an op's kernel.)
+  - ``"triton"`` (what ``impl="triton"`` passes): the Triton kernels under the interpreter,
+    which needs ``TRITON_INTERPRET=1`` before triton is first imported (slow; for tests).
 * ``Meta``/fake: output shapes only.
+
+Validation: a direct call checks its inputs (``ValueError`` naming the argument);
+``ms_deform_attn`` has already checked them once (:class:`~.inputs.MSDeformInputs`) and
+passes ``validated=True``, so the kernels run on trusted inputs.
 
 Autograd: the backward op is called with ``deterministic`` =
 ``torch.are_deterministic_algorithms_enabled()``: ``True`` sums grad_value in 64-bit fixed
@@ -44,28 +51,23 @@ twice that).
 
 from __future__ import annotations
 
-import contextlib
 import importlib.util
 import os
-from collections.abc import Iterator
 
 import torch
 from torch import Tensor
 
 from ..checks import check_ndim
 from ..flops import ms_deform_attn_flops
-from ..registry import Implementation, UnknownOperatorError, registry
-from .validate import SpatialShapes, check_ms_deform_inputs, shapes_as_tensor
+from ..registry import implementation
+from .inputs import SpatialShapes, check_ms_deform_inputs, shapes_as_tensor
 
 __all__ = [
-    "cpu_backend",
     "kernels_interpreted",
     "ms_deform_attn_backward_cpu",
     "ms_deform_attn_triton",
     "triton_unavailable_reason",
 ]
-
-OPERATOR = "deformable"
 
 #: (atol, rtol) against the float64 reference per value dtype (computed in fp32/fp64 and
 #: rounded once; same budget as the "torch" implementation).
@@ -95,12 +97,6 @@ def _kernels():
     return kernels
 
 
-# ----------------------------------------------------------------------------- CPU backend
-_cpu_backend = "triton" if _INTERPRET and triton_unavailable_reason() is None else "torch"
-# (this default only reads the environment: this module never imports triton itself;
-# an explicit cpu_backend("triton") checks kernels_interpreted())
-
-
 def kernels_interpreted() -> bool:
     """Whether the Triton kernels can run under the interpreter.
 
@@ -118,22 +114,17 @@ def kernels_interpreted() -> bool:
     )
 
 
-@contextlib.contextmanager
-def cpu_backend(name: str) -> Iterator[None]:
-    """Run the ops' CPU kernels with ``"torch"`` or ``"triton"`` (interpreter) inside the block."""
-    global _cpu_backend
-    if name not in ("torch", "triton"):
-        raise ValueError(f"cpu backend must be 'torch' or 'triton', got {name!r}")
-    if name == "triton" and not kernels_interpreted():
+_CPU_KERNELS = ("torch", "triton")
+
+
+def _check_cpu_kernel(cpu_kernel: str) -> None:
+    if cpu_kernel not in _CPU_KERNELS:
+        raise ValueError(f"cpu_kernel must be 'torch' or 'triton', got {cpu_kernel!r}")
+    if cpu_kernel == "triton" and not kernels_interpreted():
         raise ValueError(
-            "the 'triton' CPU backend needs the Triton interpreter: TRITON_INTERPRET=1 in the "
+            "cpu_kernel='triton' needs the Triton interpreter: TRITON_INTERPRET=1 in the "
             "environment before the kernels are first used"
         )
-    previous, _cpu_backend = _cpu_backend, name
-    try:
-        yield
-    finally:
-        _cpu_backend = previous
 
 
 def _compute_dtype(*tensors: Tensor) -> torch.dtype:
@@ -229,9 +220,15 @@ def _check_op_inputs(value: Tensor, spatial_shapes: Tensor, loc: Tensor, attn: T
 
 @torch.library.custom_op("attnops::ms_deform_attn", mutates_args=(), device_types="cuda")
 def _ms_deform_attn_op(
-    value: Tensor, spatial_shapes: Tensor, sampling_locations: Tensor, attention_weights: Tensor
+    value: Tensor,
+    spatial_shapes: Tensor,
+    sampling_locations: Tensor,
+    attention_weights: Tensor,
+    cpu_kernel: str = "torch",
+    validated: bool = False,
 ) -> Tensor:
-    _check_op_inputs(value, spatial_shapes, sampling_locations, attention_weights)
+    if not validated:
+        _check_op_inputs(value, spatial_shapes, sampling_locations, attention_weights)
     return _kernels().ms_deform_attn_forward_triton(
         value, spatial_shapes, sampling_locations, attention_weights
     )
@@ -239,21 +236,33 @@ def _ms_deform_attn_op(
 
 @_ms_deform_attn_op.register_kernel("cpu")
 def _ms_deform_attn_cpu(
-    value: Tensor, spatial_shapes: Tensor, sampling_locations: Tensor, attention_weights: Tensor
+    value: Tensor,
+    spatial_shapes: Tensor,
+    sampling_locations: Tensor,
+    attention_weights: Tensor,
+    cpu_kernel: str = "torch",
+    validated: bool = False,
 ) -> Tensor:
-    _check_op_inputs(value, spatial_shapes, sampling_locations, attention_weights)
-    if _cpu_backend == "triton":
+    _check_cpu_kernel(cpu_kernel)
+    if not validated:
+        _check_op_inputs(value, spatial_shapes, sampling_locations, attention_weights)
+    if cpu_kernel == "triton":
         return _kernels().ms_deform_attn_forward_triton(
             value, spatial_shapes, sampling_locations, attention_weights
         )
-    from .torch_cpu import ms_deform_attn_torch
+    from .torch import ms_deform_attn_torch
 
     return ms_deform_attn_torch(value, spatial_shapes, None, sampling_locations, attention_weights)
 
 
 @_ms_deform_attn_op.register_fake
 def _ms_deform_attn_fake(
-    value: Tensor, spatial_shapes: Tensor, sampling_locations: Tensor, attention_weights: Tensor
+    value: Tensor,
+    spatial_shapes: Tensor,
+    sampling_locations: Tensor,
+    attention_weights: Tensor,
+    cpu_kernel: str = "torch",
+    validated: bool = False,
 ) -> Tensor:
     check_ndim("value", value, 4, "(B, S, M, D)")
     check_ndim("sampling_locations", sampling_locations, 6, "(B, Q, M, L, P, 2)")
@@ -271,6 +280,7 @@ def _ms_deform_attn_backward_op(
     sampling_locations: Tensor,
     attention_weights: Tensor,
     deterministic: bool,
+    cpu_kernel: str = "torch",
 ) -> tuple[Tensor, Tensor, Tensor]:
     return _kernels().ms_deform_attn_backward_triton(
         grad_output,
@@ -290,8 +300,10 @@ def _ms_deform_attn_backward_cpu(
     sampling_locations: Tensor,
     attention_weights: Tensor,
     deterministic: bool,
+    cpu_kernel: str = "torch",
 ) -> tuple[Tensor, Tensor, Tensor]:
-    if _cpu_backend == "triton":
+    _check_cpu_kernel(cpu_kernel)
+    if cpu_kernel == "triton":
         return _kernels().ms_deform_attn_backward_triton(
             grad_output,
             value,
@@ -307,7 +319,8 @@ def _ms_deform_attn_backward_cpu(
 
 @_ms_deform_attn_backward_op.register_fake
 def _ms_deform_attn_backward_fake(
-    grad_output, value, spatial_shapes, sampling_locations, attention_weights, deterministic
+    grad_output, value, spatial_shapes, sampling_locations, attention_weights, deterministic,
+    cpu_kernel="torch",
 ):
     return (
         torch.empty_like(value, memory_format=torch.contiguous_format),
@@ -317,8 +330,9 @@ def _ms_deform_attn_backward_fake(
 
 
 def _setup_context(ctx, inputs, output) -> None:
-    value, spatial_shapes, sampling_locations, attention_weights = inputs
+    value, spatial_shapes, sampling_locations, attention_weights, cpu_kernel, _ = inputs
     ctx.save_for_backward(value, spatial_shapes, sampling_locations, attention_weights)
+    ctx.cpu_kernel = cpu_kernel
 
 
 def _backward(ctx, grad_output):
@@ -330,8 +344,9 @@ def _backward(ctx, grad_output):
         sampling_locations,
         attention_weights,
         torch.are_deterministic_algorithms_enabled(),
+        ctx.cpu_kernel,
     )
-    return grad_value, None, grad_loc, grad_attn
+    return grad_value, None, grad_loc, grad_attn, None, None
 
 
 _ms_deform_attn_op.register_autograd(_backward, setup_context=_setup_context)
@@ -389,50 +404,43 @@ def _shapes_on_device(spatial_shapes: SpatialShapes, device: torch.device) -> Te
     return cached
 
 
+def _interpreter_dtypes(inputs) -> list[str]:
+    """CPU tensors run under the Triton interpreter, which computes float32/float64 only."""
+    value = inputs.get("value")
+    if not isinstance(value, Tensor) or value.device.type != "cpu":
+        return []
+    return [
+        f"the Triton interpreter (CPU tensors) computes float32/float64 only, got {name} "
+        + str(t.dtype).replace("torch.", "")
+        for name, t in inputs.items()
+        if isinstance(t, Tensor) and t.dtype in (torch.float16, torch.bfloat16)
+    ]
+
+
+@implementation(
+    "deformable", "triton", devices=("cuda", "cpu") if _INTERPRET else ("cuda",),
+    priority={"cuda": 20}, available=triton_unavailable_reason, check=_interpreter_dtypes,
+    tolerances=TOLERANCES, description=(
+        "Triton kernels via torch.library (compile/opcheck/FlopCounter); fp32 accumulation; "
+        "deterministic backward under use_deterministic_algorithms"),
+)
 def ms_deform_attn_triton(
     value: Tensor,
     spatial_shapes: SpatialShapes,
     level_start_index: Tensor | None,
     sampling_locations: Tensor,
     attention_weights: Tensor,
+    cpu_kernel: str = "triton",
 ) -> Tensor:
-    """Deformable attention through the ``attnops::ms_deform_attn`` op (Triton on CUDA).
+    """Deformable attention through the ``attnops::ms_deform_attn`` op (Triton kernels).
 
-    Same contract as the reference; ``level_start_index`` is validated by the caller and not
-    read (the offsets follow from ``spatial_shapes``).
+    Same contract as the reference, on inputs validated by the caller (``ms_deform_attn``);
+    ``level_start_index`` is not read (the offsets follow from ``spatial_shapes``).
+    ``cpu_kernel``: what runs CPU tensors, the Triton kernels under the interpreter
+    (``"triton"``, what ``impl="triton"`` means) or the op's plain PyTorch kernels
+    (``"torch"``); CUDA tensors always run the Triton kernels.
     """
     shapes = _shapes_on_device(spatial_shapes, value.device)
-    return torch.ops.attnops.ms_deform_attn(value, shapes, sampling_locations, attention_weights)
-
-
-def _register_implementation() -> None:
-    try:
-        family = registry.get(OPERATOR)
-    except UnknownOperatorError:
-        raise ImportError(
-            "attnops.deformable.op registers the 'triton' implementation of the 'deformable' "
-            "operator, which must be registered first: import attnops.deformable, not this "
-            "module on its own"
-        ) from None
-    if "triton" in family.implementations:  # module re-imported
-        return
-    registry.register_implementation(
-        Implementation(
-            operator=OPERATOR,
-            name="triton",
-            fn=ms_deform_attn_triton,
-            devices=("cuda", "cpu") if _INTERPRET else ("cuda",),
-            dtypes=(torch.float16, torch.bfloat16, torch.float32, torch.float64),
-            priority={"cuda": 20},
-            differentiable=True,
-            available=triton_unavailable_reason,
-            tolerances=TOLERANCES,
-            description=(
-                "Triton kernels via torch.library (compile/opcheck/FlopCounter); fp32 "
-                "accumulation; deterministic backward under use_deterministic_algorithms"
-            ),
-        )
+    return torch.ops.attnops.ms_deform_attn(
+        value, shapes, sampling_locations, attention_weights, cpu_kernel, True
     )
-
-
-_register_implementation()

@@ -14,13 +14,13 @@ import math
 import pytest
 import torch
 
-pytestmark = [pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU"), pytest.mark.gpu]
+pytestmark = pytest.mark.gpu  # skipped without a CUDA device (tests/conftest.py)
 
 if torch.cuda.is_available():
     pytest.importorskip("triton")
 
 import attnops  # noqa: E402
-from attnops.deformable import op  # noqa: E402
+from attnops.deformable import triton as triton_impl  # noqa: E402
 from attnops.deformable.reference import ms_deform_attn_reference, near_bilinear_kink  # noqa: E402
 
 F64 = torch.float64
@@ -321,7 +321,7 @@ def test_flop_counter_cuda():
     value, loc, attn = (t.requires_grad_() for t in encoder_inputs(**c, dtype=torch.float32))
     B, Q = value.shape[0], loc.shape[1]
     with FlopCounterMode(display=False) as counter:
-        out = op.ms_deform_attn_triton(value, c["shapes"], None, loc, attn)
+        out = triton_impl.ms_deform_attn_triton(value, c["shapes"], None, loc, attn)
         out.sum().backward()
     fwd = ms_deform_attn_flops(B, Q, c["M"], len(c["shapes"]), c["P"], c["D"])
     assert counter.get_total_flops() == 3 * fwd
