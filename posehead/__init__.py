@@ -10,11 +10,9 @@
 """
 
 from . import geometry, metrics
-from .heads import QueryAggregation
 from .losses import HungarianPoseLoss, LossWeights, SetCriterion
 from .matcher import HungarianMatcher
-from .model import PoseHeadConfig, PoseHeadModel, build_from_config
-from .presets import build_model, get_config, list_presets
+from .models import PoseHeadConfig, PoseHeadModel, QueryAggregation, build_from_config, build_model, get_config, list_presets
 
 __all__ = [
     "HungarianMatcher",

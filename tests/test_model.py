@@ -6,7 +6,8 @@ import torch
 
 import posehead
 from posehead import geometry as G
-from posehead.heads import PoseHeadSet, QueryAggregation, decode_predictions
+from posehead.models.aggregation import QueryAggregation
+from posehead.models.heads import PoseHeadSet, decode_predictions
 from posehead.losses import HungarianPoseLoss
 
 PRESETS = ["baseline", "model_a", "model_b", "model_c"]

@@ -1,4 +1,4 @@
-"""Object embeddings → pose predictions: query aggregation and the per-layer FFN heads.
+"""Object embeddings → pose predictions: the per-layer FFN heads.
 
 Raw head outputs live in spaces where adding a refinement Δ is natural; :func:`decode_predictions`
 maps them to the model's outputs:
@@ -32,9 +32,9 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from .geometry import NUM_BOX_KEYPOINTS, backproject, rot6d_to_matrix
+from ..geometry import NUM_BOX_KEYPOINTS, backproject, rot6d_to_matrix
 
-__all__ = ["MLP", "PoseHeadSet", "PoseHeads", "QueryAggregation", "decode_predictions"]
+__all__ = ["MLP", "PoseHeadSet", "PoseHeads", "decode_predictions"]
 
 _IDENTITY_6D = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
 _MAX_LOG_DEPTH = 8.0  # exp(8) ≈ 3 km: keeps exp finite without touching real depths
@@ -56,30 +56,6 @@ class MLP(nn.Module):
         for i, layer in enumerate(self.layers):
             x = layer(x) if i == len(self.layers) - 1 else torch.relu(layer(x))
         return x
-
-
-class QueryAggregation(nn.Module):
-    """Concatenate each group of ``m`` consecutive query embeddings into one object embedding.
-
-    ``(..., N·m, d) → (..., N, m·d)``: object ``i`` is the concatenation of queries
-    ``i·m, …, i·m + m − 1``. With ``m = 1`` it is the identity.
-    """
-
-    def __init__(self, m: int) -> None:
-        super().__init__()
-        if isinstance(m, bool) or not isinstance(m, int) or m < 1:
-            raise ValueError(f"aggregation m must be an int >= 1, got {m!r}")
-        self.m = m
-
-    def forward(self, x: Tensor) -> Tensor:
-        if x.dim() < 2 or x.shape[-2] % self.m:
-            raise ValueError(
-                f"expected (..., N*m, d) with the query count divisible by m={self.m}, got {tuple(x.shape)}"
-            )
-        return x.reshape(*x.shape[:-2], x.shape[-2] // self.m, self.m * x.shape[-1])
-
-    def extra_repr(self) -> str:
-        return f"m={self.m}"
 
 
 class PoseHeadSet(nn.Module):

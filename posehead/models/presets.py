@@ -1,4 +1,4 @@
-"""The paper's four models as named presets, and ``build_model(preset, **overrides)``.
+"""The paper's four models as named presets: the one place presets are defined.
 
 =============  ==========================================  ===========================
 preset         encoder                                     decoder cross-attention
@@ -15,9 +15,9 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from .model import PoseHeadConfig, PoseHeadModel, build_from_config
+from .config import PoseHeadConfig
 
-__all__ = ["PRESETS", "build_model", "get_config", "list_presets"]
+__all__ = ["FAMILY_PRESET", "PRESETS", "PRESET_ORDER", "get_config", "list_presets"]
 
 #: preset name → the config fields it sets on top of :class:`PoseHeadConfig`'s defaults.
 PRESETS: dict[str, dict[str, Any]] = {
@@ -26,6 +26,14 @@ PRESETS: dict[str, dict[str, Any]] = {
     "model_b": dict(encoder="deformable", decoder_cross_attention="deformable", strides=(8, 16, 32, 64), n_points=4),
     "model_c": dict(encoder="early_fusion", decoder_cross_attention="global", strides=(16,), window_size=None, decoder_layers=2),
 }
+
+
+#: The presets in the paper's order (baseline, Model-A, -B, -C).
+PRESET_ORDER: tuple[str, ...] = tuple(PRESETS)
+
+#: Which preset a model built around an operator family starts from: the preset whose encoder
+#: is that family.
+FAMILY_PRESET: dict[str, str] = {fields["encoder"]: name for name, fields in PRESETS.items()}
 
 
 def list_presets() -> list[str]:
@@ -47,14 +55,3 @@ def get_config(preset: str = "baseline", **overrides: Any) -> PoseHeadConfig:
     if unknown:
         raise ValueError(f"unknown override(s) {unknown}; valid overrides: {', '.join(valid)}")
     return PoseHeadConfig(**{**PRESETS[preset], **overrides})
-
-
-def build_model(preset: str = "baseline", **overrides: Any) -> PoseHeadModel:
-    """Build a preset model, e.g. ``build_model("model_b", num_classes=21, aggregation=3)``.
-
-    Overrides are :class:`PoseHeadConfig` fields: ``num_classes``, ``num_objects``,
-    ``aggregation``, ``refine``, ``d_model``, ``n_heads``, ``ffn_dim``, ``encoder_layers``,
-    ``decoder_layers``, ``image_size``, ``n_points``, ``strides``, ``stem_channels``,
-    ``window_size``, ``dropout``, ``impl``, ... The config is ``model.config``.
-    """
-    return build_from_config(get_config(preset, **overrides))

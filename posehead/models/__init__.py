@@ -1,0 +1,40 @@
+"""Model code: config, encoders (one per attnops family), decoder, aggregation, heads, presets.
+
+    from posehead.models import build_model
+    model = build_model("model_b", num_classes=21, aggregation=3)
+
+Nothing here imports the run code (engine, checkpoint, report, cli) or the datasets.
+"""
+
+from .aggregation import QueryAggregation
+from .config import PoseHeadConfig
+from .decoder import CROSS_ATTENTIONS, DecoderLayer, PoseDecoder
+from .embedding import EncoderMemory, PatchEmbedding
+from .encoders import build_encoder, list_encoders, register_encoder
+from .heads import PoseHeads, PoseHeadSet, decode_predictions
+from .model import PoseHeadModel, build_from_config, build_model
+from .presets import FAMILY_PRESET, PRESET_ORDER, PRESETS, get_config, list_presets
+
+__all__ = [
+    "CROSS_ATTENTIONS",
+    "FAMILY_PRESET",
+    "PRESETS",
+    "PRESET_ORDER",
+    "DecoderLayer",
+    "EncoderMemory",
+    "PatchEmbedding",
+    "PoseDecoder",
+    "PoseHeadConfig",
+    "PoseHeadModel",
+    "PoseHeadSet",
+    "PoseHeads",
+    "QueryAggregation",
+    "build_encoder",
+    "build_from_config",
+    "build_model",
+    "decode_predictions",
+    "get_config",
+    "list_encoders",
+    "list_presets",
+    "register_encoder",
+]
