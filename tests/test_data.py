@@ -27,7 +27,7 @@ from posehead.data import (
     write_ply,
     write_png,
 )
-from posehead.data.bop import YCBV_OBJECT_NAMES, YCBV_SYMMETRIC_NAMES, BOPObjects
+from posehead.data.bop_objects import YCBV_OBJECT_NAMES, YCBV_SYMMETRIC_NAMES, BOPObjects
 
 TINY = SynthConfig(train_images=6, test_images=3, size=(48, 64), seed=3, images_per_scene=4)
 
