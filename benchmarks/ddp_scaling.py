@@ -33,7 +33,7 @@ ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
 
 import posehead  # noqa: E402
-from posehead.cli import non_negative_int, positive_float, positive_int  # noqa: E402
+from posehead.cli.args import non_negative_int, positive_float, positive_int  # noqa: E402
 MULTICAST_OFF = {"NCCL_NVLS_ENABLE": "0", "TORCH_SYMM_MEM_DISABLE_MULTICAST": "1", "NVSHMEM_DISABLE_NVLS": "1"}
 
 

@@ -3,7 +3,7 @@
 One ``model(images, K)`` call (eval mode, no_grad) per round, batch 1 and batch 4, on a
 96x128 image (the embedded synthetic benchmark's size) with a small width (d_model 64,
 2 + 2 layers), on the CPU in float32 and, when present, on CUDA in bf16 autocast. Parameters
-and FLOPs (``posehead.report.count_model_flops``) go into ``extra_info``; fps is
+and FLOPs (``posehead.measure.count_model_flops``) go into ``extra_info``; fps is
 ``batch / mean`` of the benchmark's statistics. ``posehead report`` measures the same thing
 for trained models, at any size::
 
@@ -16,7 +16,8 @@ import pytest
 import torch
 
 import posehead
-from posehead.report import PRESET_ORDER, count_model_flops
+from posehead.measure import count_model_flops
+from posehead.models import PRESET_ORDER
 
 TINY = dict(d_model=64, n_heads=4, ffn_dim=128, encoder_layers=2, decoder_layers=2, num_objects=10,
             stem_channels=16, dropout=0.0, num_classes=8)

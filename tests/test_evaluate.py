@@ -15,8 +15,9 @@ import torch
 from torch import nn
 
 from posehead.data import BOPDataset, SynthConfig, generate_dataset
-from posehead.evaluate import MeanPoseBaseline, evaluate_model, write_evaluation
-from posehead.train import TrainConfig, train
+from posehead.engine import evaluate_model, train
+from posehead.evaluation import MeanPoseBaseline, write_evaluation
+from posehead.recipe import TrainConfig
 
 TINY_MODEL = dict(d_model=32, n_heads=2, ffn_dim=64, encoder_layers=1, decoder_layers=2, num_objects=6, stem_channels=8)
 

@@ -12,8 +12,9 @@ import torch
 import posehead
 from posehead.cli import main as posehead_main
 from posehead.data import SynthConfig, generate_dataset
-from posehead.report import count_model_flops, model_specs
-from posehead.train import build_model_from_checkpoint, load_checkpoint
+from posehead.checkpoint import build_model_from_checkpoint, load_checkpoint
+from posehead.measure import count_model_flops
+from posehead.report import model_specs
 
 TINY = ["--set", "d_model=32", "--set", "n_heads=2", "--set", "ffn_dim=32", "--set", "encoder_layers=1",
         "--set", "decoder_layers=1", "--set", "num_objects=4", "--set", "stem_channels=8"]
@@ -124,6 +125,6 @@ def test_operator_variants_and_errors(capsys):
 
 
 def test_presets_are_the_papers_four():
-    from posehead.report import PRESET_ORDER
+    from posehead.models import PRESET_ORDER
 
     assert set(PRESET_ORDER) == set(posehead.list_presets())

@@ -14,14 +14,9 @@ import torch
 import torch.multiprocessing as mp
 
 from posehead.data import SynthConfig, generate_dataset
-from posehead.train import (
-    CheckpointError,
-    EpochSampler,
-    TrainConfig,
-    learning_rate_factor,
-    load_checkpoint,
-    train,
-)
+from posehead.checkpoint import CheckpointError, load_checkpoint
+from posehead.engine import train
+from posehead.recipe import EpochSampler, TrainConfig, learning_rate_factor
 
 # A model small enough for a few CPU steps a second; dropout on, to test the RNG restore.
 TINY_MODEL = dict(d_model=32, n_heads=2, ffn_dim=64, encoder_layers=1, decoder_layers=2, num_objects=6,
@@ -139,7 +134,7 @@ def test_resume_after_a_signal_continues_exactly(data, tmp_path, sig):
 
 
 def test_checkpoint_records_the_model_code_and_loading_warns_when_it_changed(data, tmp_path):
-    from posehead.train import build_model_from_checkpoint, model_code_fingerprint
+    from posehead.checkpoint import build_model_from_checkpoint, model_code_fingerprint
 
     result = train(_config(data, tmp_path, max_steps=1))
     ckpt = load_checkpoint(tmp_path / "last.pt")

@@ -1,0 +1,129 @@
+"""Checkpoints of ``posehead train``: format, atomic save, load, code fingerprint, the model of one.
+
+A checkpoint holds only tensors and primitive containers, so it loads with
+``torch.load(weights_only=True)``: model, optimiser, AMP scaler, position (epoch, step in epoch,
+global step, elapsed seconds), the configuration, the dataset's classes, and every rank's RNG
+states (torch, CUDA, numpy, python; :func:`rng_state`) — what ``--resume`` needs to continue
+bit for bit. ``model_code`` records :func:`model_code_fingerprint`, and loading warns when the
+code that would run the weights changed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import inspect
+import os
+import random
+import warnings
+
+import attnops
+import numpy as np
+import torch
+from torch import nn
+
+from .models import build_model
+
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "CheckpointError",
+    "atomic_save",
+    "build_model_from_checkpoint",
+    "load_checkpoint",
+    "model_code_fingerprint",
+    "rng_state",
+    "set_rng_state",
+    "warn_if_code_changed",
+]
+
+CHECKPOINT_FORMAT = "posehead-checkpoint-v1"
+
+
+class CheckpointError(ValueError):
+    """A file that is not a readable posehead checkpoint; the message names the file."""
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict:
+    """A checkpoint written by ``train`` (``weights_only=True``: tensors and primitives only)."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise CheckpointError(f"{path}: checkpoint file missing")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated file, pickle with arbitrary objects, not a torch file
+        raise CheckpointError(f"{path}: cannot load as a weights-only torch checkpoint ({type(e).__name__}: {e})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path}: not a posehead checkpoint (no format={CHECKPOINT_FORMAT!r} entry)")
+    return ckpt
+
+
+def model_code_fingerprint(model: nn.Module) -> str:
+    """A short hash of the source the model runs: the files of its posehead/attnops module
+    classes plus the whole attnops package (the kernels). Same weights + other code = other
+    outputs, so checkpoints record it and loading warns when it changed."""
+    files = set()
+    for m in model.modules():
+        if type(m).__module__.split(".")[0] in ("posehead", "attnops"):
+            files.add(inspect.getsourcefile(type(m)))
+    root = os.path.dirname(attnops.__file__)
+    for dirpath, _, names in os.walk(root):
+        files.update(os.path.join(dirpath, n) for n in names if n.endswith(".py"))
+    h = hashlib.sha256()
+    for f in sorted(x for x in files if x):
+        h.update(os.path.basename(f).encode())
+        with open(f, "rb") as fh:
+            h.update(fh.read())
+    return h.hexdigest()[:16]
+
+
+def warn_if_code_changed(ckpt: dict, model: nn.Module, what: str) -> None:
+    saved = ckpt.get("model_code")
+    if saved and saved != model_code_fingerprint(model):
+        warnings.warn(f"{what}: the model code changed since this checkpoint was written (fingerprint {saved} -> "
+                      f"{model_code_fingerprint(model)}); the same weights may now give different outputs",
+                      stacklevel=3)
+
+
+def build_model_from_checkpoint(ckpt: dict) -> nn.Module:
+    """The model of a checkpoint, weights loaded, in eval mode, on the CPU. Warns when the model
+    code differs from the code that wrote the checkpoint."""
+    mc = ckpt["model_config"]
+    model = build_model(mc["preset"], num_classes=mc["num_classes"], **dict(mc["overrides"]))
+    model.load_state_dict(ckpt["model"])
+    warn_if_code_changed(ckpt, model, "checkpoint")
+    return model.eval()
+
+
+def atomic_save(obj: dict, path: str) -> None:
+    """``torch.save`` to a temporary file renamed over ``path``: a reader never sees half a file."""
+    tmp = f"{path}.tmp-{os.getpid()}"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+# ----------------------------------------------------------------------------- RNG state as tensors
+
+
+def rng_state(device: torch.device) -> dict:
+    """This process's RNG states (torch, CUDA, numpy, python) as tensors and primitives."""
+    np_state = np.random.get_state()
+    py_version, py_internal, py_gauss = random.getstate()
+    state = {
+        "torch": torch.get_rng_state(),
+        "numpy_keys": torch.from_numpy(np_state[1].astype(np.int64)),
+        "numpy_pos": int(np_state[2]), "numpy_has_gauss": int(np_state[3]), "numpy_gauss": float(np_state[4]),
+        "python": torch.tensor(py_internal, dtype=torch.int64), "python_version": int(py_version),
+        "python_gauss": py_gauss,
+    }
+    if device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def set_rng_state(state: dict, device: torch.device) -> None:
+    """Restore what :func:`rng_state` recorded."""
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(("MT19937", state["numpy_keys"].numpy().astype(np.uint32), state["numpy_pos"],
+                         state["numpy_has_gauss"], state["numpy_gauss"]))
+    random.setstate((state["python_version"], tuple(state["python"].tolist()), state["python_gauss"]))
+    if device.type == "cuda" and "cuda" in state:
+        torch.cuda.set_rng_state(state["cuda"], device)

@@ -1,0 +1,131 @@
+"""``posehead report``: the command line of ``posehead.report.run_report``.
+
+    posehead report --quick --out benchmarks/results
+    posehead report --minutes-per-model 30 --data /data/ycbv --image-size 240x320 --out runs/ycbv
+    posehead report --checkpoint model_b=runs/b/last.pt --operator deformable:reference --out runs/r
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from typing import Any
+
+from ..checkpoint import CheckpointError
+from ..data import BOPFormatError
+from ..models import PRESET_ORDER, list_presets
+from ..report import model_specs, run_report
+from ..report_settings import QUICK, ReportSettings
+from .args import non_negative_int, parse_checkpoint, parse_override, parse_size, positive_float, positive_int
+
+__all__ = ["add_subparser", "run", "settings_from_args"]
+
+
+def add_subparser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "report",
+        help="per-operator report: params, FLOPs, fps and accuracy of every preset (report.md/json, plots)",
+        description="Train (or load) every preset and named operator, then measure parameters, FLOPs, fps and "
+        "pose accuracy; writes OUT/report.md, OUT/report.json and PNG plots, updated after every model.",
+    )
+    p.add_argument("--out", default="report", help="output folder (default ./report)")
+    p.add_argument("--quick", action="store_true",
+                   help="small settings for a 2-core CPU, all four presets in ~12 min: "
+                   + ", ".join(f"{k}={v}" for k, v in QUICK.items() if k != "model_overrides")
+                   + "; model " + json.dumps(QUICK["model_overrides"]))
+    p.add_argument("--data", default=None, help="BOP dataset folder (default: the embedded synthetic benchmark)")
+    p.add_argument("--presets", default=",".join(PRESET_ORDER),
+                   help="comma-separated presets to include (default all four; '' for none)")
+    p.add_argument("--operator", action="append", default=[], metavar="FAMILY[:IMPL]",
+                   help="also measure the preset built around FAMILY with implementation IMPL (repeatable), "
+                   "e.g. deformable:reference")
+    p.add_argument("--no-plugins", action="store_true",
+                   help="leave out third-party implementations found in the attnops.operators plugin group")
+    p.add_argument("--checkpoint", action="append", default=[], type=parse_checkpoint, metavar="MODEL=PATH",
+                   help="evaluate this checkpoint for MODEL instead of training it (repeatable)")
+    p.add_argument("--minutes-per-model", type=positive_float, default=None,
+                   help="training budget per model in wall-clock minutes")
+    p.add_argument("--steps-per-model", type=positive_int, default=None, help="training budget in optimiser steps")
+    p.add_argument("--image-size", type=parse_size, default=None, help="resize images to HEIGHTxWIDTH")
+    p.add_argument("--set", dest="overrides", type=parse_override, action="append", default=[],
+                   metavar="KEY=VALUE", help="model override for every model (JSON value; repeatable)")
+    p.add_argument("--batch-size", type=positive_int, default=None, help="training / evaluation batch (default 8)")
+    p.add_argument("--lr", type=positive_float, default=None, help="peak learning rate (default 1e-4; quick 1e-3)")
+    p.add_argument("--warmup-steps", type=non_negative_int, default=None, help="linear warm-up steps")
+    p.add_argument("--eval-images", type=positive_int, default=None, help="evaluate on the first N test images")
+    p.add_argument("--test-split", default="test", help="split to evaluate (default test)")
+    p.add_argument("--train-split", default="auto", help="training split(s) (default: as posehead train)")
+    p.add_argument("--fps-batch", type=positive_int, default=None, help="the larger fps batch (default 8)")
+    p.add_argument("--fps-seconds", type=positive_float, default=None, help="timed seconds per fps figure (default 2)")
+    p.add_argument("--cuda-dtype", choices=("bfloat16", "float16", "float32"), default="bfloat16",
+                   help="autocast dtype of the CUDA fps figures (float32 is always measured too)")
+    p.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads (quick: 1)")
+    p.add_argument("--device", default="auto", help="training / evaluation device: auto (default), cpu, cuda")
+    p.add_argument("--seed", type=int, default=0, help="seed of weights and data order (default 0)")
+    p.add_argument("--workers", type=non_negative_int, default=0, help="data loader processes (default 0)")
+    p.add_argument("--resume", action="store_true",
+                   help="reuse finished models of OUT/report.json (same settings) and resume an interrupted one")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=run)
+
+
+def settings_from_args(args: argparse.Namespace) -> ReportSettings:
+    q = QUICK if args.quick else {}
+
+    def pick(name: str, default: Any) -> Any:
+        v = getattr(args, name, None)
+        return v if v is not None else q.get(name, default)
+
+    presets = tuple(p.strip() for p in args.presets.split(",") if p.strip())
+    unknown = [p for p in presets if p not in list_presets()]
+    if unknown:
+        raise ValueError(f"unknown preset(s) {unknown}; presets: {', '.join(list_presets())}")
+    checkpoints = dict(args.checkpoint)
+    minutes = args.minutes_per_model if args.minutes_per_model is not None else (
+        None if args.steps_per_model else q.get("minutes_per_model"))
+    s = ReportSettings(
+        out=args.out, data=args.data, presets=presets, operators=tuple(args.operator), checkpoints=checkpoints,
+        plugins=not args.no_plugins, quick=args.quick, image_size=pick("image_size", None),
+        model_overrides={**q.get("model_overrides", {}), **dict(args.overrides)},
+        minutes_per_model=minutes, steps_per_model=args.steps_per_model,
+        batch_size=pick("batch_size", 8), lr=pick("lr", 1e-4), warmup_steps=pick("warmup_steps", 100),
+        train_split=args.train_split, test_split=args.test_split, eval_images=pick("eval_images", None),
+        fps_batch=pick("fps_batch", 8), fps_seconds=pick("fps_seconds", 2.0), cuda_dtype=args.cuda_dtype,
+        threads=pick("threads", None), device=args.device, seed=args.seed, workers=args.workers,
+        progress=not args.quiet, resume=args.resume,
+    )
+    return s
+
+
+def _needs_budget(s: ReportSettings) -> bool:
+    return s.minutes_per_model is None and s.steps_per_model is None
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        s = settings_from_args(args)
+        specs, _ = model_specs(s.presets, s.operators, s.checkpoints, s.model_overrides, s.plugins)
+        if not specs:
+            raise ValueError("nothing to measure: give --presets, --operator or plugin implementations")
+        untrained = [sp.key for sp in specs if not sp.checkpoint]
+        if untrained and _needs_budget(s):
+            raise ValueError(f"{', '.join(untrained)} need a training budget: --minutes-per-model or "
+                             "--steps-per-model (or --quick, or --checkpoint MODEL=PATH)")
+        start = time.perf_counter()
+        report = run_report(s)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: partial report in {os.path.join(args.out, 'report.md')}; "
+              "continue with the same command plus --resume", file=sys.stderr)
+        return 130
+    except (ValueError, FileNotFoundError, BOPFormatError, CheckpointError) as e:
+        print(f"posehead report: error: {e}", file=sys.stderr)
+        return 2
+    with open(os.path.join(s.out, "report.md")) as f:
+        print("\n" + f.read())
+    print(f"wrote {os.path.join(s.out, 'report.md')}, report.json and plots in "
+          f"{(time.perf_counter() - start) / 60:.1f} min")
+    failed = [m["key"] for m in report["models"] if m.get("status") != "done"]
+    return 1 if failed else 0

@@ -1,0 +1,148 @@
+"""Evaluation results: the BOP results CSV, metrics JSON and per-class table, and the mean-pose floor.
+
+For a checkpoint (or the mean-training-pose baseline) on one split, ``write_evaluation`` writes:
+
+- ``OUT/predictions.csv``: BOP results format, one row per predicted object
+  ``scene_id,im_id,obj_id,score,R,t,time`` (R row-major 9 numbers, t in mm, time in seconds
+  per image); for each image, the highest-scoring query of every predicted class.
+- ``OUT/metrics.json``: mean and per-class AUC of ADD-S, AUC of ADD(-S), ADD(-S) < 0.1 d.
+- ``OUT/table.md``: the same as a markdown table (YCB-V style, symmetric objects starred).
+
+The loop that produces an :class:`EvaluationResult` is ``posehead.engine.evaluate_model``;
+matching and metrics are ``posehead.metrics``'.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+
+import numpy as np
+import torch
+from torch import nn
+
+from . import metrics
+
+__all__ = ["EvaluationResult", "MeanPoseBaseline", "write_evaluation"]
+
+
+@dataclasses.dataclass
+class EvaluationResult:
+    """Per-instance errors and per-image predictions of one evaluation run."""
+
+    split: str
+    class_names: list
+    symmetric: list
+    rows: list  # metrics.ClassRow, classes present then "mean"
+    labels: np.ndarray  # (T,) ground-truth class of each instance
+    add_s: np.ndarray  # (T,) metres, inf = missed
+    add_or_add_s: np.ndarray
+    predictions: list  # dicts: scene_id, im_id, obj_id, score, R (3,3), t (3,) metres, time
+    images: int
+    seconds_per_image: float
+
+    def summary(self) -> dict:
+        mean = self.rows[-1] if self.rows else None
+        found = np.isfinite(self.add_s)
+        return {
+            "auc_add_s": mean.auc_add_s if mean else math.nan,
+            "auc_add_or_add_s": mean.auc_add_or_add_s if mean else math.nan,
+            "accuracy_add_or_add_s_01d": mean.accuracy_add_or_add_s_01d if mean else math.nan,
+            "instances": int(self.labels.size),
+            "detected_fraction": float(found.mean()) if found.size else math.nan,
+            "images": self.images,
+        }
+
+    def table(self) -> str:
+        return metrics.format_markdown_table(self.rows)
+
+    def to_json(self) -> dict:
+        return {
+            "split": self.split,
+            **self.summary(),
+            "seconds_per_image": self.seconds_per_image,
+            "per_class": [dataclasses.asdict(r) for r in self.rows],
+        }
+
+
+def write_evaluation(result: EvaluationResult, out_dir: str, extra: dict | None = None) -> dict[str, str]:
+    """Write predictions.csv (BOP), metrics.json and table.md to ``out_dir``; returns their paths."""
+    os.makedirs(out_dir, exist_ok=True)
+    paths = {k: os.path.join(out_dir, n) for k, n in
+             (("csv", "predictions.csv"), ("json", "metrics.json"), ("table", "table.md"))}
+    with open(paths["csv"], "w") as f:
+        f.write("scene_id,im_id,obj_id,score,R,t,time\n")
+        for p in result.predictions:
+            R = " ".join(f"{v:.6f}" for v in p["R"].reshape(-1))
+            t = " ".join(f"{v * 1000.0:.3f}" for v in p["t"])
+            f.write(f"{p['scene_id']},{p['im_id']},{p['obj_id']},{p['score']:.6f},{R},{t},{p['time']:.6f}\n")
+    with open(paths["json"], "w") as f:
+        json.dump({**(extra or {}), **result.to_json()}, f, indent=1, default=float)
+    with open(paths["table"], "w") as f:
+        title = (extra or {}).get("title", f"split {result.split}")
+        f.write(f"# {title}\n\n{result.table()}\n\nAUC over 0-10 cm; * = symmetric (ADD-S inside ADD(-S)); "
+                f"{result.summary()['instances']} instances in {result.images} images.\n")
+    return paths
+
+
+# ----------------------------------------------------------------------------- baseline
+
+
+class MeanPoseBaseline(nn.Module):
+    """Predicts the same thing for every image: one query per class with that class's mean
+    training translation, its mean rotation (the chordal L2 mean, projected onto SO(3)), mean
+    box and keypoints, and full confidence. The floor any learned model must clear. (A class
+    absent from the training split gets the mean over all classes.)
+
+    Output dict as the pose model's: ``pred_logits (B, C, C+1)``, ``pred_boxes (B, C, 4)``,
+    ``pred_keypoints (B, C, 32, 2)``, ``pred_rotation (B, C, 3, 3)``, ``pred_translation (B, C, 3)``.
+    """
+
+    def __init__(self, translation, rotation, boxes, keypoints):
+        super().__init__()
+        C = translation.shape[0]
+        logits = torch.full((C, C + 1), -10.0)
+        logits[torch.arange(C), torch.arange(C)] = 10.0
+        for name, value in (("logits", logits), ("translation", translation), ("rotation", rotation),
+                            ("boxes", boxes), ("keypoints", keypoints)):
+            self.register_buffer(name, torch.as_tensor(value, dtype=torch.float32))
+
+    @classmethod
+    def fit(cls, dataset, num_classes: int) -> "MeanPoseBaseline":
+        """Statistics of the training annotations (no images are read)."""
+        sums = {"t": torch.zeros(num_classes, 3, dtype=torch.float64), "R": torch.zeros(num_classes, 3, 3, dtype=torch.float64),
+                "box": torch.zeros(num_classes, 4, dtype=torch.float64), "kp": torch.zeros(num_classes, 32, 2, dtype=torch.float64)}
+        count = torch.zeros(num_classes, dtype=torch.float64)
+        parts = dataset.datasets if hasattr(dataset, "datasets") else [dataset]
+        for part in parts:
+            for i in range(len(part)):
+                _, t = part.annotations(i)
+                lab = t["labels"]
+                count.index_add_(0, lab, torch.ones(len(lab), dtype=torch.float64))
+                sums["t"].index_add_(0, lab, t["translation"].double())
+                sums["R"].index_add_(0, lab, t["rotation"].double())
+                sums["box"].index_add_(0, lab, t["boxes"].double())
+                sums["kp"].index_add_(0, lab, t["keypoints"].double())
+        if count.sum() == 0:
+            raise ValueError("the training split has no visible instances; the baseline needs some")
+        mean = {}
+        for k, v in sums.items():
+            per_class = v / count.clamp_min(1).view(-1, *[1] * (v.dim() - 1))
+            overall = v.sum(0) / count.sum()
+            # a class the training split never shows gets the mean over all classes
+            mean[k] = torch.where((count > 0).view(-1, *[1] * (v.dim() - 1)), per_class, overall)
+        U, _, Vh = torch.linalg.svd(mean["R"])
+        d = torch.sign(torch.linalg.det(U @ Vh))
+        R = U @ torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], -1)) @ Vh
+        return cls(mean["t"], R, mean["box"], mean["kp"])
+
+    def forward(self, images: torch.Tensor, K: torch.Tensor) -> dict:
+        B = images.shape[0]
+
+        def rep(x):
+            return x.unsqueeze(0).expand(B, *x.shape).contiguous()
+
+        return {"pred_logits": rep(self.logits), "pred_boxes": rep(self.boxes), "pred_keypoints": rep(self.keypoints),
+                "pred_rotation": rep(self.rotation), "pred_translation": rep(self.translation)}

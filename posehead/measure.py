@@ -1,0 +1,146 @@
+"""What ``posehead report`` measures on one model: FLOPs, fps, and the operators it runs.
+
+* **FLOPs** of one forward pass: ``FlopCounterMode`` (2 × multiply-adds of matmuls,
+  convolutions, attention kernels and custom ops with a formula; softmax, norms and elementwise
+  work are not counted), plus, for deformable attention run by an implementation
+  ``FlopCounterMode`` cannot see (``grid_sample``, ``embedding_bag``), the op-level formula of
+  :mod:`attnops.flops`, so every implementation of a model reports the same count;
+* **fps**: images per second of ``model(images, K)`` under ``no_grad``, median of many
+  synchronised runs after warm-up (:mod:`attnops.timing`);
+* which attnops implementation ``impl="auto"`` picks per family, and the git commit measured.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+from typing import Any
+
+import attnops
+import torch
+from attnops.bench import SHAPES, flop_counter, make_case
+from attnops.flops import ms_deform_attn_flops
+from attnops.timing import measure
+from torch import nn
+
+__all__ = ["attention_label", "auto_choices", "count_model_flops", "families_in_config", "git_commit", "measure_fps"]
+
+
+def attention_label(config) -> str:
+    """``"deformable (enc + dec)"``-style description of a model's operators."""
+    names = {"global": "global", "shifted_window": "shifted window", "deformable": "deformable",
+             "early_fusion": "early fusion"}
+    enc, dec = names[config.encoder], names[config.decoder_cross_attention]
+    text = f"{enc} (enc + dec)" if enc == dec else f"{enc} (enc) + {dec} (dec)"
+    if config.encoder == "early_fusion":
+        text = f"early fusion, {'global' if config.window_size is None else 'window'} patches (enc) + {dec} (dec)"
+    if config.impl != "auto":
+        text += f", impl={config.impl}"
+    return text
+
+
+def auto_choices(config, device: str, dtype: torch.dtype = torch.float32) -> dict[str, str]:
+    """Which implementation ``impl`` resolves to for each family of the model on ``device``
+    (decided by the registry for small inputs of that device and dtype)."""
+    out = {}
+    for family in families_in_config(config):
+        try:
+            case = make_case(family, SHAPES[family]["small"], 1, device, dtype)
+            out[family] = attnops.select(family, config.impl, case.kwargs).name
+        except Exception as e:  # noqa: BLE001 - a record, not a failure
+            out[family] = f"? ({type(e).__name__})"
+    return out
+
+
+def families_in_config(config) -> list[str]:
+    """The attnops families a model of ``config`` calls."""
+    families = {config.encoder, config.decoder_cross_attention, "global"}
+    if config.encoder == "early_fusion":
+        families.add("global" if config.window_size is None else "shifted_window")
+    return sorted(families)
+
+
+def count_model_flops(model: nn.Module, images: torch.Tensor, K: torch.Tensor) -> dict[str, Any]:
+    """FLOPs of ``model(images, K)`` (see the module doc). Returns ``total``, ``by_op``,
+    ``deformable_formula`` (FLOPs added from :mod:`attnops.flops`, 0 if none) and ``method``."""
+    formula: list[int] = []
+
+    def on_deformable(module, args, kwargs, output):
+        query = args[0] if args else kwargs["query"]
+        B, Q = query.shape[:2]
+        formula.append(ms_deform_attn_flops(B=B, Q=Q, M=module.n_heads, L=module.n_levels, P=module.n_points,
+                                            D=module.d_model // module.n_heads))
+
+    hooks = [m.register_forward_hook(on_deformable, with_kwargs=True)
+             for m in model.modules() if isinstance(m, attnops.MSDeformAttn)]
+    # FlopCounterMode's module tracker fails on views of parameters taken under no_grad
+    # (they require grad but have no grad_fn): freeze the parameters while counting.
+    requires = [p.requires_grad for p in model.parameters()]
+    was_training = model.training
+    try:
+        model.eval()
+        for p in model.parameters():
+            p.requires_grad_(False)
+        with torch.no_grad(), flop_counter() as counter:
+            model(images, K)
+    finally:
+        for p, r in zip(model.parameters(), requires):
+            p.requires_grad_(r)
+        for h in hooks:
+            h.remove()
+        model.train(was_training)
+    by_op = {str(k).replace("aten.", ""): int(v) for k, v in counter.get_flop_counts().get("Global", {}).items()}
+    counted_deformable = sum(v for k, v in by_op.items() if "deform" in k)
+    total = int(counter.get_total_flops())
+    added = 0
+    if formula and counted_deformable == 0:
+        added = int(sum(formula))
+        total += added
+        by_op["ms_deform_attn (attnops.flops formula)"] = added
+    method = "FlopCounterMode" + (" + attnops.flops formula for ms_deform_attn" if added else "")
+    return {"total": total, "by_op": by_op, "deformable_formula": added, "method": method,
+            "batch": int(images.shape[0]), "image_size": list(images.shape[-2:])}
+
+
+def measure_fps(
+    model: nn.Module,
+    images: torch.Tensor,
+    K: torch.Tensor,
+    device: str = "cpu",
+    dtype: str = "float32",
+    max_seconds: float = 1.5,
+) -> dict[str, Any]:
+    """Images per second of ``model(images, K)`` (eval mode, no_grad) on ``device``.
+
+    ``dtype`` ``"bfloat16"``/``"float16"`` runs under autocast (CUDA), ``"float32"`` plain.
+    The model is moved to ``device`` and left there.
+    """
+    dev = torch.device(device)
+    model.to(dev).eval()
+    x, k = images.to(dev), K.to(dev)
+    amp = {"bfloat16": torch.bfloat16, "float16": torch.float16}.get(dtype)
+
+    def run():
+        with torch.no_grad(), torch.autocast(dev.type, dtype=amp, enabled=amp is not None):
+            return model(x, k)
+
+    t = measure(run, dev, warmup=2, min_runs=5, max_seconds=max_seconds, memory=True)
+    B = int(images.shape[0])
+    return {"fps": B / t.median_s, "batch": B, "device": dev.type, "dtype": dtype,
+            "autocast": amp is not None, "threads": torch.get_num_threads(),
+            "image_size": list(images.shape[-2:]), **t.to_dict()}
+
+
+def git_commit() -> str | None:
+    """The short commit of the code that runs (``+dirty`` with local changes), or None outside git."""
+    try:
+        here = os.path.dirname(os.path.abspath(__file__))
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True,
+                             timeout=5)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                               capture_output=True, text=True, timeout=5)
+        if out.returncode == 0:
+            return out.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return None

@@ -1,0 +1,145 @@
+"""Writing a ``posehead report``: ``report.md`` (the paper's table, then the details),
+``report.json`` (every number with its settings) and the PNG plots (``posehead.plots``).
+
+Both files are replaced atomically, so a reader never sees half a file.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+
+from . import plots
+from .report_settings import QUICK, jsonable
+
+__all__ = ["format_markdown", "main_fps", "pct_text", "write_report"]
+
+
+def pct_text(v: float | None) -> str:
+    return "-" if v is None or not math.isfinite(v) else f"{100 * v:.1f}"
+
+
+def _flops_text(v: float | None) -> str:
+    if v is None:
+        return "-"
+    return f"{v / 1e9:.3g} G" if v >= 1e9 else f"{v / 1e6:.3g} M"
+
+
+def _params_text(v: int | None) -> str:
+    if v is None:
+        return "-"
+    return f"{v / 1e6:.3g} M" if v >= 1e6 else f"{v / 1e3:.3g} k"
+
+
+def main_fps(entry: dict) -> dict | None:
+    """The fps figure of the main table: CUDA batch 1 when measured, else CPU batch 1."""
+    fps = entry.get("fps") or []
+    cuda = [f for f in fps if f["device"] == "cuda" and f["batch"] == 1]
+    cpu = [f for f in fps if f["device"] == "cpu" and f["batch"] == 1]
+    return (cuda or cpu or [None])[0]
+
+
+def format_markdown(report: dict) -> str:
+    s = report["settings"]
+    ds = s["dataset"]
+    env = s["environment"]
+    done = [m for m in report["models"] if m.get("status") == "done"]
+    lines = [f"# posehead report{' (--quick)' if s.get('quick') else ''}", ""]
+    budget = " or ".join(x for x in (
+        f"{s['minutes_per_model']:g} min (wall clock, evaluation excluded)" if s.get("minutes_per_model") else "",
+        f"{s['steps_per_model']} steps" if s.get("steps_per_model") else "") if x) or "none (checkpoints)"
+    if ds.get("synthetic"):
+        data_name = ("the embedded synthetic benchmark" if ds.get("default") else "a synthetic dataset") + \
+            f" (posehead.data.synthetic, `{ds['root']}`)"
+    else:
+        data_name = f"BOP dataset `{ds['root']}`"
+    fps_dev = "CUDA" if any((main_fps(m) or {}).get("device") == "cuda" for m in done) else "CPU"
+    lines += [
+        f"{s['date']}; torch {env['torch']}; git {s.get('git_commit') or '?'}; "
+        f"training on {s['train_device']}; total wall time {report['wall_seconds'] / 60:.1f} min.",
+        "",
+        f"- **Data**: {data_name}: {ds['train_images']} training images ({ds['train_split']}), accuracy on "
+        f"{ds['eval_images']} of {ds['test_images']} `{ds['test_split']}` images, {ds['image_size'][0]}x{ds['image_size'][1]} "
+        f"pixels, {len(ds['classes'])} classes.",
+        f"- **Training budget**: {budget} per model, batch {s['batch_size']}, "
+        f"AdamW lr {s['lr']:g}, warm-up {s['warmup_steps']} steps, seed {s['seed']}; "
+        f"model overrides {json.dumps(s['model_overrides']) if s['model_overrides'] else 'none (paper sizes)'}.",
+        f"- **CPU**: {env['device_name']}, {env['threads']} torch thread(s) of {env['cpu_count']} cores"
+        f"{'; shared with other jobs while measuring (load average ' + str(env.get('load_average_1min')) + ' at the start), so CPU times are noisy' if env.get('load_average_1min', 0) and env.get('load_average_1min', 0) > 0.5 * env['cpu_count'] else ''}.",
+    ]
+    if s.get("cuda"):
+        lines.append(f"- **GPU**: {s['cuda']['device_name']} (CUDA {s['cuda'].get('cuda')}), fps in "
+                     f"{s['cuda_dtype']} autocast and float32.")
+    if s.get("quick"):
+        used = {k: s.get(k, v) for k, v in QUICK.items() if k != "model_overrides"}  # with any overrides
+        lines.append(f"- **--quick settings**: {', '.join(f'{k}={v}' for k, v in used.items())}"
+                     f"; model {json.dumps(QUICK['model_overrides'])}. Small on purpose: they show the tooling and "
+                     "how the operators compare in cost; a few minutes of CPU training is far from the paper's "
+                     "accuracy (compare with the mean-pose floor row).")
+    end_load = report.get("load_average_end")
+    if env.get("nice"):
+        lines.append(f"- The run was niced ({env['nice']}) on a CPU shared with other jobs; load average "
+                     f"{env.get('load_average_1min')} at the start, {end_load} at the end.")
+    lines += [
+        f"- **FLOPs**: one forward pass of one {ds['image_size'][0]}x{ds['image_size'][1]} image, 2 x multiply-adds "
+        "(FlopCounterMode; deformable sampling by the attnops.flops formula where the implementation is invisible to it).",
+        f"- **fps**: images/s of `model(images, K)` in eval mode under no_grad, median of >= 5 timed runs after "
+        f"2 warm-up runs; main table: {fps_dev} batch 1{', float32' if fps_dev == 'CPU' else ', ' + s['cuda_dtype']}.",
+        "",
+        f"| model | attention | AUC ADD-S | AUC ADD(-S) | params | FLOPs | fps ({fps_dev}, batch 1) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for m in report["models"]:
+        if m.get("status") != "done":
+            why = m.get("status", "?") + (f": {m['error']}" if m.get("error") else "")
+            lines.append(f"| {m['key']} | {m.get('attention', '-')} | ({why}) | - | - | - | - |")
+            continue
+        acc, f = m["accuracy"], main_fps(m)
+        fps_text = f"{f['fps']:.1f}" if f else "-"
+        lines.append(f"| {m['key']} | {m['attention']} | {pct_text(acc['auc_add_s'])} | {pct_text(acc['auc_add_or_add_s'])} | "
+                     f"{_params_text(m['params'])} | {_flops_text(m['flops']['total'])} | {fps_text} |")
+    if report.get("floor"):
+        fl = report["floor"]
+        lines.append(f"| *mean training pose* | *none (the floor a model must clear)* | {pct_text(fl['auc_add_s'])} | "
+                     f"{pct_text(fl['auc_add_or_add_s'])} | - | - | - |")
+    lines += ["", "AUC over 0-10 cm thresholds, in %; ADD(-S) uses ADD-S for symmetric classes.", ""]
+    if done:
+        lines += ["## Details", "",
+                  "| model | ADD(-S) < 0.1d | detected | train steps | train min | final loss | "
+                  + " | ".join(_fps_header(f) for f in done[0]["fps"]) + " | impl (CPU auto) |",
+                  "|---|---|---|---|---|---|" + "---|" * len(done[0]["fps"]) + "---|"]
+        for m in done:
+            acc, tr = m["accuracy"], m["training"]
+            fps_cells = " | ".join(f"{f['fps']:.1f}" for f in m["fps"])
+            impls = ", ".join(f"{k}={v}" for k, v in m["auto_implementations"]["cpu"].items())
+            loss = tr.get("final_loss")
+            lines.append(f"| {m['key']} | {pct_text(acc['accuracy_add_or_add_s_01d'])} | {pct_text(acc['detected_fraction'])} | "
+                         f"{tr['steps']} | {tr['minutes']:.2f} | {'-' if loss is None else f'{loss:.3g}'} | "
+                         f"{fps_cells} | {impls} |")
+        lines += ["", "fps columns: device, dtype, batch; CPU threads as above. Every number with its settings is "
+                  "in report.json.", "",
+                  "![accuracy vs fps](accuracy_vs_fps.png)", "", "![FLOPs and parameters](flops_params.png)", ""]
+    for note in s.get("notes") or []:
+        lines.append(f"- note: {note}")
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def _fps_header(f: dict) -> str:
+    return f"fps {f['device']} {f['dtype']} b{f['batch']}"
+
+
+def write_report(report: dict, out: str) -> dict[str, str]:
+    """Write report.json, report.md and the plots into ``out``; returns their paths."""
+    os.makedirs(out, exist_ok=True)
+    paths = {"json": os.path.join(out, "report.json"), "md": os.path.join(out, "report.md")}
+    for key, text in (("json", json.dumps(jsonable(report), indent=1, default=float, allow_nan=False)),
+                      ("md", format_markdown(report))):
+        tmp = paths[key] + ".tmp"
+        with open(tmp, "w") as f:
+            f.write(text)
+        os.replace(tmp, paths[key])  # a reader never sees half a file
+    done = [m for m in report["models"] if m.get("status") == "done"]
+    if done:
+        paths.update(plots.write_plots(done, out, main_fps, report.get("floor")))
+    return paths
