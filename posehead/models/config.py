@@ -28,7 +28,7 @@ class PoseHeadConfig:
         num_classes: object classes ``C`` (21 for YCB-V); logits have ``C + 1``.
         num_objects: ``N``, objects predicted per image.
         aggregation: ``m``; the decoder runs ``N·m`` queries, concatenated ``m`` at a time.
-        refine: per-layer heads, later layers predicting a Δ (see ``posehead.heads``).
+        refine: per-layer heads, later layers predicting a Δ (see ``posehead.models.heads``).
         d_model, n_heads, ffn_dim: transformer width, heads, FFN hidden width.
         encoder_layers, decoder_layers: depths. For ``"shifted_window"`` the four Swin stages
             get depths ``swin_depths`` or, if None, ``(2, 2, encoder_layers, 2)`` capped at
@@ -160,7 +160,7 @@ class PoseHeadConfig:
     # derived sizes
     @property
     def num_queries(self) -> int:
-        """Decoder queries ``N·m``."""
+        """Decoder queries ``N·m`` (the count ``QueryAggregation.num_queries`` gives the model)."""
         return self.num_objects * self.aggregation
 
     @property
