@@ -16,9 +16,10 @@ of a built-in family found in the ``attnops.operators`` plugin group — the rep
 It writes ``report.md`` (the paper's table: model | attention | AUC ADD-S | AUC ADD(-S) |
 params | FLOPs | fps, then the details), ``report.json`` (every number with its settings:
 device, dtype, batch, threads, image size, training budget, dataset, date, torch version) and
-PNG plots (``posehead.report_format``, ``posehead.plots``). Both files are rewritten after every model, so an interrupted
-run keeps what it finished; ``--resume`` reuses the finished models of a previous run with
-the same settings and continues an interrupted training from its checkpoint.
+PNG plots (``posehead.report_format``, ``posehead.plots``). Both files are rewritten after
+every model, so an interrupted run keeps what it finished; ``--resume`` reuses the finished
+models of a previous run with the same settings and continues an interrupted training from
+its checkpoint.
 
 ``--quick`` (``posehead.report_settings.QUICK``) runs all four presets end to end in about
 12 minutes on a 2-core CPU. The command line is ``posehead.cli.report``; this module only
@@ -59,12 +60,9 @@ from .report_settings import ReportSettings, jsonable
 __all__ = [
     "REPORT_FORMAT",
     "ModelSpec",
-    "count_model_flops",
-    "measure_fps",
     "model_specs",
     "plugin_implementations",
     "run_report",
-    "write_report",
 ]
 
 REPORT_FORMAT = "posehead-report-v1"
