@@ -17,7 +17,7 @@ from attnops.bench import SHAPES, YCBV_LEVELS
 from attnops.deformable import level_start_index_from_shapes, ms_deform_attn
 
 # the tools' number arguments say what was expected and what was given, like posehead's CLI
-from posehead.cli import non_negative_int, positive_float, positive_int
+from posehead.cli.args import non_negative_int, positive_float, positive_int
 
 __all__ = [
     "COCO_LEVELS",

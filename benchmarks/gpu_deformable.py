@@ -47,7 +47,7 @@ import triton  # noqa: E402
 from triton.testing import do_bench as _triton_do_bench  # noqa: E402
 
 import attnops  # noqa: E402
-from attnops.deformable import triton as kernels  # noqa: E402
+from attnops.deformable import triton_kernels as kernels  # noqa: E402
 from attnops.deformable.reference import ms_deform_attn_reference, near_bilinear_kink  # noqa: E402
 
 from .common import COCO_LEVELS, YCBV_LEVELS, pixel_centres, rel_err  # noqa: E402

@@ -182,7 +182,7 @@ def test_named_shapes_cover_every_family():
 def test_model_flops_include_deformable_formula():
     """posehead.report counts deformable sampling once, whichever implementation runs."""
     import posehead
-    from posehead.report import count_model_flops
+    from posehead.measure import count_model_flops
 
     tiny = dict(d_model=16, n_heads=2, ffn_dim=16, encoder_layers=1, decoder_layers=1, num_objects=2,
                 num_classes=3, stem_channels=8)

@@ -1,24 +1,19 @@
 """posehead model: presets build, run forward/backward on CPU, aggregation, refinement, API errors."""
 
-import attnops
 import pytest
 import torch
 
 import posehead
 from posehead import geometry as G
-from posehead.heads import PoseHeadSet, QueryAggregation, decode_predictions
+from posehead.models.aggregation import QueryAggregation
+from posehead.models.heads import PoseHeadSet, decode_predictions
 from posehead.losses import HungarianPoseLoss
 
-PRESETS = ["baseline", "model_a", "model_b", "model_c"]
-needs_deformable = pytest.mark.skipif(not hasattr(attnops, "MSDeformAttn"), reason="attnops.MSDeformAttn not available yet")
+PRESETS = posehead.list_presets()
 C = 3
 
 
-def preset_param(name):
-    return pytest.param(name, marks=needs_deformable) if name == "model_b" else name
-
-
-ALL = [preset_param(p) for p in PRESETS]
+ALL = PRESETS
 
 
 def tiny(preset, **kw):
@@ -247,7 +242,6 @@ def test_default_sizes_build_and_example_inputs(preset):
     assert K[0, 0, 2].item() == pytest.approx(312.9869) and K[1, 2, 2].item() == 1.0
 
 
-@needs_deformable
 def test_per_family_impl_reaches_each_operator():
     model = tiny("model_b", impl={"deformable": "reference"})
     assert model.encoder.layers[0].self_attn.impl == "reference"
