@@ -42,7 +42,9 @@ pytest.importorskip("triton")
 
 import attnops  # noqa: E402,F401
 from attnops.deformable import triton as triton_impl  # noqa: E402  (registers "triton")
+from attnops.deformable import triton_common  # noqa: E402
 from attnops.deformable import triton_kernels as kernels  # noqa: E402
+from attnops.deformable.triton_backward import fixed_point_scale  # noqa: E402
 from attnops.deformable.reference import ms_deform_attn_reference  # noqa: E402
 from attnops.flops import ms_deform_attn_flops  # noqa: E402
 from attnops.registry import registry  # noqa: E402
@@ -194,8 +196,8 @@ def test_int64_index_path_matches(monkeypatch):
     grad_out = torch.randn(c["B"], c["Q"], c["M"] * c["D"], dtype=F64)
     out32 = kernels.ms_deform_attn_forward_triton(value, shapes_t, loc, attn)
     grads32 = kernels.ms_deform_attn_backward_triton(grad_out, value, shapes_t, loc, attn, deterministic=True)
-    monkeypatch.setattr(kernels, "_INT32_SAFE_NUMEL", 0)
-    assert kernels._use_int64(value)
+    monkeypatch.setattr(triton_common, "_INT32_SAFE_NUMEL", 0)
+    assert triton_common._use_int64(value)
     out64 = kernels.ms_deform_attn_forward_triton(value, shapes_t, loc, attn)
     grads64 = kernels.ms_deform_attn_backward_triton(grad_out, value, shapes_t, loc, attn, deterministic=True)
     assert torch.equal(out32, out64)
@@ -229,7 +231,7 @@ def test_fixed_point_scale_bounds_grad_value():
         g = torch.randn(2, 5, 12, generator=gen) * magnitude
         a = torch.rand(2, 5, 3, 2, 2, generator=gen)
         for dtype in (torch.float32, F64):
-            scale, inv = kernels.fixed_point_scale(g, a, dtype)
+            scale, inv = fixed_point_scale(g, a, dtype)
             assert scale.dtype == dtype and inv.dtype == F64
             bound = g.abs().max().double() * a.abs().sum(dim=(1, 3, 4), dtype=F64).max()
             assert bound * scale.double() <= 2.0**61
@@ -237,7 +239,7 @@ def test_fixed_point_scale_bounds_grad_value():
                 assert bound * scale.double() > 2.0**59
             assert (scale.double() * inv).item() == 1.0
     g[0, 0, 0] = float("inf")
-    assert kernels.fixed_point_scale(g, a, torch.float32)[0].isnan().all()
+    assert fixed_point_scale(g, a, torch.float32)[0].isnan().all()
 
 
 # ----------------------------------------------------------------------------- the ops

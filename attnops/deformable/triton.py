@@ -102,15 +102,18 @@ def kernels_interpreted() -> bool:
 
     ``@triton.jit`` picks compiled or interpreted when a module is imported, so this needs
     ``TRITON_INTERPRET=1`` set before ``triton.language`` (whose ``tl.sum``, ``tl.zeros``
-    are jit functions too) and before :mod:`attnops.deformable.triton_kernels` were first imported.
+    are jit functions too) and before the kernel modules (:mod:`attnops.deformable.triton_common`,
+    ``triton_forward``, ``triton_backward``) were first imported.
     """
     if triton_unavailable_reason() is not None:
         return False
     import triton.language as tl
 
+    from .triton_forward import _ms_deform_attn_fwd_kernel
+
     return all(
         type(fn).__name__ == "InterpretedFunction"
-        for fn in (_kernels()._ms_deform_attn_fwd_kernel, tl.sum, tl.zeros)
+        for fn in (_ms_deform_attn_fwd_kernel, tl.sum, tl.zeros)
     )
 
 
