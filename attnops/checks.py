@@ -19,7 +19,9 @@ import torch
 
 __all__ = [
     "Inputs",
+    "check_channels",
     "check_floating",
+    "check_heads",
     "check_ndim",
     "check_same_device",
     "check_shape",
@@ -106,3 +108,18 @@ def check_positive_int(name: str, value: object) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
         raise ValueError(f"{name} must be a positive int, got {value!r}")
     return value
+
+
+def check_heads(d_model: int, n_heads: int) -> None:
+    """``d_model`` and ``n_heads`` are positive ints and ``n_heads`` divides ``d_model``: the
+    head split of an attention layer's constructor."""
+    check_positive_int("d_model", d_model)
+    check_positive_int("n_heads", n_heads)
+    if d_model % n_heads:
+        raise ValueError(f"n_heads must divide d_model={d_model}, got n_heads={n_heads}")
+
+
+def check_channels(name: str, t: torch.Tensor, d_model: int) -> None:
+    """``t`` has ``d_model`` channels in its last dimension (an attention layer's input)."""
+    if t.shape[-1] != d_model:
+        raise ValueError(f"{name} must have C = d_model = {d_model} channels, got shape {tuple(t.shape)}")

@@ -5,11 +5,11 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ..checks import check_ndim, check_positive_int
+from ..checks import check_channels, check_heads, check_ndim
 from ..global_attention import global_attention
 from ..registry import operator_module, registry
 from ..shifted_window import check_window_args, shifted_window_attention
-from ..shifted_window.module import block_mlp
+from ..shifted_window.module import block_mlp, relative_position_bias_table
 from .functional import OPERATOR, early_fusion_attention
 
 __all__ = ["EarlyFusionAttention", "EarlyFusionBlock"]
@@ -47,10 +47,7 @@ class EarlyFusionAttention(nn.Module):
         impl: str = "auto",
     ) -> None:
         super().__init__()
-        check_positive_int("d_model", d_model)
-        check_positive_int("n_heads", n_heads)
-        if d_model % n_heads:
-            raise ValueError(f"n_heads must divide d_model={d_model}, got n_heads={n_heads}")
+        check_heads(d_model, n_heads)
         if window_size is None:
             if shift_size != 0:
                 raise ValueError(
@@ -70,10 +67,7 @@ class EarlyFusionAttention(nn.Module):
         if window_size is None:
             self.register_parameter("relative_position_bias_table", None)
         else:
-            self.relative_position_bias_table = nn.Parameter(
-                torch.empty(n_heads, (2 * window_size - 1) ** 2)
-            )
-            nn.init.trunc_normal_(self.relative_position_bias_table, std=0.02)
+            self.relative_position_bias_table = relative_position_bias_table(n_heads, window_size)
 
     def forward(
         self, patches: torch.Tensor, queries: torch.Tensor
@@ -83,11 +77,7 @@ class EarlyFusionAttention(nn.Module):
         check_ndim("patches", patches, 4, "(B, H, W, C)")
         check_ndim("queries", queries, 3, "(B, No, C)")
         for name, t in (("patches", patches), ("queries", queries)):
-            if t.shape[-1] != self.d_model:
-                raise ValueError(
-                    f"{name} must have C = d_model = {self.d_model} channels, "
-                    f"got shape {tuple(t.shape)}"
-                )
+            check_channels(name, t, self.d_model)
         if queries.shape[0] != patches.shape[0]:
             raise ValueError(
                 f"queries must have the batch size of patches ({patches.shape[0]}), "

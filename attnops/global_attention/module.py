@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ..checks import check_ndim, check_positive_int
+from ..checks import check_channels, check_heads, check_ndim
 from ..registry import operator_module, registry
 from .functional import OPERATOR, global_attention
 
@@ -35,10 +35,7 @@ class GlobalAttention(nn.Module):
         impl: str = "auto",
     ) -> None:
         super().__init__()
-        check_positive_int("d_model", d_model)
-        check_positive_int("n_heads", n_heads)
-        if d_model % n_heads:
-            raise ValueError(f"n_heads must divide d_model={d_model}, got n_heads={n_heads}")
+        check_heads(d_model, n_heads)
         if impl != "auto":
             registry.implementation("global", impl)  # unknown names fail here, not mid-forward
         self.d_model, self.n_heads, self.impl = d_model, n_heads, impl
@@ -79,11 +76,7 @@ class GlobalAttention(nn.Module):
         value = key if value is None else value
         for name, t in (("query", query), ("key", key), ("value", value)):
             check_ndim(name, t, 3, "(B, N, C)")
-            if t.shape[-1] != self.d_model:
-                raise ValueError(
-                    f"{name} must have C = d_model = {self.d_model} channels, "
-                    f"got shape {tuple(t.shape)}"
-                )
+            check_channels(name, t, self.d_model)
         if value.shape[:2] != key.shape[:2]:
             raise ValueError(
                 f"value must have the (B, Nk) of key {tuple(key.shape[:2])}, "

@@ -5,12 +5,19 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ..checks import check_ndim, check_positive_int
+from ..checks import check_channels, check_heads, check_ndim
 from ..registry import operator_module, registry
 from .functional import OPERATOR, shifted_window_attention
 from .inputs import check_window_args
 
 __all__ = ["ShiftedWindowAttention", "SwinBlock"]
+
+
+def relative_position_bias_table(n_heads: int, window_size: int) -> nn.Parameter:
+    """Swin's relative position bias table, (n_heads, (2w-1)**2), trunc-normal std 0.02."""
+    table = nn.Parameter(torch.empty(n_heads, (2 * window_size - 1) ** 2))
+    nn.init.trunc_normal_(table, std=0.02)
+    return table
 
 
 @operator_module(OPERATOR)
@@ -40,10 +47,7 @@ class ShiftedWindowAttention(nn.Module):
         impl: str = "auto",
     ) -> None:
         super().__init__()
-        check_positive_int("d_model", d_model)
-        check_positive_int("n_heads", n_heads)
-        if d_model % n_heads:
-            raise ValueError(f"n_heads must divide d_model={d_model}, got n_heads={n_heads}")
+        check_heads(d_model, n_heads)
         check_window_args(window_size, shift_size)
         if impl != "auto":
             registry.implementation("shifted_window", impl)  # unknown names fail here
@@ -51,18 +55,12 @@ class ShiftedWindowAttention(nn.Module):
         self.window_size, self.shift_size = window_size, shift_size
         self.qkv = nn.Linear(d_model, 3 * d_model, bias=qkv_bias)
         self.proj = nn.Linear(d_model, d_model)
-        self.relative_position_bias_table = nn.Parameter(
-            torch.empty(n_heads, (2 * window_size - 1) ** 2)
-        )
-        nn.init.trunc_normal_(self.relative_position_bias_table, std=0.02)
+        self.relative_position_bias_table = relative_position_bias_table(n_heads, window_size)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x (B, H, W, C) → (B, H, W, C)."""
         check_ndim("x", x, 4, "(B, H, W, C)")
-        if x.shape[-1] != self.d_model:
-            raise ValueError(
-                f"x must have C = d_model = {self.d_model} channels, got shape {tuple(x.shape)}"
-            )
+        check_channels("x", x, self.d_model)
         B, H, W, C = x.shape
         qkv = self.qkv(x).view(B, H, W, 3, self.n_heads, C // self.n_heads)
         q, k, v = qkv.permute(3, 0, 4, 1, 2, 5)  # each (B, heads, H, W, C / heads)
