@@ -12,9 +12,20 @@
 from . import geometry, metrics
 from .losses import HungarianPoseLoss, LossWeights, SetCriterion
 from .matcher import HungarianMatcher
-from .models import PoseHeadConfig, PoseHeadModel, QueryAggregation, build_from_config, build_model, get_config, list_presets
+from .models import (
+    BENCHMARK,
+    PoseHeadConfig,
+    PoseHeadModel,
+    QueryAggregation,
+    build_from_config,
+    build_model,
+    get_config,
+    list_presets,
+    list_pretrained,
+)
 
 __all__ = [
+    "BENCHMARK",
     "HungarianMatcher",
     "HungarianPoseLoss",
     "LossWeights",
@@ -27,5 +38,6 @@ __all__ = [
     "geometry",
     "get_config",
     "list_presets",
+    "list_pretrained",
     "metrics",
 ]

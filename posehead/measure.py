@@ -132,7 +132,8 @@ def measure_fps(
 
 
 def git_commit() -> str | None:
-    """The short commit of the code that runs (``+dirty`` with local changes), or None outside git."""
+    """The short commit of the code that runs (``+dirty`` with local changes); outside a git checkout
+    (a copied tree) ``$POSEHEAD_COMMIT`` if set, else None."""
     try:
         here = os.path.dirname(os.path.abspath(__file__))
         out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True,
@@ -143,4 +144,4 @@ def git_commit() -> str | None:
             return out.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
     except (OSError, subprocess.SubprocessError):
         pass
-    return None
+    return os.environ.get("POSEHEAD_COMMIT") or None

@@ -6,11 +6,12 @@ so it works in a headless job and inside tests.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 from collections.abc import Callable, Sequence
 
-__all__ = ["plot_accuracy_vs_fps", "plot_cost", "write_plots"]
+__all__ = ["plot_accuracy_vs_fps", "plot_cost", "plot_training_curves", "write_plots"]
 
 
 def _figure(width: float, height: float):
@@ -92,10 +93,42 @@ def plot_cost(models: Sequence[dict], path: str) -> str:
     return path
 
 
+def plot_training_curves(logs: dict[str, list[dict]], path: str) -> str:
+    """The training loss (log scale) against the optimiser step, one line per model; ``logs``
+    maps a model's key to its ``train_log.jsonl`` records."""
+    fig = _figure(6.4, 4.0)
+    ax = fig.add_subplot(1, 1, 1)
+    for i, (key, records) in enumerate(logs.items()):
+        points = [(r["step"], r["loss"]) for r in records if _finite(r.get("loss")) and "step" in r]
+        if points:
+            ax.plot(*zip(*points), color=f"C{i % 10}", linewidth=1.2, label=key)
+    ax.set_yscale("log")
+    ax.set_xlabel("optimiser step")
+    ax.set_ylabel("training loss (Hungarian, all layers)")
+    ax.set_title("training curves")
+    ax.grid(True, alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    fig.savefig(path)
+    return path
+
+
 def write_plots(models: Sequence[dict], out: str, fps_of: Callable[[dict], dict | None],
                 floor: dict | None = None) -> dict[str, str]:
-    """Both plots into ``out``; returns ``{"accuracy_vs_fps": path, "flops_params": path}``."""
-    return {
+    """The plots into ``out``; returns ``{"accuracy_vs_fps": path, "flops_params": path}`` and, when
+    a model was trained here (its ``training.checkpoint`` folder holds a log), ``"training_curves"``."""
+    paths = {
         "accuracy_vs_fps": plot_accuracy_vs_fps(models, os.path.join(out, "accuracy_vs_fps.png"), fps_of, floor),
         "flops_params": plot_cost(models, os.path.join(out, "flops_params.png")),
     }
+    logs = {}
+    for m in models:
+        ckpt = (m.get("training") or {}).get("checkpoint")
+        log = os.path.join(os.path.dirname(ckpt), "train_log.jsonl") if ckpt else None
+        if m.get("training", {}).get("source") == "trained" and log and os.path.isfile(log):
+            with open(log) as f:
+                logs[m["key"]] = [json.loads(line) for line in f if line.strip()]
+    if logs:
+        paths["training_curves"] = plot_training_curves(logs, os.path.join(out, "training_curves.png"))
+    return paths

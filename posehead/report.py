@@ -42,134 +42,25 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-import attnops
 import torch
 from attnops.timing import environment
 from torch import nn
 
 from .checkpoint import build_model_from_checkpoint, load_checkpoint
-from .data import collate, ensure_default_dataset
+from .data import DEFAULT_CONFIG, BOPDataset, SynthConfig, collate, ensure_default_dataset
 from .engine import evaluate_model, train
 from .evaluation import MeanPoseBaseline
-from .measure import attention_label, auto_choices, count_model_flops, families_in_config, git_commit, measure_fps
-from .models import FAMILY_PRESET, PRESET_ORDER, get_config
+from .measure import attention_label, auto_choices, count_model_flops, git_commit, measure_fps
+from .models import build_model, save_pretrained
 from .recipe import TrainConfig, open_datasets
 from .report_format import pct_text, write_report
 from .report_settings import ReportSettings, jsonable
+from .report_specs import ModelSpec, model_specs, plugin_implementations
+from .train_jobs import TrainJob, run_train_jobs
 
-__all__ = [
-    "REPORT_FORMAT",
-    "ModelSpec",
-    "model_specs",
-    "plugin_implementations",
-    "run_report",
-]
+__all__ = ["REPORT_FORMAT", "ModelSpec", "model_specs", "plugin_implementations", "run_report"]
 
 REPORT_FORMAT = "posehead-report-v1"
-
-
-# ----------------------------------------------------------------------------- what is measured
-
-
-@dataclasses.dataclass(frozen=True)
-class ModelSpec:
-    """One row of the report.
-
-    Attributes:
-        key: unique name (``"model_b"``, ``"model_b[deformable:reference]"``).
-        preset: ``posehead.build_model`` preset.
-        overrides: model overrides on top of the report's (e.g. ``{"impl": "reference"}``).
-        operator: ``"family:impl"`` this row is about, or None for a plain preset.
-        checkpoint: evaluate this checkpoint instead of training.
-        source: ``"preset"``, ``"--operator"`` or ``"plugin <module>"``.
-    """
-
-    key: str
-    preset: str
-    overrides: dict = dataclasses.field(default_factory=dict)
-    operator: str | None = None
-    checkpoint: str | None = None
-    source: str = "preset"
-
-
-def _families_in(preset: str, overrides: dict) -> list[str]:
-    """The attnops families a model built from ``preset`` calls."""
-    return families_in_config(get_config(preset, **{k: v for k, v in overrides.items() if k != "impl"}))
-
-
-def _operator_spec(text: str, base_overrides: dict, source: str = "--operator") -> ModelSpec:
-    family, _, impl = text.partition(":")
-    impl = impl or "auto"
-    if family not in FAMILY_PRESET:
-        known = ", ".join(FAMILY_PRESET)
-        if family in attnops.list_operators():
-            raise ValueError(
-                f"--operator {text}: the pose model has no encoder built from operator family {family!r} "
-                f"(it builds {known}); a new family needs an encoder in posehead/models/encoders.py")
-        raise ValueError(f"--operator {text}: unknown operator family {family!r}; pose-model families: {known}")
-    if impl != "auto":
-        attnops.registry.implementation(family, impl)  # unknown names fail here, with the known ones
-    preset = FAMILY_PRESET[family]
-    missing = [f for f in _families_in(preset, base_overrides)
-               if impl != "auto" and impl not in attnops.get(f).implementations]
-    if missing:
-        # posehead's config has one ``impl`` for every operator of the model
-        raise ValueError(
-            f"--operator {text}: {preset} also calls {', '.join(missing)}, which have no implementation "
-            f"{impl!r}, and PoseHeadConfig.impl applies to every operator of the model; a per-family "
-            "impl setting in posehead.models.config is needed for this")
-    key = preset if impl == "auto" else f"{preset}[{family}:{impl}]"
-    return ModelSpec(key, preset, {} if impl == "auto" else {"impl": impl}, f"{family}:{impl}", source=source)
-
-
-def plugin_implementations() -> list[tuple[str, str, str]]:
-    """(family, impl, module) of implementations of the pose-model families that come from
-    outside the attnops package (third-party plugins of the ``attnops.operators`` group)."""
-    found = []
-    for family in FAMILY_PRESET:
-        for name, impl in attnops.get(family).implementations.items():
-            module = getattr(impl.fn, "__module__", "") or ""
-            if not (module == "attnops" or module.startswith("attnops.")):
-                found.append((family, name, module))
-    return found
-
-
-def model_specs(
-    presets: Sequence[str] = PRESET_ORDER,
-    operators: Sequence[str] = (),
-    checkpoints: dict[str, str] | None = None,
-    base_overrides: dict | None = None,
-    plugins: bool = True,
-) -> tuple[list[ModelSpec], list[str]]:
-    """The rows of the report and notes about plugin operators that cannot be measured."""
-    checkpoints = dict(checkpoints or {})
-    base = dict(base_overrides or {})
-    specs: list[ModelSpec] = []
-    notes: list[str] = []
-
-    def add(spec: ModelSpec) -> None:
-        if all(s.key != spec.key for s in specs):
-            specs.append(dataclasses.replace(spec, checkpoint=checkpoints.pop(spec.key, None)))
-
-    for preset in presets:
-        add(ModelSpec(preset, preset))
-    for text in operators:
-        add(_operator_spec(text, base))
-    if plugins:
-        for family, impl, module in plugin_implementations():
-            try:
-                add(_operator_spec(f"{family}:{impl}", base, source=f"plugin {module}"))
-            except ValueError as e:
-                notes.append(f"plugin implementation {family}:{impl} ({module}) not measured: {e}")
-        for name in attnops.list_operators():
-            op = attnops.get(name)
-            if op.source != "builtin" and name not in FAMILY_PRESET:
-                notes.append(f"plugin operator {name!r} ({op.source}) not measured: the pose model has no "
-                             "encoder built from it")
-    if checkpoints:
-        raise ValueError(f"--checkpoint for unknown model(s) {sorted(checkpoints)}; models: "
-                         f"{', '.join(s.key for s in specs)}")
-    return specs, notes
 
 
 # ----------------------------------------------------------------------------- one model
@@ -181,22 +72,48 @@ def _train_device(setting: str) -> torch.device:
     return torch.device(setting)
 
 
-def _build_or_train(spec: ModelSpec, s: ReportSettings, root: str, previous: dict | None):
-    """(model on CPU, training record, interrupted?)."""
-    if spec.checkpoint:
-        ckpt = load_checkpoint(spec.checkpoint)
-        model = build_model_from_checkpoint(ckpt)
-        record = {"source": "checkpoint", "checkpoint": spec.checkpoint, "steps": int(ckpt["step"]),
-                  "epochs": int(ckpt["epoch"]), "minutes": float(ckpt["elapsed_s"]) / 60.0,
-                  "preset": ckpt["model_config"]["preset"], "overrides": ckpt["model_config"]["overrides"],
-                  "trained_on": ckpt.get("dataset", {}).get("names")}
-        return model, record, False
-    out = os.path.join(s.out, "checkpoints", _safe(spec.key))
+def _checkpoint_record(path: str, source: str = "checkpoint") -> tuple[nn.Module, dict]:
+    ckpt = load_checkpoint(path)
+    record = {"source": source, "checkpoint": path, "steps": int(ckpt["step"]),
+              "epochs": int(ckpt["epoch"]), "minutes": float(ckpt["elapsed_s"]) / 60.0,
+              "preset": ckpt["model_config"]["preset"], "overrides": ckpt["model_config"]["overrides"],
+              "trained_on": ckpt.get("dataset", {}).get("names"),
+              "final_loss": _last_loss(os.path.join(os.path.dirname(path), "train_log.jsonl"))}
+    return build_model_from_checkpoint(ckpt), record
+
+
+def _pretrained_model(spec: ModelSpec, objects) -> tuple[nn.Module, dict]:
+    model = build_model(spec.preset, pretrained=True, **spec.overrides)
+    prov = model.pretrained
+    if list(prov.get("dataset", {}).get("classes", [])) != list(objects.names):
+        raise ValueError(f"the {spec.preset} reference weights were trained on the classes "
+                         f"{prov.get('dataset', {}).get('classes')}, this dataset has {list(objects.names)}; "
+                         "evaluate them on the embedded synthetic benchmark, or train (--train)")
+    record = {"source": "pretrained", "weights": f"posehead/weights/{spec.preset}.pt",
+              "steps": prov["training"]["steps"], "epochs": prov["training"].get("epochs"),
+              "minutes": prov["training"]["minutes"], "preset": spec.preset, "trained_on": prov.get("device"),
+              "final_loss": prov["training"].get("final_loss"), "command": prov.get("command")}
+    return model, record
+
+
+def _checkpoint_dir(s: ReportSettings, key: str) -> str:
+    out = os.path.join(s.out, "checkpoints", _safe(key))
     os.makedirs(out, exist_ok=True)
     ignore = os.path.join(s.out, "checkpoints", ".gitignore")
     if not os.path.exists(ignore):  # checkpoints are large and reproducible: keep them out of git
         with open(ignore, "w") as f:
             f.write("*\n")
+    return out
+
+
+def _build_or_train(spec: ModelSpec, s: ReportSettings, root: str, previous: dict | None, objects):
+    """(model on CPU, training record, interrupted?)."""
+    if spec.pretrained:
+        return (*_pretrained_model(spec, objects), False)
+    if spec.checkpoint:
+        trained_here = spec.checkpoint.startswith(os.path.join(s.out, "checkpoints", ""))
+        return (*_checkpoint_record(spec.checkpoint, "trained" if trained_here else "checkpoint"), False)
+    out = _checkpoint_dir(s, spec.key)
     config = TrainConfig(
         out=out, data=root, preset=spec.preset, model_overrides={**s.model_overrides, **spec.overrides},
         train_split=s.train_split, test_split="",  # evaluated by the report, not during training
@@ -290,6 +207,77 @@ def _measure_model(model: nn.Module, s: ReportSettings, test_set) -> dict[str, A
     return entry
 
 
+# ----------------------------------------------------------------------------- data, side-by-side training, export
+
+
+def _synthetic_config(s: ReportSettings) -> SynthConfig:
+    """The embedded benchmark's dataset for ``s``: its test split does not depend on
+    ``train_images`` (every image has its own seed), so all sizes are scored on the same images."""
+    return dataclasses.replace(DEFAULT_CONFIG, train_images=s.train_images or DEFAULT_CONFIG.train_images)
+
+
+def _holdout_set(s: ReportSettings, test_set) -> BOPDataset | None:
+    """The test split rendered from ``s.holdout_seed`` (embedded benchmark only), or None."""
+    if s.holdout_seed is None or s.data is not None:
+        return None
+    if s.holdout_seed == DEFAULT_CONFIG.seed:
+        raise ValueError(f"holdout_seed must differ from the benchmark's seed {DEFAULT_CONFIG.seed}")
+    cfg = dataclasses.replace(DEFAULT_CONFIG, train_images=0, seed=s.holdout_seed)
+    root = ensure_default_dataset(config=cfg, progress=s.progress)
+    return BOPDataset(root, cfg.test_split, image_size=s.image_size, min_visib_fract=test_set.min_visib_fract)
+
+
+def _train_side_by_side(specs: Sequence[ModelSpec], s: ReportSettings, root: str, prev_models: dict) -> dict:
+    """Train every spec that needs training as ``s.train_jobs`` parallel ``posehead train``
+    processes (:mod:`posehead.train_jobs`); key → error text or None."""
+    todo = [sp for sp in specs if not (sp.checkpoint or sp.pretrained)
+            and prev_models.get(sp.key, {}).get("status") != "done"]
+    if not todo:
+        return {}
+    common = ["--data", root, "--train-split", s.train_split, "--test-split", "", "--batch-size", str(s.batch_size),
+              "--lr", str(s.lr), "--warmup-steps", str(s.warmup_steps), "--device", s.device, "--seed", str(s.seed),
+              "--workers", str(s.workers), "--quiet"]
+    if s.minutes_per_model:
+        common += ["--minutes", str(s.minutes_per_model)]
+    if s.steps_per_model:
+        common += ["--max-steps", str(s.steps_per_model)]
+    if s.image_size:
+        common += ["--image-size", f"{s.image_size[0]}x{s.image_size[1]}"]
+    jobs = []
+    for sp in todo:
+        out = _checkpoint_dir(s, sp.key)
+        resume = s.resume and prev_models.get(sp.key, {}).get("status") == "interrupted" \
+            and os.path.isfile(os.path.join(out, "last.pt"))
+        jobs.append(TrainJob(sp.key, sp.preset, out, {**s.model_overrides, **sp.overrides}, resume))
+    if s.progress:
+        print(f"training {len(jobs)} model(s), {s.train_jobs} at a time", flush=True)
+    return run_train_jobs(jobs, common, s.train_jobs, threads=s.threads, progress=s.progress)
+
+
+def _export(model: nn.Module, spec: ModelSpec, entry: dict, report: dict, s: ReportSettings) -> dict:
+    """Write ``model`` as ``spec.preset``'s reference weights into ``s.export_weights``."""
+    settings, tr = report["settings"], entry["training"]
+    cuda = settings.get("cuda") or {}
+    device = cuda.get("device_name") if settings["train_device"] == "cuda" else settings["environment"]["device_name"]
+    summary = ("auc_add_s", "auc_add_or_add_s", "accuracy_add_or_add_s_01d", "detected_fraction", "instances")
+    provenance = {
+        "command": s.command or " ".join(sys.argv),
+        "commit": settings.get("git_commit"), "date": settings["date"], "device": device,
+        "torch": settings["environment"]["torch"],
+        "training": {"steps": tr["steps"], "epochs": tr.get("epochs"), "minutes": tr["minutes"],
+                     "final_loss": tr.get("final_loss"), "batch_size": s.batch_size, "lr": s.lr,
+                     "warmup_steps": s.warmup_steps, "seed": s.seed},
+        "dataset": {k: settings["dataset"][k] for k in ("synthetic", "train_images", "test_images", "classes")},
+        "metrics": {"test": {k: entry["accuracy"].get(k) for k in summary},
+                    "holdout": {k: entry["holdout"].get(k) for k in summary} if entry.get("holdout") else None,
+                    "floor": {k: report["floor"].get(k) for k in summary}},
+    }
+    pt, meta = save_pretrained(model, spec.preset, provenance, s.export_weights)
+    if s.progress:
+        print(f"  exported {pt} and {meta}", flush=True)
+    return {"weights": pt, "provenance": meta}
+
+
 # ----------------------------------------------------------------------------- the run
 
 
@@ -318,13 +306,14 @@ def run_report(s: ReportSettings) -> dict[str, Any]:
     elif previous and s.progress:
         print("--resume: the previous report's settings differ; measuring every model again", flush=True)
 
-    root = s.data if s.data is not None else ensure_default_dataset(progress=s.progress)
+    root = s.data if s.data is not None else ensure_default_dataset(config=_synthetic_config(s), progress=s.progress)
     data_cfg = TrainConfig(out=s.out, data=root, train_split=s.train_split, test_split=s.test_split,
                            image_size=s.image_size, max_steps=1, progress=s.progress)
     train_set, test_set, objects = open_datasets(data_cfg)
     if test_set is None:
         raise FileNotFoundError(f"{root}: no test split {s.test_split!r} to evaluate on")
-    specs, notes = model_specs(s.presets, s.operators, s.checkpoints, s.model_overrides, s.plugins)
+    specs, notes = model_specs(s.presets, s.operators, s.checkpoints, s.model_overrides, s.plugins, s.pretrained)
+    holdout_set = _holdout_set(s, test_set)
     synth_path = os.path.join(root, "posehead_synth.json")
     synthetic = json.load(open(synth_path)) if os.path.isfile(synth_path) else None
     first_image = test_set[0][0]
@@ -344,7 +333,10 @@ def run_report(s: ReportSettings) -> dict[str, Any]:
                         "train_images": len(train_set), "test_split": s.test_split, "test_images": len(test_set),
                         "eval_images": min(len(test_set), s.eval_images or len(test_set)),
                         "classes": list(objects.names), "symmetric": objects.symmetric.tolist(),
-                        "image_size": image_size},
+                        "image_size": image_size,
+                        "holdout": None if holdout_set is None else {
+                            "root": os.path.abspath(holdout_set.root), "seed": s.holdout_seed,
+                            "test_images": len(holdout_set)}},
             "train_device": _train_device(s.device).type,
             "notes": notes,
         },
@@ -370,7 +362,10 @@ def run_report(s: ReportSettings) -> dict[str, Any]:
         floor_model = MeanPoseBaseline.fit(train_set, len(objects))
         report["floor"] = {"predictor": "mean training pose (posehead.evaluation.MeanPoseBaseline)",
                            **_evaluate(floor_model, test_set, objects, s)}
+        if holdout_set is not None:
+            report["floor"]["holdout"] = _evaluate(floor_model, holdout_set, objects, s)
         save()
+        trained_elsewhere = _train_side_by_side(specs, s, root, prev_models) if s.train_jobs > 1 else {}
         for i, spec in enumerate(specs, 1):
             prev = prev_models.get(spec.key)
             if prev is not None and prev.get("status") == "done" and prev.get("checkpoint_given") == spec.checkpoint:
@@ -390,7 +385,16 @@ def run_report(s: ReportSettings) -> dict[str, Any]:
             report["models"].append(entry)
             t0 = time.perf_counter()
             try:
-                model, training, interrupted = _build_or_train(spec, s, root, prev)
+                if spec.key in trained_elsewhere:
+                    error = trained_elsewhere[spec.key]
+                    if error:
+                        raise RuntimeError(error)
+                    path = os.path.join(_checkpoint_dir(s, spec.key), "last.pt")
+                    model, training, interrupted = _build_or_train(
+                        dataclasses.replace(spec, checkpoint=path), s, root, prev, objects)
+                    training["budget"] = {"minutes": s.minutes_per_model, "max_steps": s.steps_per_model}
+                else:
+                    model, training, interrupted = _build_or_train(spec, s, root, prev, objects)
                 entry["training"] = training
                 if interrupted:
                     entry["status"] = "interrupted"
@@ -398,6 +402,10 @@ def run_report(s: ReportSettings) -> dict[str, Any]:
                     raise KeyboardInterrupt
                 entry.update(_measure_model(model, s, test_set))
                 entry["accuracy"] = _evaluate(model, test_set, objects, s)
+                if holdout_set is not None:
+                    entry["holdout"] = _evaluate(model, holdout_set, objects, s)
+                if s.export_weights and training["source"] == "trained" and spec.key == spec.preset:
+                    entry["exported"] = _export(model, spec, entry, report, s)
             except Exception as e:  # one model that breaks (a NaN loss, a kernel) must not stop the others
                 entry.update(status="failed", error=f"{type(e).__name__}: {e}")
                 save()

@@ -13,7 +13,25 @@ import os
 from . import plots
 from .report_settings import QUICK, jsonable
 
-__all__ = ["format_markdown", "main_fps", "pct_text", "write_report"]
+__all__ = ["METRICS_TEXT", "PAPER_RANKING", "floor_ratio", "format_markdown", "main_fps", "pct_text", "ranking_lines",
+           "write_report"]
+
+#: The metrics, in two sentences (the YCB-Video toolbox's definitions, as ``posehead.metrics``).
+METRICS_TEXT = (
+    "**ADD** is the mean distance between the object's model points under the predicted and the true pose, "
+    "**ADD-S** the mean distance from each predicted point to the nearest true one (so symmetric objects are not "
+    "penalised for an equivalent pose), and **ADD(-S)** uses ADD-S for the symmetric classes and ADD for the rest; "
+    "**AUC** is the area under the accuracy-threshold curve for thresholds from 0 to 10 cm, in %, and "
+    "**ADD(-S) < 0.1d** the share of instances whose ADD(-S) is under a tenth of the object's diameter."
+)
+
+#: The paper's ranking on YCB-V (Periyasamy, Tsaturyan, Behnke): accuracy and speed, best first.
+PAPER_RANKING = {
+    "accuracy": "model_b first, baseline (YOLOPose) last",
+    "note": "Model-B (multi-resolution deformable attention with query aggregation) is the most accurate and "
+            "YOLOPose (the baseline) the least; YOLOPose runs faster (41.8 fps against 25.9 fps for Model-B with "
+            "16 points, on an A100)",
+}
 
 
 def pct_text(v: float | None) -> str:
@@ -48,13 +66,19 @@ def format_markdown(report: dict) -> str:
     lines = [f"# posehead report{' (--quick)' if s.get('quick') else ''}", ""]
     budget = " or ".join(x for x in (
         f"{s['minutes_per_model']:g} min (wall clock, evaluation excluded)" if s.get("minutes_per_model") else "",
-        f"{s['steps_per_model']} steps" if s.get("steps_per_model") else "") if x) or "none (checkpoints)"
+        f"{s['steps_per_model']} optimiser steps" if s.get("steps_per_model") else "") if x) or \
+        ("none: the reference weights (posehead/weights), see the train steps below" if s.get("pretrained")
+         else "none (checkpoints)")
     if ds.get("synthetic"):
         data_name = ("the embedded synthetic benchmark" if ds.get("default") else "a synthetic dataset") + \
             f" (posehead.data.synthetic, `{ds['root']}`)"
     else:
         data_name = f"BOP dataset `{ds['root']}`"
     fps_dev = "CUDA" if any((main_fps(m) or {}).get("device") == "cuda" for m in done) else "CPU"
+    ho = ds.get("holdout")
+    holdout_head = f"seed-{ho['seed']} test: ADD-S / ADD(-S)" if ho else "other-seed test"
+    holdout_note = (f"Seed-{ho['seed']} test: the same metrics on {ho['test_images']} test images rendered from "
+                    f"another seed (`{ho['root']}`)." if ho else "")
     lines += [
         f"{s['date']}; torch {env['torch']}; git {s.get('git_commit') or '?'}; "
         f"training on {s['train_device']}; total wall time {report['wall_seconds'] / 60:.1f} min.",
@@ -62,8 +86,9 @@ def format_markdown(report: dict) -> str:
         f"- **Data**: {data_name}: {ds['train_images']} training images ({ds['train_split']}), accuracy on "
         f"{ds['eval_images']} of {ds['test_images']} `{ds['test_split']}` images, {ds['image_size'][0]}x{ds['image_size'][1]} "
         f"pixels, {len(ds['classes'])} classes.",
-        f"- **Training budget**: {budget} per model, batch {s['batch_size']}, "
-        f"AdamW lr {s['lr']:g}, warm-up {s['warmup_steps']} steps, seed {s['seed']}; "
+        (f"- **Training**: {budget}; " if s.get("pretrained") else
+         f"- **Training budget**: {budget} per model, batch {s['batch_size']}, "
+         f"AdamW lr {s['lr']:g}, warm-up {s['warmup_steps']} steps, seed {s['seed']}; ") +
         f"model overrides {json.dumps(s['model_overrides']) if s['model_overrides'] else 'none (paper sizes)'}.",
         f"- **CPU**: {env['device_name']}, {env['threads']} torch thread(s) of {env['cpu_count']} cores"
         f"{'; shared with other jobs while measuring (load average ' + str(env.get('load_average_1min')) + ' at the start), so CPU times are noisy' if env.get('load_average_1min', 0) and env.get('load_average_1min', 0) > 0.5 * env['cpu_count'] else ''}.",
@@ -74,9 +99,8 @@ def format_markdown(report: dict) -> str:
     if s.get("quick"):
         used = {k: s.get(k, v) for k, v in QUICK.items() if k != "model_overrides"}  # with any overrides
         lines.append(f"- **--quick settings**: {', '.join(f'{k}={v}' for k, v in used.items())}"
-                     f"; model {json.dumps(QUICK['model_overrides'])}. Small on purpose: they show the tooling and "
-                     "how the operators compare in cost; a few minutes of CPU training is far from the paper's "
-                     "accuracy (compare with the mean-pose floor row).")
+                     f"; model {json.dumps(QUICK['model_overrides'])} (the benchmark configuration, "
+                     "posehead.models.BENCHMARK, the same for every preset).")
     end_load = report.get("load_average_end")
     if env.get("nice"):
         lines.append(f"- The run was niced ({env['nice']}) on a CPU shared with other jobs; load average "
@@ -87,8 +111,12 @@ def format_markdown(report: dict) -> str:
         f"- **fps**: images/s of `model(images, K)` in eval mode under no_grad, median of >= 5 timed runs after "
         f"2 warm-up runs; main table: {fps_dev} batch 1{', float32' if fps_dev == 'CPU' else ', ' + s['cuda_dtype']}.",
         "",
-        f"| model | attention | AUC ADD-S | AUC ADD(-S) | params | FLOPs | fps ({fps_dev}, batch 1) |",
-        "|---|---|---|---|---|---|---|",
+        "",
+        METRICS_TEXT,
+        "",
+        f"| model | attention | AUC ADD-S | AUC ADD(-S) | ADD(-S) < 0.1d | × floor | {holdout_head} | params | FLOPs | "
+        f"fps ({fps_dev}, batch 1) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for m in report["models"]:
         if m.get("status") != "done":
@@ -97,13 +125,22 @@ def format_markdown(report: dict) -> str:
             continue
         acc, f = m["accuracy"], main_fps(m)
         fps_text = f"{f['fps']:.1f}" if f else "-"
-        lines.append(f"| {m['key']} | {m['attention']} | {pct_text(acc['auc_add_s'])} | {pct_text(acc['auc_add_or_add_s'])} | "
+        ratio = floor_ratio(m, report.get("floor"))
+        mark = "" if ratio is None or ratio > 1 else " (**below the floor**)"
+        holdout = m.get("holdout")
+        lines.append(f"| {m['key']} | {m['attention']} | {pct_text(acc['auc_add_s'])}{mark} | "
+                     f"{pct_text(acc['auc_add_or_add_s'])} | {pct_text(acc.get('accuracy_add_or_add_s_01d'))} | "
+                     f"{'-' if ratio is None else f'{ratio:.1f}×'} | "
+                     f"{pct_text(holdout['auc_add_s']) + ' / ' + pct_text(holdout['auc_add_or_add_s']) if holdout else '-'} | "
                      f"{_params_text(m['params'])} | {_flops_text(m['flops']['total'])} | {fps_text} |")
     if report.get("floor"):
         fl = report["floor"]
+        ho = fl.get("holdout")
         lines.append(f"| *mean training pose* | *none (the floor a model must clear)* | {pct_text(fl['auc_add_s'])} | "
-                     f"{pct_text(fl['auc_add_or_add_s'])} | - | - | - |")
-    lines += ["", "AUC over 0-10 cm thresholds, in %; ADD(-S) uses ADD-S for symmetric classes.", ""]
+                     f"{pct_text(fl['auc_add_or_add_s'])} | {pct_text(fl.get('accuracy_add_or_add_s_01d'))} | 1.0× | "
+                     f"{pct_text(ho['auc_add_s']) + ' / ' + pct_text(ho['auc_add_or_add_s']) if ho else '-'} | - | - | - |")
+    lines += ["", "× floor: AUC of ADD-S over the mean-pose floor's. " + holdout_note, ""]
+    lines += ranking_lines(done, report.get("floor"), fps_dev)
     if done:
         lines += ["## Details", "",
                   "| model | ADD(-S) < 0.1d | detected | train steps | train min | final loss | "
@@ -120,9 +157,35 @@ def format_markdown(report: dict) -> str:
         lines += ["", "fps columns: device, dtype, batch; CPU threads as above. Every number with its settings is "
                   "in report.json.", "",
                   "![accuracy vs fps](accuracy_vs_fps.png)", "", "![FLOPs and parameters](flops_params.png)", ""]
+        if any(m["training"].get("source") == "trained" for m in done):
+            lines += ["![training curves](training_curves.png)", ""]
     for note in s.get("notes") or []:
         lines.append(f"- note: {note}")
     return "\n".join(lines).rstrip() + "\n"
+
+
+def floor_ratio(entry: dict, floor: dict | None) -> float | None:
+    """``entry``'s AUC of ADD-S over the mean-pose floor's, or None."""
+    a = (entry.get("accuracy") or {}).get("auc_add_s")
+    b = (floor or {}).get("auc_add_s")
+    if a is None or not b or not math.isfinite(a):
+        return None
+    return a / b
+
+
+def ranking_lines(done: list, floor: dict | None, fps_dev: str) -> list[str]:
+    """The measured ranking (accuracy and fps, presets only) beside the paper's."""
+    presets = [m for m in done if m["key"] == m["preset"]]
+    if len(presets) < 2:
+        return []
+    by_acc = sorted(presets, key=lambda m: -(m["accuracy"]["auc_add_s"] or 0.0))
+    by_fps = sorted(presets, key=lambda m: -((main_fps(m) or {}).get("fps") or 0.0))
+    return ["**Ranking**, best first:", "",
+            "| | by AUC of ADD-S | by fps (" + fps_dev + ", batch 1) |", "|---|---|---|",
+            "| measured here | " + " > ".join(m["key"] for m in by_acc) + " | "
+            + " > ".join(m["key"] for m in by_fps) + " |",
+            "| the paper (YCB-V) | " + PAPER_RANKING["accuracy"] + " | baseline > model_b |",
+            "", f"The paper: {PAPER_RANKING['note']}.", ""]
 
 
 def _fps_header(f: dict) -> str:

@@ -1,8 +1,10 @@
 """The settings of a ``posehead report``: what its numbers depend on, and the ``--quick`` preset.
 
-``--quick`` is the small setting that runs all four presets end to end in about 12 minutes on
-a 2-core CPU (see :data:`QUICK`); its numbers show the tooling works and how the operators
-compare in cost, not what the models reach with a real training budget.
+``--quick`` (:data:`QUICK`) measures the four presets at the benchmark configuration
+(``posehead.models.BENCHMARK``) on a 2-core CPU in a few minutes: it evaluates the reference
+weights (``posehead/weights``) on the benchmark's test split and on a test split rendered from
+another seed, and measures parameters, FLOPs and fps on this machine. ``--quick --train``
+(:data:`QUICK_TRAIN`) retrains every preset for the same number of optimiser steps instead.
 """
 
 from __future__ import annotations
@@ -11,24 +13,33 @@ import dataclasses
 import math
 from typing import Any
 
-from .models import PRESET_ORDER
+from .models import BENCHMARK, PRESET_ORDER
 
-__all__ = ["QUICK", "ReportSettings", "jsonable"]
+__all__ = ["QUICK", "QUICK_TRAIN", "ReportSettings", "jsonable"]
 
 
-#: ``--quick``: small enough for four models in under 15 minutes on a shared 2-core CPU.
+#: ``--quick``: the benchmark configuration, the reference weights, CPU measurements.
 QUICK: dict[str, Any] = {
-    "image_size": (96, 128),  # the embedded synthetic benchmark's native size: no resizing
-    "model_overrides": dict(d_model=64, n_heads=4, ffn_dim=128, encoder_layers=2, decoder_layers=2,
-                            num_objects=10, stem_channels=16, dropout=0.0),
-    "minutes_per_model": 2.25,
-    "batch_size": 8,
-    "lr": 1e-3,  # a few hundred steps: a high peak rate (clipped at norm 0.1) learns most
-    "warmup_steps": 50,
-    "eval_images": 60,
+    "image_size": BENCHMARK["image_size"],  # the embedded synthetic benchmark's native size: no resizing
+    # the dataset decides num_classes; the rest of the benchmark configuration is shared by every preset
+    "model_overrides": {k: v for k, v in BENCHMARK.items() if k != "num_classes"},
+    "pretrained": True,
+    "holdout_seed": 1,
     "fps_batch": 8,
     "fps_seconds": 1.5,
     "threads": 1,  # one thread: on a CPU shared with other jobs, 2 OpenMP threads stall on each other
+}
+
+#: ``--quick --train``: retrain every preset for the same number of steps, two at a time (one
+#: CPU thread each), on 4000 training images; about 15 minutes on a 2-core CPU.
+QUICK_TRAIN: dict[str, Any] = {
+    "pretrained": False,
+    "steps_per_model": 1000,
+    "train_images": 4000,
+    "train_jobs": 2,
+    "batch_size": 8,
+    "lr": 1e-3,  # a thousand steps: a high peak rate (clipped at norm 0.1) learns most
+    "warmup_steps": 50,
 }
 
 
@@ -62,13 +73,19 @@ class ReportSettings:
     workers: int = 0
     progress: bool = True
     resume: bool = False
+    pretrained: bool = False
+    train_images: int | None = None
+    train_jobs: int = 1
+    holdout_seed: int | None = None
+    export_weights: str | None = None
+    command: str | None = None  # the command line, for the exported weights' provenance
 
     def signature(self) -> dict:
         """What a finished model's numbers depend on; --resume reuses a model only if equal."""
         return {k: jsonable(getattr(self, k)) for k in (
             "data", "image_size", "model_overrides", "minutes_per_model", "steps_per_model", "batch_size",
             "lr", "warmup_steps", "train_split", "test_split", "eval_images", "fps_batch", "cuda_dtype",
-            "threads", "device", "seed")}
+            "threads", "device", "seed", "pretrained", "train_images", "holdout_seed")}
 
 
 def jsonable(v: Any) -> Any:

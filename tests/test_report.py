@@ -59,9 +59,18 @@ def test_writes_markdown_json_and_plots(tiny_report):
     for png in ("accuracy_vs_fps.png", "flops_params.png"):
         assert (tiny_report / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     md = (tiny_report / "report.md").read_text()
-    assert "| model | attention | AUC ADD-S | AUC ADD(-S) | params | FLOPs | fps (CPU, batch 1) |" in md
+    assert ("| model | attention | AUC ADD-S | AUC ADD(-S) | ADD(-S) < 0.1d | × floor | other-seed test | params | "
+            "FLOPs | fps (CPU, batch 1) |") in md
     assert "| baseline | global (enc + dec) |" in md
-    assert "3 steps per model" in md and "1 torch thread(s)" in md
+    assert "3 optimiser steps per model" in md and "1 torch thread(s)" in md
+    assert "**ADD-S** the mean distance from each predicted point to the nearest true one" in md  # the definitions
+    row = next(line for line in md.splitlines() if line.startswith("| baseline |"))
+    report = json.loads((tiny_report / "report.json").read_text())
+    model_auc, floor_auc = report["models"][0]["accuracy"]["auc_add_s"], report["floor"]["auc_add_s"]
+    if floor_auc > 0:
+        assert f"| {model_auc / floor_auc:.1f}× |" in row and (("below the floor" in row) == (model_auc <= floor_auc))
+    else:  # a floor of zero has no ratio
+        assert "| - |" in row
 
 
 def test_json_numbers_are_finite_and_consistent(tiny_report):

@@ -10,6 +10,8 @@ share are in ``posehead.cli.args``. To add a command, write the module and list 
 from __future__ import annotations
 
 import argparse
+import shlex
+import sys
 
 from . import evaluate, report, synth, train
 
@@ -33,5 +35,6 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.command_line = "posehead " + shlex.join(sys.argv[1:] if argv is None else argv)  # for provenance records
     return int(args.func(args) or 0)
 

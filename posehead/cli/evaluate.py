@@ -15,6 +15,7 @@ from ..checkpoint import CheckpointError, build_model_from_checkpoint, load_chec
 from ..data import BOPDataset, BOPFormatError, ensure_default_dataset
 from ..engine import evaluate_model
 from ..evaluation import MeanPoseBaseline, write_evaluation
+from ..models import build_model, list_presets
 from ..recipe import TrainConfig, open_datasets
 from .args import parse_size, positive_int
 
@@ -31,6 +32,9 @@ def add_subparser(subparsers) -> None:
     )
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", metavar="CKPT", help="a last.pt written by posehead train")
+    src.add_argument("--pretrained", metavar="PRESET", choices=list_presets(),
+                     help="the reference weights of PRESET (posehead/weights), at the benchmark configuration; "
+                     "default data: the embedded synthetic benchmark")
     src.add_argument("--mean-pose-baseline", action="store_true",
                      help="evaluate the mean-training-pose predictor (fitted on the training split's annotations)")
     p.add_argument("--data", default=None,
@@ -68,7 +72,16 @@ def run(args: argparse.Namespace) -> int:
         image_size = args.image_size or (tuple(cfg["image_size"]) if cfg.get("image_size") else None)
         dataset = BOPDataset(data, args.split, image_size=image_size, min_visib_fract=args.min_visib_fract,
                              keyframes=args.keyframes)
-        if ckpt:
+        if args.pretrained:
+            model = build_model(args.pretrained, pretrained=True)
+            prov = model.pretrained
+            if dataset.objects.names != list(prov["dataset"]["classes"]):
+                raise ValueError(f"the {args.pretrained} reference weights were trained on objects "
+                                 f"{prov['dataset']['classes']}, but {data} has {dataset.objects.names}")
+            extra = {"title": f"{args.pretrained} reference weights on {args.split}", "preset": args.pretrained,
+                     "weights": f"posehead/weights/{args.pretrained}.pt", "train_step": prov["training"]["steps"],
+                     "train_minutes": prov["training"]["minutes"]}
+        elif ckpt:
             if dataset.objects.names != list(ckpt["dataset"]["names"]):
                 raise ValueError(f"{args.checkpoint} was trained on objects {ckpt['dataset']['names']}, "
                                  f"but {data} has {dataset.objects.names}")

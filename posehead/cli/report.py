@@ -1,6 +1,9 @@
 """``posehead report``: the command line of ``posehead.report.run_report``.
 
-    posehead report --quick --out benchmarks/results
+    posehead report --quick --out benchmarks/results                 # reference weights, CPU figures
+    posehead report --quick --train --out runs/quick-train           # retrain every preset, same steps
+    posehead report --device cuda --steps-per-model 6000 --train-jobs 4 --train-images 20000 \
+        --export-weights posehead/weights --out runs/reference       # how the reference weights were made
     posehead report --minutes-per-model 30 --data /data/ycbv --image-size 240x320 --out runs/ycbv
     posehead report --checkpoint model_b=runs/b/last.pt --operator deformable:reference --out runs/r
 """
@@ -18,7 +21,7 @@ from ..checkpoint import CheckpointError
 from ..data import BOPFormatError
 from ..models import PRESET_ORDER, list_presets
 from ..report import model_specs, run_report
-from ..report_settings import QUICK, ReportSettings
+from ..report_settings import QUICK, QUICK_TRAIN, ReportSettings
 from .args import non_negative_int, parse_checkpoint, parse_override, parse_size, positive_float, positive_int
 
 __all__ = ["add_subparser", "run", "settings_from_args"]
@@ -33,9 +36,25 @@ def add_subparser(subparsers) -> None:
     )
     p.add_argument("--out", default="report", help="output folder (default ./report)")
     p.add_argument("--quick", action="store_true",
-                   help="small settings for a 2-core CPU, all four presets in ~12 min: "
+                   help="the benchmark configuration on a 2-core CPU in a few minutes: evaluate the reference "
+                   "weights of every preset and measure params, FLOPs and fps: "
                    + ", ".join(f"{k}={v}" for k, v in QUICK.items() if k != "model_overrides")
                    + "; model " + json.dumps(QUICK["model_overrides"]))
+    p.add_argument("--train", action="store_true",
+                   help="with --quick: retrain every preset instead of loading the reference weights ("
+                   + ", ".join(f"{k}={v}" for k, v in QUICK_TRAIN.items() if k != "pretrained")
+                   + "; about 15 min on a 2-core CPU)")
+    p.add_argument("--pretrained", action="store_true",
+                   help="evaluate the reference weights (posehead/weights) instead of training (--quick's default)")
+    p.add_argument("--train-images", type=positive_int, default=None,
+                   help="training images of the embedded synthetic benchmark (default 400; rendered once, cached)")
+    p.add_argument("--train-jobs", type=positive_int, default=None,
+                   help="train this many models side by side on the device, each its own process (default 1)")
+    p.add_argument("--holdout-seed", type=int, default=None,
+                   help="also score every model on a test split rendered from this seed (--quick: 1)")
+    p.add_argument("--export-weights", default=None, metavar="DIR",
+                   help="write every trained preset as reference weights (DIR/PRESET.pt, float16, and "
+                   "DIR/PRESET.json, its provenance); posehead/weights is where build_model(pretrained=True) reads")
     p.add_argument("--data", default=None, help="BOP dataset folder (default: the embedded synthetic benchmark)")
     p.add_argument("--presets", default=",".join(PRESET_ORDER),
                    help="comma-separated presets to include (default all four; '' for none)")
@@ -73,7 +92,11 @@ def add_subparser(subparsers) -> None:
 
 
 def settings_from_args(args: argparse.Namespace) -> ReportSettings:
-    q = QUICK if args.quick else {}
+    if args.train and not args.quick:
+        raise ValueError("--train goes with --quick (without --quick every model trains unless --pretrained)")
+    if args.train and args.pretrained:
+        raise ValueError("--train and --pretrained exclude each other")
+    q = {**QUICK, **QUICK_TRAIN} if args.train else QUICK if args.quick else {}
 
     def pick(name: str, default: Any) -> Any:
         v = getattr(args, name, None)
@@ -84,19 +107,26 @@ def settings_from_args(args: argparse.Namespace) -> ReportSettings:
     if unknown:
         raise ValueError(f"unknown preset(s) {unknown}; presets: {', '.join(list_presets())}")
     checkpoints = dict(args.checkpoint)
-    minutes = args.minutes_per_model if args.minutes_per_model is not None else (
-        None if args.steps_per_model else q.get("minutes_per_model"))
+    minutes = args.minutes_per_model
+    steps = args.steps_per_model if args.steps_per_model is not None else (
+        None if minutes else q.get("steps_per_model"))
     s = ReportSettings(
         out=args.out, data=args.data, presets=presets, operators=tuple(args.operator), checkpoints=checkpoints,
         plugins=not args.no_plugins, quick=args.quick, image_size=pick("image_size", None),
         model_overrides={**q.get("model_overrides", {}), **dict(args.overrides)},
-        minutes_per_model=minutes, steps_per_model=args.steps_per_model,
+        minutes_per_model=minutes, steps_per_model=steps,
         batch_size=pick("batch_size", 8), lr=pick("lr", 1e-4), warmup_steps=pick("warmup_steps", 100),
         train_split=args.train_split, test_split=args.test_split, eval_images=pick("eval_images", None),
         fps_batch=pick("fps_batch", 8), fps_seconds=pick("fps_seconds", 2.0), cuda_dtype=args.cuda_dtype,
         threads=pick("threads", None), device=args.device, seed=args.seed, workers=args.workers,
-        progress=not args.quiet, resume=args.resume,
+        progress=not args.quiet, resume=args.resume, pretrained=args.pretrained or q.get("pretrained", False),
+        train_images=pick("train_images", None), train_jobs=pick("train_jobs", 1),
+        holdout_seed=pick("holdout_seed", None), export_weights=args.export_weights,
+        command=getattr(args, "command_line", None),
     )
+    if s.export_weights and s.pretrained:
+        raise ValueError("--export-weights writes trained models; it cannot go with the reference weights "
+                         "(--quick without --train, or --pretrained)")
     return s
 
 
@@ -107,13 +137,13 @@ def _needs_budget(s: ReportSettings) -> bool:
 def run(args: argparse.Namespace) -> int:
     try:
         s = settings_from_args(args)
-        specs, _ = model_specs(s.presets, s.operators, s.checkpoints, s.model_overrides, s.plugins)
+        specs, _ = model_specs(s.presets, s.operators, s.checkpoints, s.model_overrides, s.plugins, s.pretrained)
         if not specs:
             raise ValueError("nothing to measure: give --presets, --operator or plugin implementations")
-        untrained = [sp.key for sp in specs if not sp.checkpoint]
+        untrained = [sp.key for sp in specs if not (sp.checkpoint or sp.pretrained)]
         if untrained and _needs_budget(s):
-            raise ValueError(f"{', '.join(untrained)} need a training budget: --minutes-per-model or "
-                             "--steps-per-model (or --quick, or --checkpoint MODEL=PATH)")
+            raise ValueError(f"{', '.join(untrained)} need a training budget: --steps-per-model or "
+                             "--minutes-per-model (or --quick, --pretrained, or --checkpoint MODEL=PATH)")
         start = time.perf_counter()
         report = run_report(s)
     except KeyboardInterrupt:

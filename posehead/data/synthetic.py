@@ -45,7 +45,7 @@ class SynthConfig:
     """What ``generate_dataset`` writes. ``size`` is (H, W)."""
 
     train_images: int = 400
-    test_images: int = 60
+    test_images: int = 200
     size: tuple[int, int] = (96, 128)
     seed: int = 0
     objects_per_image: tuple[int, int] = (3, 6)
@@ -71,7 +71,9 @@ class SynthConfig:
 
 
 DEFAULT_CONFIG = SynthConfig()
-"""The embedded default benchmark: 400 train + 60 test images of 128x96 (trains on a CPU)."""
+"""The embedded default benchmark: 400 train + 200 test images of 128x96. Every image has its own
+seed, so a config with more training images (``posehead report --train-images``) has the same test
+split and its first 400 training images are these."""
 
 
 def _render_job(args):
@@ -110,7 +112,7 @@ def generate_dataset(out: str | os.PathLike, config: SynthConfig = DEFAULT_CONFI
         for j, s in enumerate(seq.spawn(count)):
             jobs.append((split, j // config.images_per_scene, j % config.images_per_scene, s))
     scenes: dict = {}
-    workers = workers if workers is not None else min(os.cpu_count() or 1, 4)
+    workers = workers if workers is not None else (os.cpu_count() or 1)
     args = [(s, h, w, config.objects_per_image) for *_, s in jobs]
     pool = ProcessPoolExecutor(workers) if workers > 1 and len(jobs) >= 32 else None
     results = pool.map(_render_job, args, chunksize=8) if pool else map(_render_job, args)

@@ -13,9 +13,11 @@ from .embedding import EncoderMemory, PatchEmbedding
 from .encoders import build_encoder, list_encoders, register_encoder
 from .heads import PoseHeads, PoseHeadSet, decode_predictions
 from .model import PoseHeadModel, build_from_config, build_model
-from .presets import FAMILY_PRESET, PRESET_ORDER, PRESETS, get_config, list_presets
+from .presets import BENCHMARK, FAMILY_PRESET, PRESET_ORDER, PRESETS, get_config, list_presets
+from .pretrained import list_pretrained, load_pretrained, pretrained_provenance, save_pretrained
 
 __all__ = [
+    "BENCHMARK",
     "CROSS_ATTENTIONS",
     "FAMILY_PRESET",
     "PRESETS",
@@ -36,5 +38,9 @@ __all__ = [
     "get_config",
     "list_encoders",
     "list_presets",
+    "list_pretrained",
+    "load_pretrained",
+    "pretrained_provenance",
+    "save_pretrained",
     "register_encoder",
 ]

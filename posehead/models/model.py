@@ -17,7 +17,8 @@ from .config import PoseHeadConfig
 from .decoder import PoseDecoder
 from .encoders import build_encoder
 from .heads import PoseHeads
-from .presets import get_config
+from .presets import BENCHMARK, get_config
+from .pretrained import ARCHITECTURE_FREE, load_pretrained
 
 __all__ = ["PoseHeadModel", "build_from_config", "build_model"]
 
@@ -122,12 +123,31 @@ def build_from_config(config: PoseHeadConfig) -> PoseHeadModel:
     return PoseHeadModel(c, patch_embed, encoder, decoder, aggregation, heads)
 
 
-def build_model(preset: str = "baseline", **overrides: Any) -> PoseHeadModel:
+def build_model(preset: str = "baseline", pretrained: bool = False, **overrides: Any) -> PoseHeadModel:
     """Build a preset model, e.g. ``build_model("model_b", num_classes=21, aggregation=3)``.
 
     Overrides are :class:`PoseHeadConfig` fields: ``num_classes``, ``num_objects``,
     ``aggregation``, ``refine``, ``d_model``, ``n_heads``, ``ffn_dim``, ``encoder_layers``,
     ``decoder_layers``, ``image_size``, ``n_points``, ``strides``, ``stem_channels``,
     ``window_size``, ``dropout``, ``impl``, ... The config is ``model.config``.
+
+    ``pretrained=True`` builds the preset at the benchmark configuration
+    (:data:`posehead.models.BENCHMARK`) and loads its reference weights (``posehead/weights``,
+    see :mod:`posehead.models.pretrained`); only overrides that leave the parameters unchanged
+    (``impl``) are allowed then. The provenance record is ``model.pretrained``.
+
+    Raises:
+        ValueError: unknown preset or override, an invalid value, or with ``pretrained=True`` an
+            override that changes the architecture.
+        FileNotFoundError: ``pretrained=True`` for a preset without reference weights.
     """
-    return build_from_config(get_config(preset, **overrides))
+    if not pretrained:
+        return build_from_config(get_config(preset, **overrides))
+    changing = sorted(k for k in overrides if k not in ARCHITECTURE_FREE)
+    if changing:
+        raise ValueError(f"pretrained=True builds {preset!r} at the benchmark configuration its weights were "
+                         f"trained at; overrides {changing} would change the architecture (allowed: "
+                         f"{', '.join(ARCHITECTURE_FREE)})")
+    model = build_from_config(get_config(preset, **{**BENCHMARK, **overrides}))
+    model.pretrained = load_pretrained(model, preset)
+    return model

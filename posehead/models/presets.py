@@ -8,6 +8,13 @@ preset         encoder                                     decoder cross-attenti
 ``model_b``    multi-resolution deformable, strides 8–64   deformable (4 points; 16 an option)
 ``model_c``    early fusion: queries join every block      global, 2 light layers
 =============  ==========================================  ===========================
+
+As in the paper, the proposed models (A, B, C) aggregate ``m = 3`` object queries per object
+(its best factor) and refine their predictions layer by layer; the baseline is YOLOPose without
+either. :data:`BENCHMARK` is the one size (width, depth, image size) every preset is compared at
+on the embedded synthetic benchmark, and the size the reference weights were trained at
+(``build_model(preset, pretrained=True)``); the config defaults are the paper's size (d = 256,
+6 + 6 layers, 480x640).
 """
 
 from __future__ import annotations
@@ -17,15 +24,28 @@ from typing import Any
 
 from .config import PoseHeadConfig
 
-__all__ = ["FAMILY_PRESET", "PRESETS", "PRESET_ORDER", "get_config", "list_presets"]
+__all__ = ["BENCHMARK", "FAMILY_PRESET", "PRESETS", "PRESET_ORDER", "get_config", "list_presets"]
+
+#: The paper's two factors of the proposed models: query aggregation m = 3 and refinement.
+_PROPOSED = dict(aggregation=3, refine=True)
 
 #: preset name → the config fields it sets on top of :class:`PoseHeadConfig`'s defaults.
 PRESETS: dict[str, dict[str, Any]] = {
     "baseline": dict(encoder="global", decoder_cross_attention="global", strides=(16,)),
-    "model_a": dict(encoder="shifted_window", decoder_cross_attention="global", strides=(4,), window_size=7),
-    "model_b": dict(encoder="deformable", decoder_cross_attention="deformable", strides=(8, 16, 32, 64), n_points=4),
-    "model_c": dict(encoder="early_fusion", decoder_cross_attention="global", strides=(16,), window_size=None, decoder_layers=2),
+    "model_a": dict(encoder="shifted_window", decoder_cross_attention="global", strides=(4,), window_size=7, **_PROPOSED),
+    "model_b": dict(encoder="deformable", decoder_cross_attention="deformable", strides=(8, 16, 32, 64), n_points=4,
+                    **_PROPOSED),
+    "model_c": dict(encoder="early_fusion", decoder_cross_attention="global", strides=(16,), window_size=None,
+                    decoder_layers=2, **_PROPOSED),
 }
+
+#: The benchmark configuration shared by every preset on the embedded synthetic benchmark (8
+#: object classes, 96x128 images): small enough to train on one GPU in minutes and to run on a
+#: 2-core CPU, the same for all four so the comparison is fair.
+BENCHMARK: dict[str, Any] = dict(
+    num_classes=8, num_objects=10, d_model=64, n_heads=4, ffn_dim=128, encoder_layers=2, decoder_layers=2,
+    stem_channels=16, dropout=0.0, image_size=(96, 128),
+)
 
 
 #: The presets in the paper's order (baseline, Model-A, -B, -C).

@@ -1,0 +1,124 @@
+"""Reference weights: ``build_model(preset, pretrained=True)`` (timm's ``pretrained=True``).
+
+The weights of each preset at the :data:`~posehead.models.presets.BENCHMARK` configuration live
+in ``posehead/weights/<preset>.pt`` (a float16 ``state_dict``, loaded with
+``weights_only=True``), each beside ``<preset>.json``, its provenance: the exact command, commit,
+device, training steps and minutes, the metrics it reached and the config it was trained at.
+Both are written by ``posehead report --export-weights DIR`` (see the README) and can be
+reproduced by anyone with that command.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from typing import Any
+
+import torch
+from torch import nn
+
+from .config import PoseHeadConfig
+
+__all__ = [
+    "ARCHITECTURE_FREE",
+    "WEIGHTS_DIR",
+    "WEIGHTS_FORMAT",
+    "list_pretrained",
+    "load_pretrained",
+    "pretrained_provenance",
+    "save_pretrained",
+]
+
+#: Where the reference weights ship: the ``posehead/weights`` package folder.
+WEIGHTS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "weights")
+WEIGHTS_FORMAT = "posehead-weights-v1"
+
+#: Config fields that do not change the parameters: a pretrained model may set these.
+ARCHITECTURE_FREE = ("impl",)
+
+
+def _paths(preset: str, weights_dir: str | None = None) -> tuple[str, str]:
+    root = weights_dir or WEIGHTS_DIR
+    return os.path.join(root, f"{preset}.pt"), os.path.join(root, f"{preset}.json")
+
+
+def list_pretrained(weights_dir: str | None = None) -> list[str]:
+    """Presets that have reference weights (both the ``.pt`` and its provenance ``.json``)."""
+    root = weights_dir or WEIGHTS_DIR
+    if not os.path.isdir(root):
+        return []
+    return sorted(n[:-3] for n in os.listdir(root) if n.endswith(".pt") and os.path.isfile(os.path.join(root, n[:-3] + ".json")))
+
+
+def architecture(config: PoseHeadConfig) -> dict[str, Any]:
+    """The config fields that decide the parameters, JSON-ready (tuples as lists)."""
+    fields = dataclasses.asdict(config)
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in fields.items() if k not in ARCHITECTURE_FREE}
+
+
+def pretrained_provenance(preset: str, weights_dir: str | None = None) -> dict[str, Any]:
+    """The provenance record of ``preset``'s reference weights.
+
+    Raises:
+        FileNotFoundError: no reference weights for ``preset`` (the message lists those there are).
+    """
+    pt, meta = _paths(preset, weights_dir)
+    if not (os.path.isfile(pt) and os.path.isfile(meta)):
+        have = ", ".join(list_pretrained(weights_dir)) or "none"
+        raise FileNotFoundError(f"no reference weights for preset {preset!r} in {os.path.dirname(pt)} "
+                                f"(weights there: {have}); train them with 'posehead report --export-weights DIR'")
+    with open(meta) as f:
+        record = json.load(f)
+    if record.get("format") != WEIGHTS_FORMAT or record.get("preset") != preset:
+        raise ValueError(f"{meta}: not the provenance of {preset!r} weights in format {WEIGHTS_FORMAT} "
+                         f"(format {record.get('format')!r}, preset {record.get('preset')!r})")
+    return record
+
+
+def load_pretrained(model: nn.Module, preset: str, weights_dir: str | None = None) -> dict[str, Any]:
+    """Load ``preset``'s reference weights into ``model`` (built at the config they were trained
+    at); returns the provenance record.
+
+    Raises:
+        FileNotFoundError: no weights for ``preset``.
+        ValueError: ``model``'s architecture differs from the one the weights were trained at
+            (the message names every differing field), or the file does not fit the model.
+    """
+    record = pretrained_provenance(preset, weights_dir)
+    trained = record["config"]
+    given = architecture(model.config)
+    diff = {k: (trained.get(k), v) for k, v in given.items() if trained.get(k) != v}
+    if diff:
+        text = ", ".join(f"{k}: weights {a!r}, model {b!r}" for k, (a, b) in sorted(diff.items()))
+        raise ValueError(f"the {preset} reference weights were trained at another configuration ({text}); "
+                         f"build the model with posehead.build_model({preset!r}, pretrained=True)")
+    state = torch.load(_paths(preset, weights_dir)[0], map_location="cpu", weights_only=True)
+    reference = model.state_dict()
+    state = {k: v.to(reference[k].dtype) if k in reference else v for k, v in state.items()}
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as e:
+        first = str(e).splitlines()[0]
+        raise ValueError(f"the {preset} reference weights do not fit this model's code: {first} "
+                         "(the model code changed since they were trained; retrain them)") from None
+    return record
+
+
+def save_pretrained(model: nn.Module, preset: str, provenance: dict[str, Any], weights_dir: str) -> tuple[str, str]:
+    """Write ``model``'s weights (floating tensors as float16) and ``provenance`` as ``preset``'s
+    reference weights in ``weights_dir``. Each file is written to a temporary name first and
+    renamed into place, so an interrupted export never leaves half a file. Returns both paths."""
+    os.makedirs(weights_dir, exist_ok=True)
+    pt, meta = _paths(preset, weights_dir)
+    state = {k: (v.half() if v.is_floating_point() else v).detach().cpu().contiguous()
+             for k, v in model.state_dict().items()}
+    record = {"format": WEIGHTS_FORMAT, "preset": preset, "config": architecture(model.config), **provenance}
+    for path, write in ((pt, lambda f: torch.save(state, f)), (meta, lambda f: f.write(json.dumps(record, indent=1).encode()))):
+        tmp = path + ".tmp"
+        with open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    return pt, meta

@@ -1,0 +1,133 @@
+"""Reference weights (``build_model(preset, pretrained=True)``), side-by-side training and the
+export that writes them, the presets' paper factors, and the benchmark data's fixed test split."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+import posehead
+from posehead.cli import main as posehead_main
+from posehead.data import SynthConfig, generate_dataset
+from posehead.data.png import read_png
+from posehead.models import BENCHMARK, PRESETS, pretrained as pretrained_mod
+
+
+def test_proposed_presets_aggregate_and_refine_the_baseline_does_not():
+    for preset in ("model_a", "model_b", "model_c"):
+        c = posehead.get_config(preset)
+        assert (c.aggregation, c.refine) == (3, True), preset
+    c = posehead.get_config("baseline")
+    assert (c.aggregation, c.refine) == (1, False)
+    # one benchmark configuration, applied on top of every preset alike
+    sizes = {p: posehead.get_config(p, **BENCHMARK) for p in PRESETS}
+    assert len({(c.d_model, c.encoder_layers, c.image_size, c.num_objects) for c in sizes.values()}) == 1
+
+
+@pytest.fixture
+def weights_dir(tmp_path, monkeypatch):
+    monkeypatch.setattr(pretrained_mod, "WEIGHTS_DIR", str(tmp_path / "weights"))
+    return tmp_path / "weights"
+
+
+def _export(preset, weights_dir, **changes):
+    torch.manual_seed(0)
+    model = posehead.build_model(preset, **{**BENCHMARK, **changes})
+    prov = {"command": "test", "training": {"steps": 1, "minutes": 0.0}, "dataset": {"classes": list("abcdefgh")}}
+    pretrained_mod.save_pretrained(model, preset, prov, str(weights_dir))
+    return model
+
+
+def test_pretrained_round_trip_float16(weights_dir):
+    saved = _export("model_b", weights_dir).eval()
+    loaded = posehead.build_model("model_b", pretrained=True).eval()
+    assert loaded.pretrained["preset"] == "model_b" and loaded.pretrained["command"] == "test"
+    state = torch.load(weights_dir / "model_b.pt", weights_only=True)
+    assert all(v.dtype == torch.float16 for v in state.values() if v.is_floating_point())
+    for k, v in saved.state_dict().items():  # every weight within float16 rounding of the original
+        torch.testing.assert_close(loaded.state_dict()[k], v.half().float(), rtol=0, atol=0)
+    images, K = saved.example_inputs(2)
+    with torch.no_grad():
+        a, b = saved(images, K), loaded(images, K)
+    torch.testing.assert_close(b["pred_translation"], a["pred_translation"], rtol=5e-2, atol=5e-2)
+    # an implementation choice leaves the parameters alone, so it is allowed
+    assert posehead.build_model("model_b", pretrained=True, impl="reference").config.impl == "reference"
+
+
+def test_pretrained_errors_say_what_is_wrong(weights_dir):
+    with pytest.raises(FileNotFoundError, match="no reference weights for preset 'model_b'.*weights there: none"):
+        posehead.build_model("model_b", pretrained=True)
+    _export("model_b", weights_dir)
+    with pytest.raises(ValueError, match=r"overrides \['d_model'\] would change the architecture"):
+        posehead.build_model("model_b", pretrained=True, d_model=32)
+    # weights of another configuration under the model_b name: a clear error naming the field
+    _export("model_b", weights_dir, n_points=2)
+    with pytest.raises(ValueError, match="n_points: weights 2, model 4"):
+        posehead.build_model("model_b", pretrained=True)
+    # a provenance file of another preset
+    meta = json.loads((weights_dir / "model_b.json").read_text())
+    (weights_dir / "baseline.json").write_text(json.dumps(meta))
+    (weights_dir / "baseline.pt").write_bytes((weights_dir / "model_b.pt").read_bytes())
+    with pytest.raises(ValueError, match="not the provenance of 'baseline' weights"):
+        posehead.build_model("baseline", pretrained=True)
+
+
+def test_benchmark_test_split_does_not_depend_on_the_training_images(tmp_path):
+    small, big = tmp_path / "small", tmp_path / "big"
+    generate_dataset(small, SynthConfig(train_images=3, test_images=2, size=(24, 32)), workers=1, progress=False)
+    generate_dataset(big, SynthConfig(train_images=6, test_images=2, size=(24, 32)), workers=1, progress=False)
+    for split, ids in (("test", (0, 1)), ("train_synt", (0, 1, 2))):
+        for i in ids:
+            rel = os.path.join(split, "000000", "rgb", f"{i:06d}.png")
+            assert np.array_equal(read_png(str(small / rel)), read_png(str(big / rel))), rel
+    gt = lambda root: json.loads((root / "test" / "000000" / "scene_gt.json").read_text())  # noqa: E731
+    assert gt(small) == gt(big)
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data") / "tiny"
+    generate_dataset(root, SynthConfig(train_images=8, test_images=4, size=(32, 48), seed=3), workers=1,
+                     progress=False)
+    return str(root)
+
+
+#: a tiny benchmark configuration for the tests (BENCHMARK with smaller widths and depths)
+TINY = {**BENCHMARK, "d_model": 32, "n_heads": 2, "ffn_dim": 32, "encoder_layers": 1, "decoder_layers": 1,
+        "num_objects": 4, "stem_channels": 8}
+
+
+def test_side_by_side_training_export_and_pretrained_rows(tiny_data, tmp_path, monkeypatch):
+    out, weights = tmp_path / "report", tmp_path / "weights"
+    sets = [a for k, v in TINY.items() if k != "num_classes" for a in ("--set", f"{k}={json.dumps(v)}")]
+    common = ["--data", tiny_data, "--presets", "baseline,model_c", "--batch-size", "2", "--fps-batch", "2",
+              "--fps-seconds", "0.05", "--threads", "1", "--quiet", "--no-plugins", *sets]
+    assert posehead_main(["report", "--out", str(out), "--steps-per-model", "2", "--train-jobs", "2",
+                          "--export-weights", str(weights), *common]) == 0
+    report = json.loads((out / "report.json").read_text())
+    for m in report["models"]:
+        assert m["status"] == "done" and m["training"]["source"] == "trained" and m["training"]["steps"] == 2
+        assert (out / "checkpoints" / m["key"] / "train.out").is_file()  # each job's own log
+    trained = {m["key"]: m["accuracy"] for m in report["models"]}
+    for preset in ("baseline", "model_c"):
+        meta = json.loads((weights / f"{preset}.json").read_text())
+        assert meta["preset"] == preset and meta["training"]["steps"] == 2
+        assert meta["metrics"]["test"]["auc_add_s"] == trained[preset]["auc_add_s"]
+        assert "--export-weights" in meta["command"] and meta["config"]["d_model"] == 32
+    # the exported weights, read back as reference weights, score what the trained models scored
+    monkeypatch.setattr(pretrained_mod, "WEIGHTS_DIR", str(weights))
+    monkeypatch.setattr(posehead.models.model, "BENCHMARK", TINY)
+    again = tmp_path / "again"
+    assert posehead_main(["report", "--out", str(again), "--pretrained", *common]) == 0
+    rows = json.loads((again / "report.json").read_text())["models"]
+    for m in rows:
+        assert m["training"]["source"] == "pretrained" and m["training"]["steps"] == 2
+        assert m["accuracy"]["auc_add_s"] == pytest.approx(trained[m["key"]]["auc_add_s"], abs=0.02)
+    # exporting needs trained models; --train needs --quick
+    assert posehead_main(["report", "--out", str(tmp_path / "x"), "--pretrained", "--export-weights",
+                          str(weights), *common]) == 2
+    assert posehead_main(["report", "--out", str(tmp_path / "y"), "--train", *common]) == 2
