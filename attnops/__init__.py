@@ -12,8 +12,8 @@ reached through one registry::
 # The packages are bound under private names: `attnops.global_attention` is the function
 # (the package of the same name would otherwise be shadowed half-way through this file).
 from . import deformable as _deformable_pkg
-from . import flops as _flops  # noqa: F401  (registers FLOP formulas FlopCounterMode lacks)
 from . import early_fusion as _early_fusion_pkg
+from . import flops as _flops  # noqa: F401  (registers FLOP formulas FlopCounterMode lacks)
 from . import global_attention as _global_attention_pkg
 from . import shifted_window as _shifted_window_pkg
 from .deformable import *  # noqa: F401,F403

@@ -72,17 +72,13 @@ def check_ndim(name: str, t: object, ndim: int, layout: str) -> torch.Tensor:
     if not isinstance(t, torch.Tensor):
         raise ValueError(f"{name} must be a tensor of shape {layout}, got {type(t).__name__}")
     if t.dim() != ndim:
-        raise ValueError(
-            f"{name} must have {ndim} dims {layout}, got {t.dim()} dims with shape {tuple(t.shape)}"
-        )
+        raise ValueError(f"{name} must have {ndim} dims {layout}, got {t.dim()} dims with shape {tuple(t.shape)}")
     return t
 
 
 def check_floating(name: str, t: torch.Tensor) -> None:
     if not t.is_floating_point():
-        raise ValueError(
-            f"{name} must be a floating-point tensor (float16/bfloat16/float32/float64), got {t.dtype}"
-        )
+        raise ValueError(f"{name} must be a floating-point tensor (float16/bfloat16/float32/float64), got {t.dtype}")
 
 
 def check_same_device(**tensors: torch.Tensor | None) -> None:
@@ -99,9 +95,7 @@ def check_shape(name: str, t: torch.Tensor, expected: Sequence[int | None], layo
     ok = t.dim() == len(expected) and all(e is None or e == s for e, s in zip(expected, t.shape))
     if not ok:
         want = "(" + ", ".join("*" if e is None else str(e) for e in expected) + ")"
-        raise ValueError(
-            f"{name} must have shape {layout} = {want}, got {tuple(t.shape)}"
-        )
+        raise ValueError(f"{name} must have shape {layout} = {want}, got {tuple(t.shape)}")
 
 
 def check_positive_int(name: str, value: object) -> int:

@@ -54,9 +54,13 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("list", help="every operator and implementation, and whether it runs here")
     from . import bench
 
-    bench.add_arguments(sub.add_parser(
-        "bench", help="FLOPs, median time, GFLOP/s and speed-up over the reference of every implementation",
-        description=bench.__doc__.split("\n\n")[0]))
+    bench.add_arguments(
+        sub.add_parser(
+            "bench",
+            help="FLOPs, median time, GFLOP/s and speed-up over the reference of every implementation",
+            description=bench.__doc__.split("\n\n")[0],
+        )
+    )
     args = parser.parse_args(argv)
     if args.command == "bench":
         return bench.main(args)

@@ -19,9 +19,7 @@ __all__ = ["MS_DEFORM_ATTN_MACS_PER_POINT_CHANNEL", "ms_deform_attn_flops", "reg
 MS_DEFORM_ATTN_MACS_PER_POINT_CHANNEL = 5
 
 
-def ms_deform_attn_flops(
-    B: int, Q: int, M: int, L: int, P: int, D: int, backward: bool = False
-) -> int:
+def ms_deform_attn_flops(B: int, Q: int, M: int, L: int, P: int, D: int, backward: bool = False) -> int:
     """FLOPs of multi-scale deformable attention, forward or backward.
 
     Args:
@@ -61,7 +59,9 @@ def _sdpa_cpu_forward_flops(query_shape, key_shape, value_shape, *args, out_shap
     return flop_counter.sdpa_flop_count(query_shape, key_shape, value_shape)
 
 
-def _sdpa_cpu_backward_flops(grad_out_shape, query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
+def _sdpa_cpu_backward_flops(
+    grad_out_shape, query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs
+) -> int:
     return flop_counter.sdpa_backward_flop_count(grad_out_shape, query_shape, key_shape, value_shape)
 
 

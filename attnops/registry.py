@@ -136,17 +136,13 @@ class Implementation:
         if tensors:
             main = tensors[0]
             if main.device.type not in self.devices:
-                reasons.append(
-                    f"device {main.device.type!r} not supported (supports {', '.join(self.devices)})"
-                )
+                reasons.append(f"device {main.device.type!r} not supported (supports {', '.join(self.devices)})")
             if main.dtype not in self.dtypes:
                 reasons.append(
                     f"dtype {_dtype_name(main.dtype)} not supported "
                     f"(supports {', '.join(_dtype_name(d) for d in self.dtypes)})"
                 )
-            if not self.differentiable and torch.is_grad_enabled() and any(
-                t.requires_grad for t in tensors
-            ):
+            if not self.differentiable and torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
                 reasons.append("inputs require grad but this implementation has no backward")
         if self.check is not None and not missing:
             reasons.extend(self.check(inputs))
@@ -331,9 +327,7 @@ class Registry:
                 )
             return chosen
         op = self.get(name)
-        device = next(
-            (v.device.type for v in inputs.values() if isinstance(v, torch.Tensor)), "cpu"
-        )
+        device = next((v.device.type for v in inputs.values() if isinstance(v, torch.Tensor)), "cpu")
         candidates = sorted(
             (i for i in op.implementations.values() if device in i.priority),
             key=lambda i: -i.priority[device],
@@ -374,9 +368,15 @@ def implementation(
     is added to ``registry`` (the process-wide one by default; a plugin passes the registry
     its ``register(registry)`` receives) and the function is returned unchanged.
     """
-    fields: dict[str, Any] = dict(devices=devices, dtypes=dtypes, priority=dict(priority or {}),
-                                  differentiable=differentiable, check=check, available=available,
-                                  description=description)
+    fields: dict[str, Any] = dict(
+        devices=devices,
+        dtypes=dtypes,
+        priority=dict(priority or {}),
+        differentiable=differentiable,
+        check=check,
+        available=available,
+        description=description,
+    )
     if tolerances is not None:
         fields["tolerances"] = tolerances
     target = _BUILTIN if registry is None else registry

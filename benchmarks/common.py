@@ -55,8 +55,9 @@ def pixel_centres(levels: Levels, device: str | torch.device = "cpu") -> torch.T
     return torch.cat(centres)
 
 
-def encoder_inputs(levels: Levels, heads: int, head_dim: int, points: int, batch: int = 1,
-                   locations: str = "encoder", seed: int = 0):
+def encoder_inputs(
+    levels: Levels, heads: int, head_dim: int, points: int, batch: int = 1, locations: str = "encoder", seed: int = 0
+):
     """CPU float32 inputs of a deformable encoder layer whose every pixel is a query.
 
     ``locations="encoder"``: each query samples around its own pixel centre, points a few
@@ -89,8 +90,9 @@ def deformable_calls(value, shapes, starts, loc, weights, impl: str) -> tuple[Ca
     output gradient, on leaf copies of ``value``, ``loc`` and ``weights``.
     """
     leaves = [t.detach().clone().requires_grad_() for t in (value, loc, weights)]
-    grad_out = torch.randn(value.shape[0], loc.shape[1], value.shape[2] * value.shape[3],
-                           generator=torch.Generator().manual_seed(1)).to(value)
+    grad_out = torch.randn(
+        value.shape[0], loc.shape[1], value.shape[2] * value.shape[3], generator=torch.Generator().manual_seed(1)
+    ).to(value)
 
     def forward():
         with torch.no_grad():

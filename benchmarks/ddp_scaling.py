@@ -40,10 +40,33 @@ MULTICAST_OFF = {"NCCL_NVLS_ENABLE": "0", "TORCH_SYMM_MEM_DISABLE_MULTICAST": "1
 
 
 def train_command(nproc: int, out: str, args, batch: int, extra=()) -> list[str]:
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
-           "-m", "posehead", "train", "--preset", args.preset, "--out", out, "--batch-size", str(batch),
-           "--image-size", args.image_size, "--eval-images", str(args.eval_images), "--seed", "0",
-           "--warmup-steps", "10", "--lr", "3e-4", "--quiet"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        f"--nproc_per_node={nproc}",
+        "-m",
+        "posehead",
+        "train",
+        "--preset",
+        args.preset,
+        "--out",
+        out,
+        "--batch-size",
+        str(batch),
+        "--image-size",
+        args.image_size,
+        "--eval-images",
+        str(args.eval_images),
+        "--seed",
+        "0",
+        "--warmup-steps",
+        "10",
+        "--lr",
+        "3e-4",
+        "--quiet",
+    ]
     if args.amp:
         cmd += ["--amp", args.amp]
     if args.device:
@@ -68,8 +91,9 @@ def read_log(out: str) -> list[dict]:
 def run(cmd, log_path: str, timeout: float) -> int:
     with open(log_path, "w") as log:
         print("$ " + " ".join(cmd), file=log, flush=True)
-        return subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=environment(), timeout=timeout,
-                              cwd=ROOT).returncode
+        return subprocess.run(
+            cmd, stdout=log, stderr=subprocess.STDOUT, env=environment(), timeout=timeout, cwd=ROOT
+        ).returncode
 
 
 def fresh_run_dir(args, name: str) -> str:
@@ -105,11 +129,19 @@ def scaling(args, results: dict) -> None:
         out = fresh_run_dir(args, f"scale_{n}")
         t0 = time.time()
         log_path = os.path.join(args.out, f"scale_{n}.log")
-        rc = run(train_command(n, out, args, args.per_gpu_batch, ["--max-steps", str(args.steps)]),
-                 log_path, args.timeout)
+        rc = run(
+            train_command(n, out, args, args.per_gpu_batch, ["--max-steps", str(args.steps)]), log_path, args.timeout
+        )
         ips = images_per_second(read_log(out), args.per_gpu_batch, n, args.warmup_steps)
-        row = {"processes": n, "per_process_batch": args.per_gpu_batch, "steps": args.steps, "rc": rc,
-               "images_per_s": ips, "wall_s": round(time.time() - t0, 1), "backend": backend_line(log_path)}
+        row = {
+            "processes": n,
+            "per_process_batch": args.per_gpu_batch,
+            "steps": args.steps,
+            "rc": rc,
+            "images_per_s": ips,
+            "wall_s": round(time.time() - t0, 1),
+            "backend": backend_line(log_path),
+        }
         results["scaling"].append(row)
         print(f"scaling: {row}", flush=True)
     base = next((r["images_per_s"] for r in results["scaling"] if r["processes"] == 1 and r["images_per_s"]), None)
@@ -121,7 +153,7 @@ def windowed(records: list[dict], window: int) -> list[tuple[int, float, float]]
     """(last step, mean loss, std of loss) per window of consecutive logged steps."""
     out = []
     for i in range(0, len(records) - window + 1, window):
-        chunk = [r["loss"] for r in records[i:i + window]]
+        chunk = [r["loss"] for r in records[i : i + window]]
         out.append((records[i + window - 1]["step"], statistics.fmean(chunk), statistics.pstdev(chunk)))
     return out
 
@@ -130,16 +162,25 @@ def loss_check(args, results: dict) -> None:
     curves = {}
     for n, batch in ((2, args.per_gpu_batch), (1, 2 * args.per_gpu_batch)):
         out = fresh_run_dir(args, f"loss_{n}x{batch}")
-        rc = run(train_command(n, out, args, batch, ["--max-steps", str(args.steps)]),
-                 os.path.join(args.out, f"loss_{n}x{batch}.log"), args.timeout)
+        rc = run(
+            train_command(n, out, args, batch, ["--max-steps", str(args.steps)]),
+            os.path.join(args.out, f"loss_{n}x{batch}.log"),
+            args.timeout,
+        )
         curves[f"{n}x{batch}"] = (rc, read_log(out))
     (rc_a, a), (rc_b, b) = curves.values()
     wa, wb = windowed(a, 3), windowed(b, 3)
     rows = []
     for (step, mean_a, sd_a), (_, mean_b, sd_b) in zip(wa, wb):
         noise = max(sd_a, sd_b, 1e-12)
-        rows.append({"step": step, "loss_2proc": mean_a, "loss_1proc_2x_batch": mean_b,
-                     "diff_over_noise": abs(mean_a - mean_b) / noise})
+        rows.append(
+            {
+                "step": step,
+                "loss_2proc": mean_a,
+                "loss_1proc_2x_batch": mean_b,
+                "diff_over_noise": abs(mean_a - mean_b) / noise,
+            }
+        )
     agree = bool(rows) and all(r["diff_over_noise"] <= 3.0 for r in rows) and rc_a == rc_b == 0
     results["loss_check"] = {"rows": rows, "agree_within_3_noise": agree, "rc": [rc_a, rc_b]}
     print(f"loss check: {'agree' if agree else 'DIFFER'} ({len(rows)} windows)", flush=True)
@@ -162,8 +203,13 @@ def kill_resume(args, results: dict) -> None:
     total = str(args.kill_steps)
     log_path = os.path.join(args.out, "kill_resume_first.log")
     with open(log_path, "w") as log:
-        proc = subprocess.Popen(train_command(n, out, args, args.per_gpu_batch, ["--max-steps", total]),
-                                stdout=log, stderr=subprocess.STDOUT, env=environment(), cwd=ROOT)
+        proc = subprocess.Popen(
+            train_command(n, out, args, args.per_gpu_batch, ["--max-steps", total]),
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=environment(),
+            cwd=ROOT,
+        )
         killed, ckpt_step, deadline = None, None, time.time() + args.timeout
         while proc.poll() is None and time.time() < deadline:
             time.sleep(0.2)
@@ -187,32 +233,51 @@ def kill_resume(args, results: dict) -> None:
         return
     saved = torch.load(ckpt, map_location="cpu", weights_only=False)
     logged_before = max((r["step"] for r in read_log(out)), default=0)
-    rc = run(train_command(n, out, args, args.per_gpu_batch, ["--max-steps", total, "--resume", ckpt]),
-             os.path.join(args.out, "kill_resume_second.log"), args.timeout)
+    rc = run(
+        train_command(n, out, args, args.per_gpu_batch, ["--max-steps", total, "--resume", ckpt]),
+        os.path.join(args.out, "kill_resume_second.log"),
+        args.timeout,
+    )
     final = torch.load(ckpt, map_location="cpu", weights_only=False)
-    res = {"processes": n, "killed_pid": killed, "rc_killed_run": rc_first, "checkpoint_step": saved["step"],
-           "checkpoint_reason": saved.get("reason"), "last_logged_step_before_kill": logged_before,
-           "rc_resumed": rc, "final_step": final["step"], "budget_steps": int(total)}
-    res["ok"] = bool(killed) and rc_first != 0 and rc == 0 and final["step"] == int(total) \
-        and saved["step"] < logged_before
+    res = {
+        "processes": n,
+        "killed_pid": killed,
+        "rc_killed_run": rc_first,
+        "checkpoint_step": saved["step"],
+        "checkpoint_reason": saved.get("reason"),
+        "last_logged_step_before_kill": logged_before,
+        "rc_resumed": rc,
+        "final_step": final["step"],
+        "budget_steps": int(total),
+    }
+    res["ok"] = (
+        bool(killed) and rc_first != 0 and rc == 0 and final["step"] == int(total) and saved["step"] < logged_before
+    )
     results["kill_resume"] = res
     print(f"kill/resume: {res}", flush=True)
 
 
 def table(results: dict) -> str:
-    lines = [f"\nDDP on {results['device']} (torch {results['torch']}), preset {results['preset']}, "
-             f"image {results['image_size']}, amp {results['amp']}", "",
-             "| processes | batch/process | images/s | efficiency | rc | launch |", "|---:|---:|---:|---:|---:|---|"]
+    lines = [
+        f"\nDDP on {results['device']} (torch {results['torch']}), preset {results['preset']}, "
+        f"image {results['image_size']}, amp {results['amp']}",
+        "",
+        "| processes | batch/process | images/s | efficiency | rc | launch |",
+        "|---:|---:|---:|---:|---:|---|",
+    ]
     for r in results["scaling"]:
         ips = f"{r['images_per_s']:.1f}" if r["images_per_s"] else "-"
         eff = f"{r['efficiency']:.2f}" if r.get("efficiency") else "-"
-        lines.append(f"| {r['processes']} | {r['per_process_batch']} | {ips} | {eff} | {r['rc']} | "
-                     f"{r.get('backend') or '-'} |")
+        lines.append(
+            f"| {r['processes']} | {r['per_process_batch']} | {ips} | {eff} | {r['rc']} | {r.get('backend') or '-'} |"
+        )
     if "loss_check" in results:
         lc = results["loss_check"]
         worst = max((r["diff_over_noise"] for r in lc["rows"]), default=float("nan"))
-        lines.append(f"\nloss 2 proc x b vs 1 proc x 2b: {'agree' if lc['agree_within_3_noise'] else 'DIFFER'}, "
-                     f"worst |diff| / noise {worst:.2f} over {len(lc['rows'])} windows")
+        lines.append(
+            f"\nloss 2 proc x b vs 1 proc x 2b: {'agree' if lc['agree_within_3_noise'] else 'DIFFER'}, "
+            f"worst |diff| / noise {worst:.2f} over {len(lc['rows'])} windows"
+        )
     if "kill_resume" in results:
         lines.append(f"\nkill one rank + --resume: {results['kill_resume']}")
     return "\n".join(lines)
@@ -220,7 +285,9 @@ def table(results: dict) -> str:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--gpus", type=positive_int, action="append", help="process counts to measure (repeatable; default 1)")
+    p.add_argument(
+        "--gpus", type=positive_int, action="append", help="process counts to measure (repeatable; default 1)"
+    )
     p.add_argument("--preset", default="model_b", choices=posehead.list_presets())
     p.add_argument("--per-gpu-batch", type=positive_int, default=16)
     p.add_argument("--steps", type=positive_int, default=120)
@@ -241,8 +308,15 @@ def main(argv=None) -> int:
     import torch
 
     dev = torch.cuda.get_device_name() if torch.cuda.is_available() else "CPU (gloo)"
-    results = {"device": dev, "gpus_visible": torch.cuda.device_count(), "torch": torch.__version__,
-               "preset": args.preset, "image_size": args.image_size, "amp": args.amp, "scaling": []}
+    results = {
+        "device": dev,
+        "gpus_visible": torch.cuda.device_count(),
+        "torch": torch.__version__,
+        "preset": args.preset,
+        "image_size": args.image_size,
+        "amp": args.amp,
+        "scaling": [],
+    }
     scaling(args, results)
     if args.loss_check:
         if max(args.gpus) >= 2:

@@ -54,9 +54,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--points", type=positive_int, nargs="+", default=[4, 16])
     parser.add_argument("--rounds", type=positive_int, default=7)
     parser.add_argument("--locations", choices=["encoder", "uniform"], default="encoder")
-    parser.add_argument("--repeat", type=positive_int, default=1,
-                        help="runs of each implementation back to back per round, the first dropped "
-                             "(default 1: strictly alternating, 'cold')")
+    parser.add_argument(
+        "--repeat",
+        type=positive_int,
+        default=1,
+        help="runs of each implementation back to back per round, the first dropped "
+        "(default 1: strictly alternating, 'cold')",
+    )
     parser.add_argument("--profile", action="store_true", help="also print torch.profiler's op table for 'torch'")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -72,8 +76,9 @@ def main(argv: list[str] | None = None) -> None:
         inputs = encoder_inputs(YCBV_LEVELS, heads=8, head_dim=32, points=points, locations=args.locations)
         calls = {impl: deformable_calls(*inputs, impl) for impl in ("reference", "torch")}
         for pass_, label in enumerate(("forward", "forward+backward")):
-            med = interleaved_medians({impl: pair[pass_] for impl, pair in calls.items()}, args.rounds,
-                                      repeat=args.repeat)
+            med = interleaved_medians(
+                {impl: pair[pass_] for impl, pair in calls.items()}, args.rounds, repeat=args.repeat
+            )
             ratio = med["torch"] / med["reference"]
             print(
                 f"{points:>6} {label:<17} {med['reference'] * 1e3:>12.1f} {med['torch'] * 1e3:>9.1f} "

@@ -76,8 +76,10 @@ SWEEP = os.environ.get("BENCH_SWEEP", "1") == "1"
 if DRY_RUN:
     DTYPES = {"fp32": torch.float32}
     YCBV, COCO = [(3, 4), (1, 2)], [(2, 5), (1, 3)]
-    SHAPES = {name: (YCBV if "ycbv" in name else COCO, 1, spec[2] and 3, 2, 4, min(spec[5], 2), spec[6])
-              for name, spec in SHAPES.items()}
+    SHAPES = {
+        name: (YCBV if "ycbv" in name else COCO, 1, spec[2] and 3, 2, 4, min(spec[5], 2), spec[6])
+        for name, spec in SHAPES.items()
+    }
 RESULTS: dict = {"correctness": [], "timings": [], "sweep": [], "errors": []}
 
 
@@ -206,8 +208,7 @@ def check_case(label, levels, B, Q, M, D, P, kind, dtype_name, impls):
         cuda_grads = torch.autograd.grad(cuda_ref, (v64, l64, a64), grad_out.to(F64))
         errs = [rel_err(cuda_ref, ref)] + [rel_err(g, r) for g, r in zip(cuda_grads, ref_grads)]
         RESULTS.setdefault("cuda_fp64_reference_vs_cpu", []).append({"case": label, "errors": errs})
-        log(f"fp64 reference CUDA vs CPU {label}: fwd {errs[0]:.1e} gv {errs[1]:.1e} gl {errs[2]:.1e} "
-            f"ga {errs[3]:.1e}")
+        log(f"fp64 reference CUDA vs CPU {label}: fwd {errs[0]:.1e} gv {errs[1]:.1e} gl {errs[2]:.1e} ga {errs[3]:.1e}")
         del v64, l64, a64, cuda_ref, cuda_grads
     # the location gradient jumps at integer pixel coordinates: samples within 1e-3 px of one
     # may legitimately land on the other side in float32; they are left out (and counted)
@@ -215,8 +216,21 @@ def check_case(label, levels, B, Q, M, D, P, kind, dtype_name, impls):
     for impl in impls:
         if impl == "reference" and dtype_name != "fp32":
             continue  # the reference in half precision is its own (large) error source
-        guarded(f"check {label} {dtype_name} {impl}", check_variant, label, levels, value, loc, attn, grad_out,
-                ref, ref_grads, kink, dtype_name, impl)
+        guarded(
+            f"check {label} {dtype_name} {impl}",
+            check_variant,
+            label,
+            levels,
+            value,
+            loc,
+            attn,
+            grad_out,
+            ref,
+            ref_grads,
+            kink,
+            dtype_name,
+            impl,
+        )
     del value, loc, attn, grad_out, ref, ref_grads, kink
     empty_cache()
 
@@ -328,8 +342,19 @@ def time_variant(shape_name, dtype_name, impl, copy_bw):
 
 # ----------------------------------------------------------------------------- 4. sweep
 # (queries per program, points per chunk, warps)
-FWD_CONFIGS = [(16, 4, 4), (32, 2, 4), (16, 2, 2), (32, 4, 4), (8, 4, 2), (16, 2, 4), (32, 1, 4), (64, 1, 4),
-               (64, 2, 8), (8, 8, 4), (128, 1, 4)]
+FWD_CONFIGS = [
+    (16, 4, 4),
+    (32, 2, 4),
+    (16, 2, 2),
+    (32, 4, 4),
+    (8, 4, 2),
+    (16, 2, 4),
+    (32, 1, 4),
+    (64, 1, 4),
+    (64, 2, 8),
+    (8, 8, 4),
+    (128, 1, 4),
+]
 BWD_CONFIGS = [(8, 4, 4), (4, 4, 4), (16, 4, 4), (8, 2, 4), (4, 4, 2)]
 
 
@@ -351,8 +376,17 @@ def sweep(shape_name, dtype_name, with_backward):
             out = kernels.ms_deform_attn_forward_triton(value, shapes_t, loc, attn, config=cfg)
             ok = rel_err(out, ref_out) < 1e-2
             ms = bench_ms(lambda: kernels.ms_deform_attn_forward_triton(value, shapes_t, loc, attn, config=cfg))
-            RESULTS["sweep"].append(dict(shape=shape_name, dtype=dtype_name, kernel="fwd", config=[bq, bp, nw],
-                                         ms=ms, ok=ok, default=cfg == default_f))
+            RESULTS["sweep"].append(
+                dict(
+                    shape=shape_name,
+                    dtype=dtype_name,
+                    kernel="fwd",
+                    config=[bq, bp, nw],
+                    ms=ms,
+                    ok=ok,
+                    default=cfg == default_f,
+                )
+            )
 
         guarded(f"sweep fwd {shape_name} {dtype_name} {cfg}", one)
     for det in ((False, True) if dtype_name == "fp32" else (False,)) if with_backward else ():
@@ -362,11 +396,22 @@ def sweep(shape_name, dtype_name, with_backward):
             cfg = kernels.KernelConfig(bq, bp, nw)
 
             def one():
-                ms = bench_ms(lambda: kernels.ms_deform_attn_backward_triton(
-                    grad_out, value, shapes_t, loc, attn, deterministic=det, config=cfg))
-                RESULTS["sweep"].append(dict(shape=shape_name, dtype=dtype_name,
-                                             kernel="bwd-det" if det else "bwd-atomic", config=[bq, bp, nw],
-                                             ms=ms, ok=True, default=cfg == default_b))
+                ms = bench_ms(
+                    lambda: kernels.ms_deform_attn_backward_triton(
+                        grad_out, value, shapes_t, loc, attn, deterministic=det, config=cfg
+                    )
+                )
+                RESULTS["sweep"].append(
+                    dict(
+                        shape=shape_name,
+                        dtype=dtype_name,
+                        kernel="bwd-det" if det else "bwd-atomic",
+                        config=[bq, bp, nw],
+                        ms=ms,
+                        ok=True,
+                        default=cfg == default_b,
+                    )
+                )
 
             guarded(f"sweep bwd det={det} {shape_name} {dtype_name} {cfg}", one)
     log(f"sweep {shape_name} {dtype_name} done")
@@ -374,11 +419,15 @@ def sweep(shape_name, dtype_name, with_backward):
 
 # ----------------------------------------------------------------------------- report
 def tables(copy_bw):
-    lines = [f"\n## deformable attention on {device_name()} (torch {torch.__version__}, "
-             f"triton {triton.__version__}); copy bandwidth {copy_bw / 1e9:.0f} GB/s\n"]
+    lines = [
+        f"\n## deformable attention on {device_name()} (torch {torch.__version__}, "
+        f"triton {triton.__version__}); copy bandwidth {copy_bw / 1e9:.0f} GB/s\n"
+    ]
     bad = [r for r in RESULTS["correctness"] if not r["ok"]]
-    lines.append(f"correctness: {len(RESULTS['correctness']) - len(bad)}/{len(RESULTS['correctness'])} variants ok "
-                 f"(rel. norm error vs fp64; tol fp32 1e-5, fp16 2e-3, bf16 1e-2; NaN-poisoned outputs)")
+    lines.append(
+        f"correctness: {len(RESULTS['correctness']) - len(bad)}/{len(RESULTS['correctness'])} variants ok "
+        f"(rel. norm error vs fp64; tol fp32 1e-5, fp16 2e-3, bf16 1e-2; NaN-poisoned outputs)"
+    )
     worst = {}
     for r in RESULTS["correctness"]:
         key = (r["dtype"], r["impl"])
@@ -388,9 +437,13 @@ def tables(copy_bw):
         lines.append(f"  FAIL {r}")
     lines.append(f"bitwise reproducible grad_value (3 runs): {RESULTS.get('bitwise_reproducible_grad_value')}")
     lines.append("")
-    lines.append("(fwd, fwd+bwd: public ms_deform_attn call; x ref: speed-up over the reference; fwd/floor: forward "
-                 "time / DRAM floor, kernel only for triton; kern: launcher only)")
-    lines.append("| shape | dtype | impl | fwd ms | fwd+bwd ms | fwd x ref | f+b x ref | fwd/floor | kern fwd | kern bwd |")
+    lines.append(
+        "(fwd, fwd+bwd: public ms_deform_attn call; x ref: speed-up over the reference; fwd/floor: forward "
+        "time / DRAM floor, kernel only for triton; kern: launcher only)"
+    )
+    lines.append(
+        "| shape | dtype | impl | fwd ms | fwd+bwd ms | fwd x ref | f+b x ref | fwd/floor | kern fwd | kern bwd |"
+    )
     lines.append("|---|---|---|---:|---:|---:|---:|---:|---:|---:|")
     refs = {(r["shape"], r["dtype"]): r for r in RESULTS["timings"] if r["impl"] == "reference"}
     for r in RESULTS["timings"]:
@@ -399,8 +452,10 @@ def tables(copy_bw):
         sb = f"{ref['fwd_bwd_ms'] / r['fwd_bwd_ms']:.1f}" if ref else "-"
         kf = f"{r['kernel_fwd_ms']:.3f}" if "kernel_fwd_ms" in r else ""
         kb = f"{r['kernel_bwd_ms']:.3f}" if "kernel_bwd_ms" in r else ""
-        lines.append(f"| {r['shape']} | {r['dtype']} | {r['impl']} | {r['fwd_ms']:.3f} | {r['fwd_bwd_ms']:.3f} | "
-                     f"{sf} | {sb} | {r['x_floor']:.2f} | {kf} | {kb} |")
+        lines.append(
+            f"| {r['shape']} | {r['dtype']} | {r['impl']} | {r['fwd_ms']:.3f} | {r['fwd_bwd_ms']:.3f} | "
+            f"{sf} | {sb} | {r['x_floor']:.2f} | {kf} | {kb} |"
+        )
     if RESULTS["sweep"]:
         lines.append("\nblocking sweep (ms; config = queries/program, points/chunk, warps; * = default)")
         groups = {}
@@ -408,8 +463,9 @@ def tables(copy_bw):
             groups.setdefault((r["shape"], r["dtype"], r["kernel"]), []).append(r)
         for (shape, dtype, kern), rows in groups.items():
             rows = sorted(rows, key=lambda r: r["ms"])
-            cells = " ".join(f"{tuple(r['config'])}{'*' if r['default'] else ''}={r['ms']:.3f}{'' if r['ok'] else '!'}"
-                             for r in rows)
+            cells = " ".join(
+                f"{tuple(r['config'])}{'*' if r['default'] else ''}={r['ms']:.3f}{'' if r['ok'] else '!'}" for r in rows
+            )
             lines.append(f"- {shape} {dtype} {kern}: {cells}")
     if RESULTS["errors"]:
         lines.append(f"\n{len(RESULTS['errors'])} variant(s) FAILED:")
@@ -424,8 +480,9 @@ def main():
         print("no CUDA device: nothing to do (BENCH_DRY_RUN=1 smoke-tests the script on a CPU)")
         return 1
     torch.manual_seed(0)
-    RESULTS["env"] = dict(device=device_name(), torch=torch.__version__, triton=triton.__version__,
-                          python=platform.python_version())
+    RESULTS["env"] = dict(
+        device=device_name(), torch=torch.__version__, triton=triton.__version__, python=platform.python_version()
+    )
     log(f"{RESULTS['env']}")
     copy_bw = guarded("copy bandwidth", copy_bandwidth) or 3.0e12
     if DRY_RUN:
@@ -459,9 +516,14 @@ def main():
                     continue
                 guarded(f"time {shape_name} {dtype_name} {impl}", time_variant, shape_name, dtype_name, impl, copy_bw)
 
-    sweeps = [("ycbv-enc b8 P4", "fp32", True), ("ycbv-enc b8 P4", "bf16", True),
-              ("ycbv-enc b8 P16", "bf16", False), ("ycbv-enc b8 P16", "fp32", False),
-              ("coco-enc b2 P4", "fp32", False), ("coco-enc b2 P4", "bf16", False)]
+    sweeps = [
+        ("ycbv-enc b8 P4", "fp32", True),
+        ("ycbv-enc b8 P4", "bf16", True),
+        ("ycbv-enc b8 P16", "bf16", False),
+        ("ycbv-enc b8 P16", "fp32", False),
+        ("coco-enc b2 P4", "fp32", False),
+        ("coco-enc b2 P4", "bf16", False),
+    ]
     for shape_name, dtype_name, with_backward in sweeps:
         if dtype_name not in DTYPES or shape_name not in TIMED_SHAPES or not SWEEP:
             continue

@@ -19,8 +19,17 @@ import posehead
 from posehead.measure import count_model_flops
 from posehead.models import PRESET_ORDER
 
-TINY = dict(d_model=64, n_heads=4, ffn_dim=128, encoder_layers=2, decoder_layers=2, num_objects=10,
-            stem_channels=16, dropout=0.0, num_classes=8)
+TINY = dict(
+    d_model=64,
+    n_heads=4,
+    ffn_dim=128,
+    encoder_layers=2,
+    decoder_layers=2,
+    num_objects=10,
+    stem_channels=16,
+    dropout=0.0,
+    num_classes=8,
+)
 IMAGE_SIZE = (96, 128)
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
@@ -53,9 +62,15 @@ def test_model_forward(benchmark, preset, batch, device):
 
     benchmark.group = f"models tiny {IMAGE_SIZE[0]}x{IMAGE_SIZE[1]} {device} batch {batch}"
     benchmark.extra_info.update(
-        preset=preset, batch=batch, device=device, dtype="bfloat16 autocast" if amp else "float32",
-        image_size=list(IMAGE_SIZE), params=sum(p.numel() for p in model.parameters()),
-        flops_per_image=flops["total"], flops_method=flops["method"], threads=torch.get_num_threads(),
+        preset=preset,
+        batch=batch,
+        device=device,
+        dtype="bfloat16 autocast" if amp else "float32",
+        image_size=list(IMAGE_SIZE),
+        params=sum(p.numel() for p in model.parameters()),
+        flops_per_image=flops["total"],
+        flops_method=flops["method"],
+        threads=torch.get_num_threads(),
         attention=model.config.encoder + " enc / " + model.config.decoder_cross_attention + " dec",
     )
     out = benchmark(forward)

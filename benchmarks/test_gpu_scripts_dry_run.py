@@ -17,8 +17,9 @@ ROOT = Path(__file__).resolve().parent.parent
 def dry_run(module: str) -> str:
     """stdout of ``python -m module`` run from the repository root as a dry run."""
     env = dict(os.environ, BENCH_DRY_RUN="1", TRITON_INTERPRET="1", OUT="")
-    proc = subprocess.run([sys.executable, "-m", module], env=env, cwd=ROOT, capture_output=True, text=True,
-                          timeout=600)
+    proc = subprocess.run(
+        [sys.executable, "-m", module], env=env, cwd=ROOT, capture_output=True, text=True, timeout=600
+    )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     return proc.stdout
 

@@ -16,10 +16,11 @@ import os
 import random
 import warnings
 
-import attnops
 import numpy as np
 import torch
 from torch import nn
+
+import attnops
 
 from .models import build_model
 
@@ -50,7 +51,9 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # truncated file, pickle with arbitrary objects, not a torch file
-        raise CheckpointError(f"{path}: cannot load as a weights-only torch checkpoint ({type(e).__name__}: {e})") from None
+        raise CheckpointError(
+            f"{path}: cannot load as a weights-only torch checkpoint ({type(e).__name__}: {e})"
+        ) from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path}: not a posehead checkpoint (no format={CHECKPOINT_FORMAT!r} entry)")
     return ckpt
@@ -78,9 +81,11 @@ def model_code_fingerprint(model: nn.Module) -> str:
 def warn_if_code_changed(ckpt: dict, model: nn.Module, what: str) -> None:
     saved = ckpt.get("model_code")
     if saved and saved != model_code_fingerprint(model):
-        warnings.warn(f"{what}: the model code changed since this checkpoint was written (fingerprint {saved} -> "
-                      f"{model_code_fingerprint(model)}); the same weights may now give different outputs",
-                      stacklevel=3)
+        warnings.warn(
+            f"{what}: the model code changed since this checkpoint was written (fingerprint {saved} -> "
+            f"{model_code_fingerprint(model)}); the same weights may now give different outputs",
+            stacklevel=3,
+        )
 
 
 def build_model_from_checkpoint(ckpt: dict) -> nn.Module:
@@ -110,8 +115,11 @@ def rng_state(device: torch.device) -> dict:
     state = {
         "torch": torch.get_rng_state(),
         "numpy_keys": torch.from_numpy(np_state[1].astype(np.int64)),
-        "numpy_pos": int(np_state[2]), "numpy_has_gauss": int(np_state[3]), "numpy_gauss": float(np_state[4]),
-        "python": torch.tensor(py_internal, dtype=torch.int64), "python_version": int(py_version),
+        "numpy_pos": int(np_state[2]),
+        "numpy_has_gauss": int(np_state[3]),
+        "numpy_gauss": float(np_state[4]),
+        "python": torch.tensor(py_internal, dtype=torch.int64),
+        "python_version": int(py_version),
         "python_gauss": py_gauss,
     }
     if device.type == "cuda":
@@ -122,8 +130,15 @@ def rng_state(device: torch.device) -> dict:
 def set_rng_state(state: dict, device: torch.device) -> None:
     """Restore what :func:`rng_state` recorded."""
     torch.set_rng_state(state["torch"])
-    np.random.set_state(("MT19937", state["numpy_keys"].numpy().astype(np.uint32), state["numpy_pos"],
-                         state["numpy_has_gauss"], state["numpy_gauss"]))
+    np.random.set_state(
+        (
+            "MT19937",
+            state["numpy_keys"].numpy().astype(np.uint32),
+            state["numpy_pos"],
+            state["numpy_has_gauss"],
+            state["numpy_gauss"],
+        )
+    )
     random.setstate((state["python_version"], tuple(state["python"].tolist()), state["python_gauss"]))
     if device.type == "cuda" and "cuda" in state:
         torch.cuda.set_rng_state(state["cuda"], device)

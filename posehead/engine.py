@@ -1,5 +1,5 @@
-"""The loops: ``train`` (AdamW, warm-up + cosine, clipping, AMP, DDP, exact resume) and
-``evaluate_model`` (BOP-style scoring of any ``model(images, K)``).
+"""The training loop: ``train`` (AdamW, warm-up + cosine, clipping, AMP, DDP, exact resume); it
+evaluates with ``posehead.evaluation.evaluate_model`` (BOP-style scoring of any ``model(images, K)``).
 
 One process (``posehead train ...``) or several through torchrun
 (``torchrun --nproc-per-node 2 -m posehead train ...``: NCCL on GPUs, gloo on CPU;
@@ -30,18 +30,25 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
-from torch.utils.data import DataLoader, Subset
+from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from . import metrics
-from .checkpoint import CHECKPOINT_FORMAT, atomic_save, load_checkpoint, model_code_fingerprint, rng_state, set_rng_state, warn_if_code_changed
+from .checkpoint import (
+    CHECKPOINT_FORMAT,
+    atomic_save,
+    load_checkpoint,
+    model_code_fingerprint,
+    rng_state,
+    set_rng_state,
+    warn_if_code_changed,
+)
 from .data import collate, ensure_default_dataset
 from .distributed import init_distributed, synced_seconds
-from .evaluation import EvaluationResult
+from .evaluation import evaluate_model
 from .models import build_model
 from .recipe import EpochSampler, TrainConfig, build_criterion, learning_rate_factor, open_datasets
 
-__all__ = ["TrainResult", "evaluate_model", "train"]
+__all__ = ["TrainResult", "train"]
 
 
 @dataclasses.dataclass
@@ -145,8 +152,10 @@ def train(
         sampler = EpochSampler(len(train_set), dinfo.world, dinfo.rank, seed=config.seed)
         steps_per_epoch = sampler.per_rank // config.batch_size
         if steps_per_epoch == 0:
-            raise ValueError(f"the training split has {len(train_set)} images: fewer than batch size "
-                             f"{config.batch_size} x {dinfo.world} process(es); lower --batch-size")
+            raise ValueError(
+                f"the training split has {len(train_set)} images: fewer than batch size "
+                f"{config.batch_size} x {dinfo.world} process(es); lower --batch-size"
+            )
         total_steps = None
         if config.epochs is not None:
             total_steps = config.epochs * steps_per_epoch
@@ -171,13 +180,17 @@ def train(
         ddp_model = model
         if dinfo.distributed:
             ddp_model = nn.parallel.DistributedDataParallel(
-                model, device_ids=[device.index] if device.type == "cuda" else None)
+                model, device_ids=[device.index] if device.type == "cuda" else None
+            )
 
         if dinfo.main:
             os.makedirs(config.out, exist_ok=True)
         if ckpt is not None and ckpt.get("world_size", 1) != dinfo.world and dinfo.main:
-            print(f"warning: {resume} was written by {ckpt.get('world_size')} process(es), resuming with "
-                  f"{dinfo.world}: the data order of the current epoch changes", file=sys.stderr)
+            print(
+                f"warning: {resume} was written by {ckpt.get('world_size')} process(es), resuming with "
+                f"{dinfo.world}: the data order of the current epoch changes",
+                file=sys.stderr,
+            )
         log_path = os.path.join(config.out, "train_log.jsonl")
         ckpt_path = os.path.join(config.out, "last.pt")
         if dinfo.main:
@@ -204,16 +217,31 @@ def train(
             if not dinfo.main:
                 return None
             state = {
-                "format": CHECKPOINT_FORMAT, "reason": reason,
-                "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                "epoch": epoch, "step_in_epoch": step_in_epoch, "step": step, "elapsed_s": elapsed,
+                "format": CHECKPOINT_FORMAT,
+                "reason": reason,
+                "model": model.state_dict(),
+                "optimizer": optimizer.state_dict(),
+                "epoch": epoch,
+                "step_in_epoch": step_in_epoch,
+                "step": step,
+                "elapsed_s": elapsed,
                 "config": config.to_dict(),
-                "model_config": {"preset": config.preset, "num_classes": len(objects),
-                                 "overrides": dict(config.model_overrides)},
-                "dataset": {"names": list(objects.names), "obj_ids": list(objects.obj_ids),
-                            "symmetric": objects.symmetric.tolist(), "diameters": objects.diameters.tolist(),
-                            "image_size": list(config.image_size) if config.image_size else None},
-                "rng": rngs, "history": history, "world_size": dinfo.world, "model_code": code_fingerprint,
+                "model_config": {
+                    "preset": config.preset,
+                    "num_classes": len(objects),
+                    "overrides": dict(config.model_overrides),
+                },
+                "dataset": {
+                    "names": list(objects.names),
+                    "obj_ids": list(objects.obj_ids),
+                    "symmetric": objects.symmetric.tolist(),
+                    "diameters": objects.diameters.tolist(),
+                    "image_size": list(config.image_size) if config.image_size else None,
+                },
+                "rng": rngs,
+                "history": history,
+                "world_size": dinfo.world,
+                "model_code": code_fingerprint,
                 "torch_version": str(torch.__version__),
             }
             if scaler is not None:
@@ -232,14 +260,25 @@ def train(
             result = {}
             last_eval_step[0] = step
             if dinfo.main and test_set is not None:
-                ev = evaluate_model(model, test_set, objects, device=device, batch_size=config.batch_size,
-                                    amp=config.amp, max_images=config.eval_images, progress=config.progress)
+                ev = evaluate_model(
+                    model,
+                    test_set,
+                    objects,
+                    device=device,
+                    batch_size=config.batch_size,
+                    amp=config.amp,
+                    max_images=config.eval_images,
+                    progress=config.progress,
+                )
                 result = {"epoch": epoch, "step": step, **ev.summary()}
                 history.append(result)
                 log({"eval": result})
                 if config.progress:
-                    print(f"eval after epoch {epoch}: AUC ADD-S {100 * result['auc_add_s']:.1f}, "
-                          f"AUC ADD(-S) {100 * result['auc_add_or_add_s']:.1f}", flush=True)
+                    print(
+                        f"eval after epoch {epoch}: AUC ADD-S {100 * result['auc_add_s']:.1f}, "
+                        f"AUC ADD(-S) {100 * result['auc_add_or_add_s']:.1f}",
+                        flush=True,
+                    )
                 model.train()
             if dinfo.distributed:
                 dist.barrier()
@@ -252,18 +291,30 @@ def train(
             while not budget_spent() and not interrupted:
                 sampler.set_epoch(epoch, step_in_epoch * config.batch_size)
                 loader = DataLoader(
-                    train_set, batch_size=config.batch_size, sampler=sampler, drop_last=True,
-                    num_workers=config.workers, collate_fn=collate, pin_memory=device.type == "cuda",
+                    train_set,
+                    batch_size=config.batch_size,
+                    sampler=sampler,
+                    drop_last=True,
+                    num_workers=config.workers,
+                    collate_fn=collate,
+                    pin_memory=device.type == "cuda",
                     generator=torch.Generator().manual_seed(config.seed * 7919 + epoch),
                     persistent_workers=False,
                 )
-                bar = tqdm(total=steps_per_epoch, initial=step_in_epoch, desc=f"epoch {epoch}",
-                           disable=not (config.progress and dinfo.main), dynamic_ncols=True, leave=False)
+                bar = tqdm(
+                    total=steps_per_epoch,
+                    initial=step_in_epoch,
+                    desc=f"epoch {epoch}",
+                    disable=not (config.progress and dinfo.main),
+                    dynamic_ncols=True,
+                    leave=False,
+                )
                 t_mark = time.perf_counter()  # data loading counts towards --minutes, evaluation does not
                 for images, K, targets in loader:
                     for group in optimizer.param_groups:
-                        group["lr"] = config.lr * learning_rate_factor(step, progress_fraction(), config.warmup_steps,
-                                                                        config.min_lr_ratio)
+                        group["lr"] = config.lr * learning_rate_factor(
+                            step, progress_fraction(), config.warmup_steps, config.min_lr_ratio
+                        )
                     images, K = images.to(device, non_blocking=True), K.to(device, non_blocking=True)
                     targets = _to_device(targets, device)
                     with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
@@ -272,8 +323,9 @@ def train(
                     terms = criterion(outputs, targets)
                     loss = terms["loss"]
                     if not torch.isfinite(loss):
-                        raise FloatingPointError(f"loss is {loss.item()} at step {step} (epoch {epoch}); "
-                                                 "lower --lr or check the data")
+                        raise FloatingPointError(
+                            f"loss is {loss.item()} at step {step} (epoch {epoch}); lower --lr or check the data"
+                        )
                     optimizer.zero_grad(set_to_none=True)
                     if scaler is not None:
                         scaler.scale(loss).backward()
@@ -317,8 +369,11 @@ def train(
                     last_saved = save("interrupted")
                     if dinfo.main:
                         name = signal.Signals(stop.signal).name if stop.signal else "stop request"
-                        print(f"{name}: saved {ckpt_path} at step {step} (epoch {epoch}, "
-                              f"{step_in_epoch}/{steps_per_epoch}); continue with --resume {ckpt_path}", flush=True)
+                        print(
+                            f"{name}: saved {ckpt_path} at step {step} (epoch {epoch}, "
+                            f"{step_in_epoch}/{steps_per_epoch}); continue with --resume {ckpt_path}",
+                            flush=True,
+                        )
                     break
                 if step_in_epoch >= steps_per_epoch:
                     epoch, step_in_epoch = epoch + 1, 0
@@ -341,8 +396,15 @@ def train(
             dist.destroy_process_group()
 
 
-_SHORT = {"loss": "loss", "loss_ce": "ce", "loss_bbox": "box", "loss_giou": "giou", "loss_keypoints": "kp",
-          "loss_rotation": "rot", "loss_translation": "trans"}
+_SHORT = {
+    "loss": "loss",
+    "loss_ce": "ce",
+    "loss_bbox": "box",
+    "loss_giou": "giou",
+    "loss_keypoints": "kp",
+    "loss_rotation": "rot",
+    "loss_translation": "trans",
+}
 
 
 def _float_outputs(outputs):
@@ -357,86 +419,3 @@ def _float_outputs(outputs):
 
 
 # ----------------------------------------------------------------------------- evaluation
-
-
-def _loader(dataset, batch_size: int, workers: int):
-    return DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=workers, collate_fn=collate,
-                      generator=torch.Generator().manual_seed(0))  # leaves the global RNG alone
-
-
-@torch.no_grad()
-def evaluate_model(
-    model: nn.Module,
-    dataset,
-    objects=None,
-    *,
-    device: torch.device | str = "cpu",
-    batch_size: int = 8,
-    amp: str = "auto",
-    max_images: int | None = None,
-    eval_points: int = 1000,
-    score_threshold: float = 0.0,
-    workers: int = 0,
-    progress: bool = True,
-) -> EvaluationResult:
-    """Run ``model`` (``model(images, K)`` → the loss's output dict) on ``dataset`` (a
-    ``BOPDataset``) and score it. ``objects`` defaults to ``dataset.objects``."""
-    objects = objects if objects is not None else dataset.objects
-    device = torch.device(device)
-    amp_dtype = None
-    if device.type == "cuda" and amp != "off":
-        amp_dtype = torch.float16 if amp == "fp16" else torch.bfloat16
-    points = objects.model_points(eval_points)
-    symmetric = objects.symmetric
-    subset = dataset if max_images is None or max_images >= len(dataset) else Subset(dataset, range(max_images))
-    was_training = model.training
-    model.eval()
-    labels, add_s, add_or, predictions = [], [], [], []
-    total_time = 0.0
-    for images, K, targets in tqdm(_loader(subset, batch_size, workers), desc="evaluate", disable=not progress,
-                                   leave=False, dynamic_ncols=True):
-        images, K = images.to(device), K.to(device)
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        t0 = time.perf_counter()
-        with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
-            out = model(images, K)
-        out = {k: out[k].float() for k in ("pred_logits", "pred_rotation", "pred_translation")}
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        per_image = (time.perf_counter() - t0) / len(images)
-        total_time += per_image * len(images)
-        errs = metrics.instance_errors(out, targets, points, symmetric, score_threshold)
-        labels.append(errs["labels"].numpy())
-        add_s.append(errs["add_s"].numpy())
-        add_or.append(errs["add_or_add_s"].numpy())
-        predictions += _top_per_class(out, targets, objects.obj_ids, per_image, score_threshold)
-    if was_training:
-        model.train()
-    labels_np = np.concatenate(labels) if labels else np.zeros(0, np.int64)
-    add_s_np = np.concatenate(add_s) if add_s else np.zeros(0)
-    add_or_np = np.concatenate(add_or) if add_or else np.zeros(0)
-    rows = metrics.per_class_table(labels_np, add_s_np, add_or_np, objects.diameters, objects.names, symmetric)
-    n = len(subset)
-    return EvaluationResult(getattr(dataset, "split", "?"), list(objects.names), symmetric.tolist(), rows, labels_np,
-                            add_s_np, add_or_np, predictions, n, total_time / max(n, 1))
-
-
-def _top_per_class(out: dict, targets: list, obj_ids: list, seconds: float, score_threshold: float) -> list:
-    """For each image: the highest-scoring query of each predicted class (YCB-V: one instance per class)."""
-    probs = out["pred_logits"].softmax(-1)[..., :-1]  # [B, N, C]
-    scores, labels = probs.max(-1)
-    rows = []
-    for b, t in enumerate(targets):
-        sc, lab = scores[b].cpu(), labels[b].cpu()
-        for c in lab.unique().tolist():
-            idx = torch.nonzero(lab == c).squeeze(-1)
-            best = idx[sc[idx].argmax()]
-            if sc[best] < score_threshold:
-                continue
-            rows.append({
-                "scene_id": int(t["scene_id"]), "im_id": int(t["im_id"]), "obj_id": int(obj_ids[c]),
-                "score": float(sc[best]), "R": out["pred_rotation"][b, best].cpu().double().numpy(),
-                "t": out["pred_translation"][b, best].cpu().double().numpy(), "time": seconds,
-            })
-    return rows

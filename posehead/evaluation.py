@@ -8,7 +8,7 @@ For a checkpoint (or the mean-training-pose baseline) on one split, ``write_eval
 - ``OUT/metrics.json``: mean and per-class AUC of ADD-S, AUC of ADD(-S), ADD(-S) < 0.1 d.
 - ``OUT/table.md``: the same as a markdown table (YCB-V style, symmetric objects starred).
 
-The loop that produces an :class:`EvaluationResult` is ``posehead.engine.evaluate_model``;
+The loop that produces an :class:`EvaluationResult` is :func:`evaluate_model`, here too;
 matching and metrics are ``posehead.metrics``'.
 """
 
@@ -18,14 +18,18 @@ import dataclasses
 import json
 import math
 import os
+import time
 
 import numpy as np
 import torch
 from torch import nn
+from torch.utils.data import DataLoader, Subset
+from tqdm import tqdm
 
 from . import metrics
+from .data import collate
 
-__all__ = ["EvaluationResult", "MeanPoseBaseline", "write_evaluation"]
+__all__ = ["EvaluationResult", "MeanPoseBaseline", "evaluate_model", "write_evaluation"]
 
 
 @dataclasses.dataclass
@@ -70,8 +74,10 @@ class EvaluationResult:
 def write_evaluation(result: EvaluationResult, out_dir: str, extra: dict | None = None) -> dict[str, str]:
     """Write predictions.csv (BOP), metrics.json and table.md to ``out_dir``; returns their paths."""
     os.makedirs(out_dir, exist_ok=True)
-    paths = {k: os.path.join(out_dir, n) for k, n in
-             (("csv", "predictions.csv"), ("json", "metrics.json"), ("table", "table.md"))}
+    paths = {
+        k: os.path.join(out_dir, n)
+        for k, n in (("csv", "predictions.csv"), ("json", "metrics.json"), ("table", "table.md"))
+    }
     with open(paths["csv"], "w") as f:
         f.write("scene_id,im_id,obj_id,score,R,t,time\n")
         for p in result.predictions:
@@ -82,8 +88,10 @@ def write_evaluation(result: EvaluationResult, out_dir: str, extra: dict | None 
         json.dump({**(extra or {}), **result.to_json()}, f, indent=1, default=float)
     with open(paths["table"], "w") as f:
         title = (extra or {}).get("title", f"split {result.split}")
-        f.write(f"# {title}\n\n{result.table()}\n\nAUC over 0-10 cm; * = symmetric (ADD-S inside ADD(-S)); "
-                f"{result.summary()['instances']} instances in {result.images} images.\n")
+        f.write(
+            f"# {title}\n\n{result.table()}\n\nAUC over 0-10 cm; * = symmetric (ADD-S inside ADD(-S)); "
+            f"{result.summary()['instances']} instances in {result.images} images.\n"
+        )
     return paths
 
 
@@ -105,15 +113,24 @@ class MeanPoseBaseline(nn.Module):
         C = translation.shape[0]
         logits = torch.full((C, C + 1), -10.0)
         logits[torch.arange(C), torch.arange(C)] = 10.0
-        for name, value in (("logits", logits), ("translation", translation), ("rotation", rotation),
-                            ("boxes", boxes), ("keypoints", keypoints)):
+        for name, value in (
+            ("logits", logits),
+            ("translation", translation),
+            ("rotation", rotation),
+            ("boxes", boxes),
+            ("keypoints", keypoints),
+        ):
             self.register_buffer(name, torch.as_tensor(value, dtype=torch.float32))
 
     @classmethod
-    def fit(cls, dataset, num_classes: int) -> "MeanPoseBaseline":
+    def fit(cls, dataset, num_classes: int) -> MeanPoseBaseline:
         """Statistics of the training annotations (no images are read)."""
-        sums = {"t": torch.zeros(num_classes, 3, dtype=torch.float64), "R": torch.zeros(num_classes, 3, 3, dtype=torch.float64),
-                "box": torch.zeros(num_classes, 4, dtype=torch.float64), "kp": torch.zeros(num_classes, 32, 2, dtype=torch.float64)}
+        sums = {
+            "t": torch.zeros(num_classes, 3, dtype=torch.float64),
+            "R": torch.zeros(num_classes, 3, 3, dtype=torch.float64),
+            "box": torch.zeros(num_classes, 4, dtype=torch.float64),
+            "kp": torch.zeros(num_classes, 32, 2, dtype=torch.float64),
+        }
         count = torch.zeros(num_classes, dtype=torch.float64)
         parts = dataset.datasets if hasattr(dataset, "datasets") else [dataset]
         for part in parts:
@@ -144,5 +161,116 @@ class MeanPoseBaseline(nn.Module):
         def rep(x):
             return x.unsqueeze(0).expand(B, *x.shape).contiguous()
 
-        return {"pred_logits": rep(self.logits), "pred_boxes": rep(self.boxes), "pred_keypoints": rep(self.keypoints),
-                "pred_rotation": rep(self.rotation), "pred_translation": rep(self.translation)}
+        return {
+            "pred_logits": rep(self.logits),
+            "pred_boxes": rep(self.boxes),
+            "pred_keypoints": rep(self.keypoints),
+            "pred_rotation": rep(self.rotation),
+            "pred_translation": rep(self.translation),
+        }
+
+
+def _loader(dataset, batch_size: int, workers: int):
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        shuffle=False,
+        num_workers=workers,
+        collate_fn=collate,
+        generator=torch.Generator().manual_seed(0),
+    )  # leaves the global RNG alone
+
+
+@torch.no_grad()
+def evaluate_model(
+    model: nn.Module,
+    dataset,
+    objects=None,
+    *,
+    device: torch.device | str = "cpu",
+    batch_size: int = 8,
+    amp: str = "auto",
+    max_images: int | None = None,
+    eval_points: int = 1000,
+    score_threshold: float = 0.0,
+    workers: int = 0,
+    progress: bool = True,
+) -> EvaluationResult:
+    """Run ``model`` (``model(images, K)`` → the loss's output dict) on ``dataset`` (a
+    ``BOPDataset``) and score it. ``objects`` defaults to ``dataset.objects``."""
+    objects = objects if objects is not None else dataset.objects
+    device = torch.device(device)
+    amp_dtype = None
+    if device.type == "cuda" and amp != "off":
+        amp_dtype = torch.float16 if amp == "fp16" else torch.bfloat16
+    points = objects.model_points(eval_points)
+    symmetric = objects.symmetric
+    subset = dataset if max_images is None or max_images >= len(dataset) else Subset(dataset, range(max_images))
+    was_training = model.training
+    model.eval()
+    labels, add_s, add_or, predictions = [], [], [], []
+    total_time = 0.0
+    for images, K, targets in tqdm(
+        _loader(subset, batch_size, workers), desc="evaluate", disable=not progress, leave=False, dynamic_ncols=True
+    ):
+        images, K = images.to(device), K.to(device)
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        t0 = time.perf_counter()
+        with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
+            out = model(images, K)
+        out = {k: out[k].float() for k in ("pred_logits", "pred_rotation", "pred_translation")}
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        per_image = (time.perf_counter() - t0) / len(images)
+        total_time += per_image * len(images)
+        errs = metrics.instance_errors(out, targets, points, symmetric, score_threshold)
+        labels.append(errs["labels"].numpy())
+        add_s.append(errs["add_s"].numpy())
+        add_or.append(errs["add_or_add_s"].numpy())
+        predictions += _top_per_class(out, targets, objects.obj_ids, per_image, score_threshold)
+    if was_training:
+        model.train()
+    labels_np = np.concatenate(labels) if labels else np.zeros(0, np.int64)
+    add_s_np = np.concatenate(add_s) if add_s else np.zeros(0)
+    add_or_np = np.concatenate(add_or) if add_or else np.zeros(0)
+    rows = metrics.per_class_table(labels_np, add_s_np, add_or_np, objects.diameters, objects.names, symmetric)
+    n = len(subset)
+    return EvaluationResult(
+        getattr(dataset, "split", "?"),
+        list(objects.names),
+        symmetric.tolist(),
+        rows,
+        labels_np,
+        add_s_np,
+        add_or_np,
+        predictions,
+        n,
+        total_time / max(n, 1),
+    )
+
+
+def _top_per_class(out: dict, targets: list, obj_ids: list, seconds: float, score_threshold: float) -> list:
+    """For each image: the highest-scoring query of each predicted class (YCB-V: one instance per class)."""
+    probs = out["pred_logits"].softmax(-1)[..., :-1]  # [B, N, C]
+    scores, labels = probs.max(-1)
+    rows = []
+    for b, t in enumerate(targets):
+        sc, lab = scores[b].cpu(), labels[b].cpu()
+        for c in lab.unique().tolist():
+            idx = torch.nonzero(lab == c).squeeze(-1)
+            best = idx[sc[idx].argmax()]
+            if sc[best] < score_threshold:
+                continue
+            rows.append(
+                {
+                    "scene_id": int(t["scene_id"]),
+                    "im_id": int(t["im_id"]),
+                    "obj_id": int(obj_ids[c]),
+                    "score": float(sc[best]),
+                    "R": out["pred_rotation"][b, best].cpu().double().numpy(),
+                    "t": out["pred_translation"][b, best].cpu().double().numpy(),
+                    "time": seconds,
+                }
+            )
+    return rows

@@ -111,7 +111,9 @@ class HungarianPoseLoss(nn.Module):
             )
         symmetric = torch.as_tensor(symmetric, dtype=torch.bool)
         if tuple(symmetric.shape) != (num_classes,):
-            raise ValueError(f"symmetric must have shape (num_classes,) = ({num_classes},), got {tuple(symmetric.shape)}")
+            raise ValueError(
+                f"symmetric must have shape (num_classes,) = ({num_classes},), got {tuple(symmetric.shape)}"
+            )
         unknown = [g for g in losses if g not in LOSS_GROUPS]
         if unknown:
             raise ValueError(f"unknown loss groups {unknown}; valid: {list(LOSS_GROUPS)}")
@@ -132,9 +134,7 @@ class HungarianPoseLoss(nn.Module):
         self.register_buffer("empty_weight", empty_weight, persistent=False)
         self.register_buffer("model_points", model_points, persistent=False)
         self.register_buffer("symmetric", symmetric, persistent=False)
-        self.register_buffer(
-            "edge_index", torch.tensor(EDGE_KEYPOINT_INDICES, dtype=torch.long), persistent=False
-        )
+        self.register_buffer("edge_index", torch.tensor(EDGE_KEYPOINT_INDICES, dtype=torch.long), persistent=False)
 
     @property
     def target_keys(self) -> tuple[str, ...]:
@@ -150,9 +150,7 @@ class HungarianPoseLoss(nn.Module):
         return {t: all_weights[t] for g in self.losses for t in LOSS_GROUPS[g][1]}
 
     # ------------------------------------------------------------------ forward
-    def forward(
-        self, outputs: Mapping[str, object], targets: Sequence[Mapping[str, Tensor]]
-    ) -> dict[str, Tensor]:
+    def forward(self, outputs: Mapping[str, object], targets: Sequence[Mapping[str, Tensor]]) -> dict[str, Tensor]:
         """Compute every loss term.
 
         Args:
@@ -169,9 +167,7 @@ class HungarianPoseLoss(nn.Module):
         """
         B, _, C1 = check_detection_outputs(outputs)  # type: ignore[arg-type]
         if C1 != self.num_classes + 1:
-            raise ValueError(
-                f"pred_logits must have num_classes + 1 = {self.num_classes + 1} channels, got {C1}"
-            )
+            raise ValueError(f"pred_logits must have num_classes + 1 = {self.num_classes + 1} channels, got {C1}")
         check_targets(targets, B, self.target_keys)
         num_boxes = self._num_boxes(targets, outputs["pred_logits"].device)  # type: ignore[union-attr]
 

@@ -16,20 +16,25 @@ import os
 import subprocess
 from typing import Any
 
-import attnops
 import torch
+from torch import nn
+
+import attnops
 from attnops.bench import SHAPES, flop_counter, make_case
 from attnops.flops import ms_deform_attn_flops
 from attnops.timing import measure
-from torch import nn
 
 __all__ = ["attention_label", "auto_choices", "count_model_flops", "families_in_config", "git_commit", "measure_fps"]
 
 
 def attention_label(config) -> str:
     """``"deformable (enc + dec)"``-style description of a model's operators."""
-    names = {"global": "global", "shifted_window": "shifted window", "deformable": "deformable",
-             "early_fusion": "early fusion"}
+    names = {
+        "global": "global",
+        "shifted_window": "shifted window",
+        "deformable": "deformable",
+        "early_fusion": "early fusion",
+    }
     enc, dec = names[config.encoder], names[config.decoder_cross_attention]
     text = f"{enc} (enc + dec)" if enc == dec else f"{enc} (enc) + {dec} (dec)"
     if config.encoder == "early_fusion":
@@ -68,11 +73,17 @@ def count_model_flops(model: nn.Module, images: torch.Tensor, K: torch.Tensor) -
     def on_deformable(module, args, kwargs, output):
         query = args[0] if args else kwargs["query"]
         B, Q = query.shape[:2]
-        formula.append(ms_deform_attn_flops(B=B, Q=Q, M=module.n_heads, L=module.n_levels, P=module.n_points,
-                                            D=module.d_model // module.n_heads))
+        formula.append(
+            ms_deform_attn_flops(
+                B=B, Q=Q, M=module.n_heads, L=module.n_levels, P=module.n_points, D=module.d_model // module.n_heads
+            )
+        )
 
-    hooks = [m.register_forward_hook(on_deformable, with_kwargs=True)
-             for m in model.modules() if isinstance(m, attnops.MSDeformAttn)]
+    hooks = [
+        m.register_forward_hook(on_deformable, with_kwargs=True)
+        for m in model.modules()
+        if isinstance(m, attnops.MSDeformAttn)
+    ]
     # FlopCounterMode's module tracker fails on views of parameters taken under no_grad
     # (they require grad but have no grad_fn): freeze the parameters while counting.
     requires = [p.requires_grad for p in model.parameters()]
@@ -98,8 +109,14 @@ def count_model_flops(model: nn.Module, images: torch.Tensor, K: torch.Tensor) -
         total += added
         by_op["ms_deform_attn (attnops.flops formula)"] = added
     method = "FlopCounterMode" + (" + attnops.flops formula for ms_deform_attn" if added else "")
-    return {"total": total, "by_op": by_op, "deformable_formula": added, "method": method,
-            "batch": int(images.shape[0]), "image_size": list(images.shape[-2:])}
+    return {
+        "total": total,
+        "by_op": by_op,
+        "deformable_formula": added,
+        "method": method,
+        "batch": int(images.shape[0]),
+        "image_size": list(images.shape[-2:]),
+    }
 
 
 def measure_fps(
@@ -126,9 +143,16 @@ def measure_fps(
 
     t = measure(run, dev, warmup=2, min_runs=5, max_seconds=max_seconds, memory=True)
     B = int(images.shape[0])
-    return {"fps": B / t.median_s, "batch": B, "device": dev.type, "dtype": dtype,
-            "autocast": amp is not None, "threads": torch.get_num_threads(),
-            "image_size": list(images.shape[-2:]), **t.to_dict()}
+    return {
+        "fps": B / t.median_s,
+        "batch": B,
+        "device": dev.type,
+        "dtype": dtype,
+        "autocast": amp is not None,
+        "threads": torch.get_num_threads(),
+        "image_size": list(images.shape[-2:]),
+        **t.to_dict(),
+    }
 
 
 def git_commit() -> str | None:
@@ -136,10 +160,16 @@ def git_commit() -> str | None:
     (a copied tree) ``$POSEHEAD_COMMIT`` if set, else None."""
     try:
         here = os.path.dirname(os.path.abspath(__file__))
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True,
-                             timeout=5)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
-                               capture_output=True, text=True, timeout=5)
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5
+        )
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=here,
+            capture_output=True,
+            text=True,
+            timeout=5,
+        )
         if out.returncode == 0:
             return out.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
     except (OSError, subprocess.SubprocessError):

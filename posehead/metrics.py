@@ -49,7 +49,12 @@ def _flatten_pose_inputs(
     R_gt: Tensor, t_gt: Tensor, R_pred: Tensor, t_pred: Tensor, points: Tensor
 ) -> tuple[tuple[int, ...], Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Check shapes, broadcast to the leading dims ``...`` and flatten them to ``M``."""
-    for name, t, tail in (("R_gt", R_gt, (3, 3)), ("R_pred", R_pred, (3, 3)), ("t_gt", t_gt, (3,)), ("t_pred", t_pred, (3,))):
+    for name, t, tail in (
+        ("R_gt", R_gt, (3, 3)),
+        ("R_pred", R_pred, (3, 3)),
+        ("t_gt", t_gt, (3,)),
+        ("t_pred", t_pred, (3,)),
+    ):
         if not isinstance(t, Tensor) or tuple(t.shape[t.dim() - len(tail) :]) != tail or t.dim() < len(tail):
             layout = "(..., 3, 3)" if len(tail) == 2 else "(..., 3)"
             shape = tuple(t.shape) if isinstance(t, Tensor) else type(t).__name__
@@ -58,7 +63,9 @@ def _flatten_pose_inputs(
         shape = tuple(points.shape) if isinstance(points, Tensor) else type(points).__name__
         raise ValueError(f"points must have shape (P, 3) or (..., P, 3), got {shape}")
     try:
-        lead = torch.broadcast_shapes(R_gt.shape[:-2], R_pred.shape[:-2], t_gt.shape[:-1], t_pred.shape[:-1], points.shape[:-2])
+        lead = torch.broadcast_shapes(
+            R_gt.shape[:-2], R_pred.shape[:-2], t_gt.shape[:-1], t_pred.shape[:-1], points.shape[:-2]
+        )
     except RuntimeError as exc:
         raise ValueError(
             "leading dims do not broadcast: "

@@ -27,8 +27,9 @@ def _finite(v) -> bool:
     return v is not None and isinstance(v, (int, float)) and math.isfinite(v)
 
 
-def plot_accuracy_vs_fps(models: Sequence[dict], path: str, fps_of: Callable[[dict], dict | None],
-                         floor: dict | None = None) -> str:
+def plot_accuracy_vs_fps(
+    models: Sequence[dict], path: str, fps_of: Callable[[dict], dict | None], floor: dict | None = None
+) -> str:
     """Scatter of AUC ADD(-S) (filled) and AUC ADD-S (hollow) against fps, one label per model;
     ``floor`` (the mean-pose predictor's accuracy) as dashed lines."""
     fig = _figure(6.4, 4.4)
@@ -36,23 +37,38 @@ def plot_accuracy_vs_fps(models: Sequence[dict], path: str, fps_of: Callable[[di
     if floor:
         for key, style in (("auc_add_or_add_s", "--"), ("auc_add_s", ":")):
             if _finite(floor.get(key)):
-                ax.axhline(100 * floor[key], color="grey", linestyle=style, linewidth=1,
-                           label=f"mean-pose floor ({'ADD(-S)' if key == 'auc_add_or_add_s' else 'ADD-S'})")
+                ax.axhline(
+                    100 * floor[key],
+                    color="grey",
+                    linestyle=style,
+                    linewidth=1,
+                    label=f"mean-pose floor ({'ADD(-S)' if key == 'auc_add_or_add_s' else 'ADD-S'})",
+                )
     label = None
     for i, m in enumerate(models):
         f = fps_of(m)
         acc = m.get("accuracy") or {}
         if f is None or not _finite(f.get("fps")):
             continue
-        label = f"fps ({f['device']}, {f['dtype']}, batch {f['batch']}, {f['threads']} threads)" \
-            if f["device"] == "cpu" else f"fps ({f['device']}, {f['dtype']}, batch {f['batch']})"
+        label = (
+            f"fps ({f['device']}, {f['dtype']}, batch {f['batch']}, {f['threads']} threads)"
+            if f["device"] == "cpu"
+            else f"fps ({f['device']}, {f['dtype']}, batch {f['batch']})"
+        )
         color = f"C{i % 10}"
         x = f["fps"]
         for key, filled in (("auc_add_or_add_s", True), ("auc_add_s", False)):
             y = acc.get(key)
             if _finite(y):
-                ax.scatter([x], [100 * y], s=60, color=color if filled else "none", edgecolors=color,
-                           label=m["key"] if filled else None, zorder=3)
+                ax.scatter(
+                    [x],
+                    [100 * y],
+                    s=60,
+                    color=color if filled else "none",
+                    edgecolors=color,
+                    label=m["key"] if filled else None,
+                    zorder=3,
+                )
         y = acc.get("auc_add_or_add_s")
         if _finite(y):
             ax.annotate(m["key"], (x, 100 * y), textcoords="offset points", xytext=(6, 4), fontsize=8)
@@ -75,10 +91,12 @@ def plot_cost(models: Sequence[dict], path: str) -> str:
     params = [m["params"] / 1e6 for m in models]
     colors = [f"C{i % 10}" for i in range(len(models))]
     size = models[0]["flops"].get("image_size") if models else None
-    for j, (values, title) in enumerate((
-        (flops, f"GFLOPs, one {size[0]}x{size[1]} image" if size else "GFLOPs"),
-        (params, "parameters (millions)"),
-    )):
+    for j, (values, title) in enumerate(
+        (
+            (flops, f"GFLOPs, one {size[0]}x{size[1]} image" if size else "GFLOPs"),
+            (params, "parameters (millions)"),
+        )
+    ):
         ax = fig.add_subplot(1, 2, j + 1)
         bars = ax.bar(range(len(keys)), values, color=colors)
         ax.set_xticks(range(len(keys)))
@@ -86,8 +104,9 @@ def plot_cost(models: Sequence[dict], path: str) -> str:
         ax.set_title(title, fontsize=10)
         ax.grid(True, axis="y", alpha=0.3)
         for b, v in zip(bars, values):
-            ax.annotate(f"{v:.3g}", (b.get_x() + b.get_width() / 2, b.get_height()), ha="center", va="bottom",
-                        fontsize=7)
+            ax.annotate(
+                f"{v:.3g}", (b.get_x() + b.get_width() / 2, b.get_height()), ha="center", va="bottom", fontsize=7
+            )
     fig.tight_layout()
     fig.savefig(path)
     return path
@@ -114,8 +133,9 @@ def plot_training_curves(logs: dict[str, list[dict]], path: str) -> str:
     return path
 
 
-def write_plots(models: Sequence[dict], out: str, fps_of: Callable[[dict], dict | None],
-                floor: dict | None = None) -> dict[str, str]:
+def write_plots(
+    models: Sequence[dict], out: str, fps_of: Callable[[dict], dict | None], floor: dict | None = None
+) -> dict[str, str]:
     """The plots into ``out``; returns ``{"accuracy_vs_fps": path, "flops_params": path}`` and, when
     a model was trained here (its ``training.checkpoint`` folder holds a log), ``"training_curves"``."""
     paths = {

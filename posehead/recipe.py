@@ -92,7 +92,7 @@ class TrainConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "TrainConfig":
+    def from_dict(cls, d: dict) -> TrainConfig:
         known = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: v for k, v in d.items() if k in known})
 
@@ -109,8 +109,10 @@ def open_datasets(config: TrainConfig):
     if splits == "auto":
         found = [s for s in ("train_synt", "train_pbr", "train_real", "train") if os.path.isdir(os.path.join(root, s))]
         if not found:
-            raise FileNotFoundError(f"{root}: no training split found (looked for train_synt, train_pbr, train_real, "
-                                    "train); name one with --train-split")
+            raise FileNotFoundError(
+                f"{root}: no training split found (looked for train_synt, train_pbr, train_real, "
+                "train); name one with --train-split"
+            )
         splits = found[0]
     kw = dict(image_size=config.image_size, min_visib_fract=config.min_visib_fract)
     parts = [BOPDataset(root, s, skip_empty=True, **kw) for s in splits.split(",")]
@@ -145,7 +147,7 @@ class EpochSampler(Sampler[int]):
             order = list(range(self.size))
         total = self.per_rank * self.num_replicas
         order = (order * math.ceil(total / max(self.size, 1)))[:total]
-        return iter(order[self.rank:total:self.num_replicas][self.start:])
+        return iter(order[self.rank : total : self.num_replicas][self.start :])
 
     def __len__(self) -> int:
         return self.per_rank - self.start
@@ -157,8 +159,9 @@ class EpochSampler(Sampler[int]):
 MATCHER_COSTS = ("class", "bbox", "giou")
 
 
-def build_criterion(objects, loss_points: int = 500, weights: dict | None = None,
-                    matcher_costs: dict | None = None) -> nn.Module:
+def build_criterion(
+    objects, loss_points: int = 500, weights: dict | None = None, matcher_costs: dict | None = None
+) -> nn.Module:
     """The Hungarian pose loss for the dataset's classes (model points sampled from the meshes).
 
     ``weights`` overrides ``posehead.losses.LossWeights`` fields (e.g. ``{"ce": 2.0}``);
@@ -170,11 +173,18 @@ def build_criterion(objects, loss_points: int = 500, weights: dict | None = None
     matcher = None
     if costs:
         defaults = HungarianMatcher()
-        matcher = HungarianMatcher(float(costs.get("class", defaults.cost_class)),
-                                   float(costs.get("bbox", defaults.cost_bbox)),
-                                   float(costs.get("giou", defaults.cost_giou)))
-    return HungarianPoseLoss(len(objects), objects.model_points(loss_points), objects.symmetric,
-                             matcher=matcher, weights=dict(weights) if weights else None)
+        matcher = HungarianMatcher(
+            float(costs.get("class", defaults.cost_class)),
+            float(costs.get("bbox", defaults.cost_bbox)),
+            float(costs.get("giou", defaults.cost_giou)),
+        )
+    return HungarianPoseLoss(
+        len(objects),
+        objects.model_points(loss_points),
+        objects.symmetric,
+        matcher=matcher,
+        weights=dict(weights) if weights else None,
+    )
 
 
 def learning_rate_factor(step: int, progress: float, warmup_steps: int, min_lr_ratio: float) -> float:

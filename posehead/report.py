@@ -10,7 +10,7 @@ of a built-in family found in the ``attnops.operators`` plugin group — the rep
   recorded) and, when present, on CUDA (bf16 autocast by default);
 * **accuracy** after training with a stated budget (``posehead.engine.train``) or from a given
   checkpoint: AUC of ADD-S, AUC of ADD(-S) (0–10 cm) and ADD(-S) < 0.1·diameter
-  (``posehead.engine.evaluate_model``), on the embedded synthetic benchmark or a BOP dataset
+  (``posehead.evaluation.evaluate_model``), on the embedded synthetic benchmark or a BOP dataset
   (``--data``).
 
 It writes ``report.md`` (the paper's table: model | attention | AUC ADD-S | AUC ADD(-S) |
@@ -39,24 +39,21 @@ import math
 import os
 import sys
 import time
-from collections.abc import Sequence
 from typing import Any
 
 import torch
-from attnops.timing import environment
 from torch import nn
 
-from .checkpoint import build_model_from_checkpoint, load_checkpoint
+from attnops.timing import environment
+
 from .data import DEFAULT_CONFIG, BOPDataset, SynthConfig, collate, ensure_default_dataset
-from .engine import evaluate_model, train
-from .evaluation import MeanPoseBaseline
+from .evaluation import MeanPoseBaseline, evaluate_model
 from .measure import attention_label, auto_choices, count_model_flops, git_commit, measure_fps
-from .models import build_model, save_pretrained
 from .recipe import TrainConfig, open_datasets
 from .report_format import pct_text, write_report
 from .report_settings import ReportSettings, jsonable
 from .report_specs import ModelSpec, model_specs, plugin_implementations
-from .train_jobs import TrainJob, run_train_jobs
+from .report_training import build_or_train, checkpoint_dir, export_weights, train_side_by_side
 
 __all__ = ["REPORT_FORMAT", "ModelSpec", "model_specs", "plugin_implementations", "run_report"]
 
@@ -72,93 +69,9 @@ def _train_device(setting: str) -> torch.device:
     return torch.device(setting)
 
 
-def _checkpoint_record(path: str, source: str = "checkpoint") -> tuple[nn.Module, dict]:
-    ckpt = load_checkpoint(path)
-    record = {"source": source, "checkpoint": path, "steps": int(ckpt["step"]),
-              "epochs": int(ckpt["epoch"]), "minutes": float(ckpt["elapsed_s"]) / 60.0,
-              "preset": ckpt["model_config"]["preset"], "overrides": ckpt["model_config"]["overrides"],
-              "trained_on": ckpt.get("dataset", {}).get("names"),
-              "final_loss": _last_loss(os.path.join(os.path.dirname(path), "train_log.jsonl"))}
-    return build_model_from_checkpoint(ckpt), record
-
-
-def _pretrained_model(spec: ModelSpec, objects) -> tuple[nn.Module, dict]:
-    model = build_model(spec.preset, pretrained=True, **spec.overrides)
-    prov = model.pretrained
-    if list(prov.get("dataset", {}).get("classes", [])) != list(objects.names):
-        raise ValueError(f"the {spec.preset} reference weights were trained on the classes "
-                         f"{prov.get('dataset', {}).get('classes')}, this dataset has {list(objects.names)}; "
-                         "evaluate them on the embedded synthetic benchmark, or train (--train)")
-    record = {"source": "pretrained", "weights": f"posehead/weights/{spec.preset}.pt",
-              "steps": prov["training"]["steps"], "epochs": prov["training"].get("epochs"),
-              "minutes": prov["training"]["minutes"], "preset": spec.preset, "trained_on": prov.get("device"),
-              "final_loss": prov["training"].get("final_loss"), "command": prov.get("command")}
-    return model, record
-
-
-def _checkpoint_dir(s: ReportSettings, key: str) -> str:
-    out = os.path.join(s.out, "checkpoints", _safe(key))
-    os.makedirs(out, exist_ok=True)
-    ignore = os.path.join(s.out, "checkpoints", ".gitignore")
-    if not os.path.exists(ignore):  # checkpoints are large and reproducible: keep them out of git
-        with open(ignore, "w") as f:
-            f.write("*\n")
-    return out
-
-
-def _build_or_train(spec: ModelSpec, s: ReportSettings, root: str, previous: dict | None, objects):
-    """(model on CPU, training record, interrupted?)."""
-    if spec.pretrained:
-        return (*_pretrained_model(spec, objects), False)
-    if spec.checkpoint:
-        trained_here = spec.checkpoint.startswith(os.path.join(s.out, "checkpoints", ""))
-        return (*_checkpoint_record(spec.checkpoint, "trained" if trained_here else "checkpoint"), False)
-    out = _checkpoint_dir(s, spec.key)
-    config = TrainConfig(
-        out=out, data=root, preset=spec.preset, model_overrides={**s.model_overrides, **spec.overrides},
-        train_split=s.train_split, test_split="",  # evaluated by the report, not during training
-        image_size=s.image_size, minutes=s.minutes_per_model, max_steps=s.steps_per_model,
-        batch_size=s.batch_size, lr=s.lr, warmup_steps=s.warmup_steps, device=s.device, seed=s.seed,
-        workers=s.workers, progress=s.progress, log_every=10,
-    )
-    resume = None
-    ckpt_path = os.path.join(out, "last.pt")
-    if s.resume and previous is not None and previous.get("status") == "interrupted" and os.path.isfile(ckpt_path):
-        resume = ckpt_path
-    last: dict = {}
-
-    def on_step(step: int, values: dict) -> None:
-        last.update(values)
-
-    result = train(config, resume=resume, on_step=on_step)
-    record = {"source": "trained", "checkpoint": result.checkpoint, "steps": result.step, "epochs": result.epoch,
-              "minutes": result.elapsed_s / 60.0, "resumed_from": resume,
-              "budget": {"minutes": s.minutes_per_model, "max_steps": s.steps_per_model},
-              "final_loss": last.get("loss", _last_loss(os.path.join(out, "train_log.jsonl"))),
-              "final_loss_terms": {k: v for k, v in last.items() if k.startswith("loss")}}
-    return result.model.cpu(), record, result.interrupted
-
-
-def _last_loss(log_path: str) -> float | None:
-    last = None
-    try:
-        with open(log_path) as f:
-            for line in f:
-                rec = json.loads(line)
-                if "loss" in rec:
-                    last = rec["loss"]
-    except (OSError, ValueError):
-        return None
-    return last
-
-
 def _train_split_name(train_set) -> str:
     parts = getattr(train_set, "datasets", [train_set])
     return ",".join(str(getattr(p, "split", "?")) for p in parts)
-
-
-def _safe(key: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_." else "_" for c in key)
 
 
 def _example_batch(dataset, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -169,13 +82,18 @@ def _example_batch(dataset, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
 def _evaluate(model: nn.Module, test_set, objects, s: ReportSettings) -> dict[str, Any]:
     device = _train_device(s.device)
     model.to(device)
-    result = evaluate_model(model, test_set, objects, device=device, batch_size=s.batch_size,
-                            max_images=s.eval_images, progress=s.progress)
+    result = evaluate_model(
+        model, test_set, objects, device=device, batch_size=s.batch_size, max_images=s.eval_images, progress=s.progress
+    )
     model.cpu()
     summary = result.summary()
-    return {**{k: _finite_or_none(v) for k, v in summary.items()}, "split": result.split,
-            "device": device.type, "seconds_per_image": result.seconds_per_image,
-            "per_class": [dataclasses.asdict(r) for r in result.rows]}
+    return {
+        **{k: _finite_or_none(v) for k, v in summary.items()},
+        "split": result.split,
+        "device": device.type,
+        "seconds_per_image": result.seconds_per_image,
+        "per_class": [dataclasses.asdict(r) for r in result.rows],
+    }
 
 
 def _finite_or_none(v: Any) -> Any:
@@ -195,8 +113,10 @@ def _measure_model(model: nn.Module, s: ReportSettings, test_set) -> dict[str, A
     }
     model.cpu()
     entry["flops"] = count_model_flops(model, images1, K1)
-    fps = [measure_fps(model, images1, K1, "cpu", "float32", s.fps_seconds),
-           measure_fps(model, imagesB, KB, "cpu", "float32", s.fps_seconds)]
+    fps = [
+        measure_fps(model, images1, K1, "cpu", "float32", s.fps_seconds),
+        measure_fps(model, imagesB, KB, "cpu", "float32", s.fps_seconds),
+    ]
     if torch.cuda.is_available():
         entry["auto_implementations"]["cuda"] = auto_choices(config, "cuda")
         for dtype in dict.fromkeys([s.cuda_dtype, "float32"]):
@@ -225,57 +145,6 @@ def _holdout_set(s: ReportSettings, test_set) -> BOPDataset | None:
     cfg = dataclasses.replace(DEFAULT_CONFIG, train_images=0, seed=s.holdout_seed)
     root = ensure_default_dataset(config=cfg, progress=s.progress)
     return BOPDataset(root, cfg.test_split, image_size=s.image_size, min_visib_fract=test_set.min_visib_fract)
-
-
-def _train_side_by_side(specs: Sequence[ModelSpec], s: ReportSettings, root: str, prev_models: dict) -> dict:
-    """Train every spec that needs training as ``s.train_jobs`` parallel ``posehead train``
-    processes (:mod:`posehead.train_jobs`); key → error text or None."""
-    todo = [sp for sp in specs if not (sp.checkpoint or sp.pretrained)
-            and prev_models.get(sp.key, {}).get("status") != "done"]
-    if not todo:
-        return {}
-    common = ["--data", root, "--train-split", s.train_split, "--test-split", "", "--batch-size", str(s.batch_size),
-              "--lr", str(s.lr), "--warmup-steps", str(s.warmup_steps), "--device", s.device, "--seed", str(s.seed),
-              "--workers", str(s.workers), "--quiet"]
-    if s.minutes_per_model:
-        common += ["--minutes", str(s.minutes_per_model)]
-    if s.steps_per_model:
-        common += ["--max-steps", str(s.steps_per_model)]
-    if s.image_size:
-        common += ["--image-size", f"{s.image_size[0]}x{s.image_size[1]}"]
-    jobs = []
-    for sp in todo:
-        out = _checkpoint_dir(s, sp.key)
-        resume = s.resume and prev_models.get(sp.key, {}).get("status") == "interrupted" \
-            and os.path.isfile(os.path.join(out, "last.pt"))
-        jobs.append(TrainJob(sp.key, sp.preset, out, {**s.model_overrides, **sp.overrides}, resume))
-    if s.progress:
-        print(f"training {len(jobs)} model(s), {s.train_jobs} at a time", flush=True)
-    return run_train_jobs(jobs, common, s.train_jobs, threads=s.threads, progress=s.progress)
-
-
-def _export(model: nn.Module, spec: ModelSpec, entry: dict, report: dict, s: ReportSettings) -> dict:
-    """Write ``model`` as ``spec.preset``'s reference weights into ``s.export_weights``."""
-    settings, tr = report["settings"], entry["training"]
-    cuda = settings.get("cuda") or {}
-    device = cuda.get("device_name") if settings["train_device"] == "cuda" else settings["environment"]["device_name"]
-    summary = ("auc_add_s", "auc_add_or_add_s", "accuracy_add_or_add_s_01d", "detected_fraction", "instances")
-    provenance = {
-        "command": s.command or " ".join(sys.argv),
-        "commit": settings.get("git_commit"), "date": settings["date"], "device": device,
-        "torch": settings["environment"]["torch"],
-        "training": {"steps": tr["steps"], "epochs": tr.get("epochs"), "minutes": tr["minutes"],
-                     "final_loss": tr.get("final_loss"), "batch_size": s.batch_size, "lr": s.lr,
-                     "warmup_steps": s.warmup_steps, "seed": s.seed},
-        "dataset": {k: settings["dataset"][k] for k in ("synthetic", "train_images", "test_images", "classes")},
-        "metrics": {"test": {k: entry["accuracy"].get(k) for k in summary},
-                    "holdout": {k: entry["holdout"].get(k) for k in summary} if entry.get("holdout") else None,
-                    "floor": {k: report["floor"].get(k) for k in summary}},
-    }
-    pt, meta = save_pretrained(model, spec.preset, provenance, s.export_weights)
-    if s.progress:
-        print(f"  exported {pt} and {meta}", flush=True)
-    return {"weights": pt, "provenance": meta}
 
 
 # ----------------------------------------------------------------------------- the run
@@ -307,8 +176,15 @@ def run_report(s: ReportSettings) -> dict[str, Any]:
         print("--resume: the previous report's settings differ; measuring every model again", flush=True)
 
     root = s.data if s.data is not None else ensure_default_dataset(config=_synthetic_config(s), progress=s.progress)
-    data_cfg = TrainConfig(out=s.out, data=root, train_split=s.train_split, test_split=s.test_split,
-                           image_size=s.image_size, max_steps=1, progress=s.progress)
+    data_cfg = TrainConfig(
+        out=s.out,
+        data=root,
+        train_split=s.train_split,
+        test_split=s.test_split,
+        image_size=s.image_size,
+        max_steps=1,
+        progress=s.progress,
+    )
     train_set, test_set, objects = open_datasets(data_cfg)
     if test_set is None:
         raise FileNotFoundError(f"{root}: no test split {s.test_split!r} to evaluate on")
@@ -328,15 +204,26 @@ def run_report(s: ReportSettings) -> dict[str, Any]:
             "git_commit": git_commit(),
             "environment": environment("cpu"),
             "cuda": environment("cuda") if torch.cuda.is_available() else None,
-            "dataset": {"root": os.path.abspath(root), "synthetic": synthetic,
-                        "default": s.data is None, "train_split": _train_split_name(train_set),
-                        "train_images": len(train_set), "test_split": s.test_split, "test_images": len(test_set),
-                        "eval_images": min(len(test_set), s.eval_images or len(test_set)),
-                        "classes": list(objects.names), "symmetric": objects.symmetric.tolist(),
-                        "image_size": image_size,
-                        "holdout": None if holdout_set is None else {
-                            "root": os.path.abspath(holdout_set.root), "seed": s.holdout_seed,
-                            "test_images": len(holdout_set)}},
+            "dataset": {
+                "root": os.path.abspath(root),
+                "synthetic": synthetic,
+                "default": s.data is None,
+                "train_split": _train_split_name(train_set),
+                "train_images": len(train_set),
+                "test_split": s.test_split,
+                "test_images": len(test_set),
+                "eval_images": min(len(test_set), s.eval_images or len(test_set)),
+                "classes": list(objects.names),
+                "symmetric": objects.symmetric.tolist(),
+                "image_size": image_size,
+                "holdout": None
+                if holdout_set is None
+                else {
+                    "root": os.path.abspath(holdout_set.root),
+                    "seed": s.holdout_seed,
+                    "test_images": len(holdout_set),
+                },
+            },
             "train_device": _train_device(s.device).type,
             "notes": notes,
         },
@@ -354,18 +241,23 @@ def run_report(s: ReportSettings) -> dict[str, Any]:
         write_report(report, s.out)
 
     if s.progress:
-        print(f"posehead report: {len(specs)} model(s) [{', '.join(sp.key for sp in specs)}] on {root} "
-              f"({len(train_set)} train / {report['settings']['dataset']['eval_images']} eval images of "
-              f"{image_size[0]}x{image_size[1]}); {torch.get_num_threads()} CPU thread(s); "
-              f"training device {report['settings']['train_device']}", flush=True)
+        print(
+            f"posehead report: {len(specs)} model(s) [{', '.join(sp.key for sp in specs)}] on {root} "
+            f"({len(train_set)} train / {report['settings']['dataset']['eval_images']} eval images of "
+            f"{image_size[0]}x{image_size[1]}); {torch.get_num_threads()} CPU thread(s); "
+            f"training device {report['settings']['train_device']}",
+            flush=True,
+        )
     try:
         floor_model = MeanPoseBaseline.fit(train_set, len(objects))
-        report["floor"] = {"predictor": "mean training pose (posehead.evaluation.MeanPoseBaseline)",
-                           **_evaluate(floor_model, test_set, objects, s)}
+        report["floor"] = {
+            "predictor": "mean training pose (posehead.evaluation.MeanPoseBaseline)",
+            **_evaluate(floor_model, test_set, objects, s),
+        }
         if holdout_set is not None:
             report["floor"]["holdout"] = _evaluate(floor_model, holdout_set, objects, s)
         save()
-        trained_elsewhere = _train_side_by_side(specs, s, root, prev_models) if s.train_jobs > 1 else {}
+        trained_elsewhere = train_side_by_side(specs, s, root, prev_models) if s.train_jobs > 1 else {}
         for i, spec in enumerate(specs, 1):
             prev = prev_models.get(spec.key)
             if prev is not None and prev.get("status") == "done" and prev.get("checkpoint_given") == spec.checkpoint:
@@ -375,13 +267,28 @@ def run_report(s: ReportSettings) -> dict[str, Any]:
                 save()
                 continue
             if s.progress:
-                budget = (f"checkpoint {spec.checkpoint}" if spec.checkpoint else
-                          " / ".join(x for x in (f"{s.minutes_per_model:g} min" if s.minutes_per_model else "",
-                                                 f"{s.steps_per_model} steps" if s.steps_per_model else "") if x))
+                budget = (
+                    f"checkpoint {spec.checkpoint}"
+                    if spec.checkpoint
+                    else " / ".join(
+                        x
+                        for x in (
+                            f"{s.minutes_per_model:g} min" if s.minutes_per_model else "",
+                            f"{s.steps_per_model} steps" if s.steps_per_model else "",
+                        )
+                        if x
+                    )
+                )
                 print(f"[{i}/{len(specs)}] {spec.key}: {budget}", flush=True)
-            entry: dict[str, Any] = {"key": spec.key, "preset": spec.preset, "operator": spec.operator,
-                                     "source": spec.source, "overrides": {**s.model_overrides, **spec.overrides},
-                                     "checkpoint_given": spec.checkpoint, "status": "running"}
+            entry: dict[str, Any] = {
+                "key": spec.key,
+                "preset": spec.preset,
+                "operator": spec.operator,
+                "source": spec.source,
+                "overrides": {**s.model_overrides, **spec.overrides},
+                "checkpoint_given": spec.checkpoint,
+                "status": "running",
+            }
             report["models"].append(entry)
             t0 = time.perf_counter()
             try:
@@ -389,12 +296,13 @@ def run_report(s: ReportSettings) -> dict[str, Any]:
                     error = trained_elsewhere[spec.key]
                     if error:
                         raise RuntimeError(error)
-                    path = os.path.join(_checkpoint_dir(s, spec.key), "last.pt")
-                    model, training, interrupted = _build_or_train(
-                        dataclasses.replace(spec, checkpoint=path), s, root, prev, objects)
+                    path = os.path.join(checkpoint_dir(s, spec.key), "last.pt")
+                    model, training, interrupted = build_or_train(
+                        dataclasses.replace(spec, checkpoint=path), s, root, prev, objects
+                    )
                     training["budget"] = {"minutes": s.minutes_per_model, "max_steps": s.steps_per_model}
                 else:
-                    model, training, interrupted = _build_or_train(spec, s, root, prev, objects)
+                    model, training, interrupted = build_or_train(spec, s, root, prev, objects)
                 entry["training"] = training
                 if interrupted:
                     entry["status"] = "interrupted"
@@ -405,7 +313,7 @@ def run_report(s: ReportSettings) -> dict[str, Any]:
                 if holdout_set is not None:
                     entry["holdout"] = _evaluate(model, holdout_set, objects, s)
                 if s.export_weights and training["source"] == "trained" and spec.key == spec.preset:
-                    entry["exported"] = _export(model, spec, entry, report, s)
+                    entry["exported"] = export_weights(model, spec, entry, report, s)
             except Exception as e:  # one model that breaks (a NaN loss, a kernel) must not stop the others
                 entry.update(status="failed", error=f"{type(e).__name__}: {e}")
                 save()
@@ -416,9 +324,12 @@ def run_report(s: ReportSettings) -> dict[str, Any]:
             save()
             if s.progress:
                 acc = entry["accuracy"]
-                print(f"  {spec.key}: AUC ADD-S {pct_text(acc['auc_add_s'])}, AUC ADD(-S) {pct_text(acc['auc_add_or_add_s'])}, "
-                      f"{entry['params'] / 1e6:.2f} M params, {entry['flops']['total'] / 1e9:.3f} GFLOPs, "
-                      f"{entry['fps'][0]['fps']:.1f} fps (CPU, batch 1); {entry['seconds']:.0f} s", flush=True)
+                print(
+                    f"  {spec.key}: AUC ADD-S {pct_text(acc['auc_add_s'])}, AUC ADD(-S) {pct_text(acc['auc_add_or_add_s'])}, "
+                    f"{entry['params'] / 1e6:.2f} M params, {entry['flops']['total'] / 1e9:.3f} GFLOPs, "
+                    f"{entry['fps'][0]['fps']:.1f} fps (CPU, batch 1); {entry['seconds']:.0f} s",
+                    flush=True,
+                )
     except KeyboardInterrupt:
         for m in report["models"]:
             if m.get("status") == "running":

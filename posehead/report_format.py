@@ -13,8 +13,16 @@ import os
 from . import plots
 from .report_settings import QUICK, jsonable
 
-__all__ = ["METRICS_TEXT", "PAPER_RANKING", "floor_ratio", "format_markdown", "main_fps", "pct_text", "ranking_lines",
-           "write_report"]
+__all__ = [
+    "METRICS_TEXT",
+    "PAPER_RANKING",
+    "floor_ratio",
+    "format_markdown",
+    "main_fps",
+    "pct_text",
+    "ranking_lines",
+    "write_report",
+]
 
 #: The metrics, in two sentences (the YCB-Video toolbox's definitions, as ``posehead.metrics``).
 METRICS_TEXT = (
@@ -29,8 +37,8 @@ METRICS_TEXT = (
 PAPER_RANKING = {
     "accuracy": "model_b first, baseline (YOLOPose) last",
     "note": "Model-B (multi-resolution deformable attention with query aggregation) is the most accurate and "
-            "YOLOPose (the baseline) the least; YOLOPose runs faster (41.8 fps against 25.9 fps for Model-B with "
-            "16 points, on an A100)",
+    "YOLOPose (the baseline) the least; YOLOPose runs faster (41.8 fps against 25.9 fps for Model-B with "
+    "16 points, on an A100)",
 }
 
 
@@ -64,21 +72,33 @@ def format_markdown(report: dict) -> str:
     env = s["environment"]
     done = [m for m in report["models"] if m.get("status") == "done"]
     lines = [f"# posehead report{' (--quick)' if s.get('quick') else ''}", ""]
-    budget = " or ".join(x for x in (
-        f"{s['minutes_per_model']:g} min (wall clock, evaluation excluded)" if s.get("minutes_per_model") else "",
-        f"{s['steps_per_model']} optimiser steps" if s.get("steps_per_model") else "") if x) or \
-        ("none: the reference weights (posehead/weights), see the train steps below" if s.get("pretrained")
-         else "none (checkpoints)")
+    budget = " or ".join(
+        x
+        for x in (
+            f"{s['minutes_per_model']:g} min (wall clock, evaluation excluded)" if s.get("minutes_per_model") else "",
+            f"{s['steps_per_model']} optimiser steps" if s.get("steps_per_model") else "",
+        )
+        if x
+    ) or (
+        "none: the reference weights (posehead/weights), see the train steps below"
+        if s.get("pretrained")
+        else "none (checkpoints)"
+    )
     if ds.get("synthetic"):
-        data_name = ("the embedded synthetic benchmark" if ds.get("default") else "a synthetic dataset") + \
-            f" (posehead.data.synthetic, `{ds['root']}`)"
+        data_name = (
+            "the embedded synthetic benchmark" if ds.get("default") else "a synthetic dataset"
+        ) + f" (posehead.data.synthetic, `{ds['root']}`)"
     else:
         data_name = f"BOP dataset `{ds['root']}`"
     fps_dev = "CUDA" if any((main_fps(m) or {}).get("device") == "cuda" for m in done) else "CPU"
     ho = ds.get("holdout")
     holdout_head = f"seed-{ho['seed']} test: ADD-S / ADD(-S)" if ho else "other-seed test"
-    holdout_note = (f"Seed-{ho['seed']} test: the same metrics on {ho['test_images']} test images rendered from "
-                    f"another seed (`{ho['root']}`)." if ho else "")
+    holdout_note = (
+        f"Seed-{ho['seed']} test: the same metrics on {ho['test_images']} test images rendered from "
+        f"another seed (`{ho['root']}`)."
+        if ho
+        else ""
+    )
     lines += [
         f"{s['date']}; torch {env['torch']}; git {s.get('git_commit') or '?'}; "
         f"training on {s['train_device']}; total wall time {report['wall_seconds'] / 60:.1f} min.",
@@ -86,25 +106,34 @@ def format_markdown(report: dict) -> str:
         f"- **Data**: {data_name}: {ds['train_images']} training images ({ds['train_split']}), accuracy on "
         f"{ds['eval_images']} of {ds['test_images']} `{ds['test_split']}` images, {ds['image_size'][0]}x{ds['image_size'][1]} "
         f"pixels, {len(ds['classes'])} classes.",
-        (f"- **Training**: {budget}; " if s.get("pretrained") else
-         f"- **Training budget**: {budget} per model, batch {s['batch_size']}, "
-         f"AdamW lr {s['lr']:g}, warm-up {s['warmup_steps']} steps, seed {s['seed']}; ") +
-        f"model overrides {json.dumps(s['model_overrides']) if s['model_overrides'] else 'none (paper sizes)'}.",
+        (
+            f"- **Training**: {budget}; "
+            if s.get("pretrained")
+            else f"- **Training budget**: {budget} per model, batch {s['batch_size']}, "
+            f"AdamW lr {s['lr']:g}, warm-up {s['warmup_steps']} steps, seed {s['seed']}; "
+        )
+        + f"model overrides {json.dumps(s['model_overrides']) if s['model_overrides'] else 'none (paper sizes)'}.",
         f"- **CPU**: {env['device_name']}, {env['threads']} torch thread(s) of {env['cpu_count']} cores"
         f"{'; shared with other jobs while measuring (load average ' + str(env.get('load_average_1min')) + ' at the start), so CPU times are noisy' if env.get('load_average_1min', 0) and env.get('load_average_1min', 0) > 0.5 * env['cpu_count'] else ''}.",
     ]
     if s.get("cuda"):
-        lines.append(f"- **GPU**: {s['cuda']['device_name']} (CUDA {s['cuda'].get('cuda')}), fps in "
-                     f"{s['cuda_dtype']} autocast and float32.")
+        lines.append(
+            f"- **GPU**: {s['cuda']['device_name']} (CUDA {s['cuda'].get('cuda')}), fps in "
+            f"{s['cuda_dtype']} autocast and float32."
+        )
     if s.get("quick"):
         used = {k: s.get(k, v) for k, v in QUICK.items() if k != "model_overrides"}  # with any overrides
-        lines.append(f"- **--quick settings**: {', '.join(f'{k}={v}' for k, v in used.items())}"
-                     f"; model {json.dumps(QUICK['model_overrides'])} (the benchmark configuration, "
-                     "posehead.models.BENCHMARK, the same for every preset).")
+        lines.append(
+            f"- **--quick settings**: {', '.join(f'{k}={v}' for k, v in used.items())}"
+            f"; model {json.dumps(QUICK['model_overrides'])} (the benchmark configuration, "
+            "posehead.models.BENCHMARK, the same for every preset)."
+        )
     end_load = report.get("load_average_end")
     if env.get("nice"):
-        lines.append(f"- The run was niced ({env['nice']}) on a CPU shared with other jobs; load average "
-                     f"{env.get('load_average_1min')} at the start, {end_load} at the end.")
+        lines.append(
+            f"- The run was niced ({env['nice']}) on a CPU shared with other jobs; load average "
+            f"{env.get('load_average_1min')} at the start, {end_load} at the end."
+        )
     lines += [
         f"- **FLOPs**: one forward pass of one {ds['image_size'][0]}x{ds['image_size'][1]} image, 2 x multiply-adds "
         "(FlopCounterMode; deformable sampling by the attnops.flops formula where the implementation is invisible to it).",
@@ -128,35 +157,52 @@ def format_markdown(report: dict) -> str:
         ratio = floor_ratio(m, report.get("floor"))
         mark = "" if ratio is None or ratio > 1 else " (**below the floor**)"
         holdout = m.get("holdout")
-        lines.append(f"| {m['key']} | {m['attention']} | {pct_text(acc['auc_add_s'])}{mark} | "
-                     f"{pct_text(acc['auc_add_or_add_s'])} | {pct_text(acc.get('accuracy_add_or_add_s_01d'))} | "
-                     f"{'-' if ratio is None else f'{ratio:.1f}×'} | "
-                     f"{pct_text(holdout['auc_add_s']) + ' / ' + pct_text(holdout['auc_add_or_add_s']) if holdout else '-'} | "
-                     f"{_params_text(m['params'])} | {_flops_text(m['flops']['total'])} | {fps_text} |")
+        lines.append(
+            f"| {m['key']} | {m['attention']} | {pct_text(acc['auc_add_s'])}{mark} | "
+            f"{pct_text(acc['auc_add_or_add_s'])} | {pct_text(acc.get('accuracy_add_or_add_s_01d'))} | "
+            f"{'-' if ratio is None else f'{ratio:.1f}×'} | "
+            f"{pct_text(holdout['auc_add_s']) + ' / ' + pct_text(holdout['auc_add_or_add_s']) if holdout else '-'} | "
+            f"{_params_text(m['params'])} | {_flops_text(m['flops']['total'])} | {fps_text} |"
+        )
     if report.get("floor"):
         fl = report["floor"]
         ho = fl.get("holdout")
-        lines.append(f"| *mean training pose* | *none (the floor a model must clear)* | {pct_text(fl['auc_add_s'])} | "
-                     f"{pct_text(fl['auc_add_or_add_s'])} | {pct_text(fl.get('accuracy_add_or_add_s_01d'))} | 1.0× | "
-                     f"{pct_text(ho['auc_add_s']) + ' / ' + pct_text(ho['auc_add_or_add_s']) if ho else '-'} | - | - | - |")
+        lines.append(
+            f"| *mean training pose* | *none (the floor a model must clear)* | {pct_text(fl['auc_add_s'])} | "
+            f"{pct_text(fl['auc_add_or_add_s'])} | {pct_text(fl.get('accuracy_add_or_add_s_01d'))} | 1.0× | "
+            f"{pct_text(ho['auc_add_s']) + ' / ' + pct_text(ho['auc_add_or_add_s']) if ho else '-'} | - | - | - |"
+        )
     lines += ["", "× floor: AUC of ADD-S over the mean-pose floor's. " + holdout_note, ""]
     lines += ranking_lines(done, report.get("floor"), fps_dev)
     if done:
-        lines += ["## Details", "",
-                  "| model | ADD(-S) < 0.1d | detected | train steps | train min | final loss | "
-                  + " | ".join(_fps_header(f) for f in done[0]["fps"]) + " | impl (CPU auto) |",
-                  "|---|---|---|---|---|---|" + "---|" * len(done[0]["fps"]) + "---|"]
+        lines += [
+            "## Details",
+            "",
+            "| model | ADD(-S) < 0.1d | detected | train steps | train min | final loss | "
+            + " | ".join(_fps_header(f) for f in done[0]["fps"])
+            + " | impl (CPU auto) |",
+            "|---|---|---|---|---|---|" + "---|" * len(done[0]["fps"]) + "---|",
+        ]
         for m in done:
             acc, tr = m["accuracy"], m["training"]
             fps_cells = " | ".join(f"{f['fps']:.1f}" for f in m["fps"])
             impls = ", ".join(f"{k}={v}" for k, v in m["auto_implementations"]["cpu"].items())
             loss = tr.get("final_loss")
-            lines.append(f"| {m['key']} | {pct_text(acc['accuracy_add_or_add_s_01d'])} | {pct_text(acc['detected_fraction'])} | "
-                         f"{tr['steps']} | {tr['minutes']:.2f} | {'-' if loss is None else f'{loss:.3g}'} | "
-                         f"{fps_cells} | {impls} |")
-        lines += ["", "fps columns: device, dtype, batch; CPU threads as above. Every number with its settings is "
-                  "in report.json.", "",
-                  "![accuracy vs fps](accuracy_vs_fps.png)", "", "![FLOPs and parameters](flops_params.png)", ""]
+            lines.append(
+                f"| {m['key']} | {pct_text(acc['accuracy_add_or_add_s_01d'])} | {pct_text(acc['detected_fraction'])} | "
+                f"{tr['steps']} | {tr['minutes']:.2f} | {'-' if loss is None else f'{loss:.3g}'} | "
+                f"{fps_cells} | {impls} |"
+            )
+        lines += [
+            "",
+            "fps columns: device, dtype, batch; CPU threads as above. Every number with its settings is "
+            "in report.json.",
+            "",
+            "![accuracy vs fps](accuracy_vs_fps.png)",
+            "",
+            "![FLOPs and parameters](flops_params.png)",
+            "",
+        ]
         if any(m["training"].get("source") == "trained" for m in done):
             lines += ["![training curves](training_curves.png)", ""]
     for note in s.get("notes") or []:
@@ -180,12 +226,21 @@ def ranking_lines(done: list, floor: dict | None, fps_dev: str) -> list[str]:
         return []
     by_acc = sorted(presets, key=lambda m: -(m["accuracy"]["auc_add_s"] or 0.0))
     by_fps = sorted(presets, key=lambda m: -((main_fps(m) or {}).get("fps") or 0.0))
-    return ["**Ranking**, best first:", "",
-            "| | by AUC of ADD-S | by fps (" + fps_dev + ", batch 1) |", "|---|---|---|",
-            "| measured here | " + " > ".join(m["key"] for m in by_acc) + " | "
-            + " > ".join(m["key"] for m in by_fps) + " |",
-            "| the paper (YCB-V) | " + PAPER_RANKING["accuracy"] + " | baseline > model_b |",
-            "", f"The paper: {PAPER_RANKING['note']}.", ""]
+    return [
+        "**Ranking**, best first:",
+        "",
+        "| | by AUC of ADD-S | by fps (" + fps_dev + ", batch 1) |",
+        "|---|---|---|",
+        "| measured here | "
+        + " > ".join(m["key"] for m in by_acc)
+        + " | "
+        + " > ".join(m["key"] for m in by_fps)
+        + " |",
+        "| the paper (YCB-V) | " + PAPER_RANKING["accuracy"] + " | baseline > model_b |",
+        "",
+        f"The paper: {PAPER_RANKING['note']}.",
+        "",
+    ]
 
 
 def _fps_header(f: dict) -> str:
@@ -196,8 +251,10 @@ def write_report(report: dict, out: str) -> dict[str, str]:
     """Write report.json, report.md and the plots into ``out``; returns their paths."""
     os.makedirs(out, exist_ok=True)
     paths = {"json": os.path.join(out, "report.json"), "md": os.path.join(out, "report.md")}
-    for key, text in (("json", json.dumps(jsonable(report), indent=1, default=float, allow_nan=False)),
-                      ("md", format_markdown(report))):
+    for key, text in (
+        ("json", json.dumps(jsonable(report), indent=1, default=float, allow_nan=False)),
+        ("md", format_markdown(report)),
+    ):
         tmp = paths[key] + ".tmp"
         with open(tmp, "w") as f:
             f.write(text)

@@ -82,10 +82,30 @@ class ReportSettings:
 
     def signature(self) -> dict:
         """What a finished model's numbers depend on; --resume reuses a model only if equal."""
-        return {k: jsonable(getattr(self, k)) for k in (
-            "data", "image_size", "model_overrides", "minutes_per_model", "steps_per_model", "batch_size",
-            "lr", "warmup_steps", "train_split", "test_split", "eval_images", "fps_batch", "cuda_dtype",
-            "threads", "device", "seed", "pretrained", "train_images", "holdout_seed")}
+        return {
+            k: jsonable(getattr(self, k))
+            for k in (
+                "data",
+                "image_size",
+                "model_overrides",
+                "minutes_per_model",
+                "steps_per_model",
+                "batch_size",
+                "lr",
+                "warmup_steps",
+                "train_split",
+                "test_split",
+                "eval_images",
+                "fps_batch",
+                "cuda_dtype",
+                "threads",
+                "device",
+                "seed",
+                "pretrained",
+                "train_images",
+                "holdout_seed",
+            )
+        }
 
 
 def jsonable(v: Any) -> Any:

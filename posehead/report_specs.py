@@ -56,19 +56,22 @@ def _operator_spec(text: str, base_overrides: dict, source: str = "--operator") 
         if family in attnops.list_operators():
             raise ValueError(
                 f"--operator {text}: the pose model has no encoder built from operator family {family!r} "
-                f"(it builds {known}); a new family needs an encoder in posehead/models/encoders.py")
+                f"(it builds {known}); a new family needs an encoder in posehead/models/encoders.py"
+            )
         raise ValueError(f"--operator {text}: unknown operator family {family!r}; pose-model families: {known}")
     if impl != "auto":
         attnops.registry.implementation(family, impl)  # unknown names fail here, with the known ones
     preset = FAMILY_PRESET[family]
-    missing = [f for f in _families_in(preset, base_overrides)
-               if impl != "auto" and impl not in attnops.get(f).implementations]
+    missing = [
+        f for f in _families_in(preset, base_overrides) if impl != "auto" and impl not in attnops.get(f).implementations
+    ]
     if missing:
         # posehead's config has one ``impl`` for every operator of the model
         raise ValueError(
             f"--operator {text}: {preset} also calls {', '.join(missing)}, which have no implementation "
             f"{impl!r}, and PoseHeadConfig.impl applies to every operator of the model; a per-family "
-            "impl setting in posehead.models.config is needed for this")
+            "impl setting in posehead.models.config is needed for this"
+        )
     key = preset if impl == "auto" else f"{preset}[{family}:{impl}]"
     return ModelSpec(key, preset, {} if impl == "auto" else {"impl": impl}, f"{family}:{impl}", source=source)
 
@@ -119,9 +122,11 @@ def model_specs(
         for name in attnops.list_operators():
             op = attnops.get(name)
             if op.source != "builtin" and name not in FAMILY_PRESET:
-                notes.append(f"plugin operator {name!r} ({op.source}) not measured: the pose model has no "
-                             "encoder built from it")
+                notes.append(
+                    f"plugin operator {name!r} ({op.source}) not measured: the pose model has no encoder built from it"
+                )
     if checkpoints:
-        raise ValueError(f"--checkpoint for unknown model(s) {sorted(checkpoints)}; models: "
-                         f"{', '.join(s.key for s in specs)}")
+        raise ValueError(
+            f"--checkpoint for unknown model(s) {sorted(checkpoints)}; models: {', '.join(s.key for s in specs)}"
+        )
     return specs, notes

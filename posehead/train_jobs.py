@@ -42,8 +42,9 @@ def train_command(job: TrainJob, common: Sequence[str]) -> list[str]:
     return cmd
 
 
-def run_train_jobs(jobs: Sequence[TrainJob], common: Sequence[str], parallel: int, threads: int | None = None,
-                   progress: bool = True) -> dict[str, str | None]:
+def run_train_jobs(
+    jobs: Sequence[TrainJob], common: Sequence[str], parallel: int, threads: int | None = None, progress: bool = True
+) -> dict[str, str | None]:
     """Run ``jobs``, at most ``parallel`` at a time; returns key → error text (None = finished).
 
     ``threads`` sets each process's ``OMP_NUM_THREADS``. On KeyboardInterrupt every running job
@@ -54,7 +55,8 @@ def run_train_jobs(jobs: Sequence[TrainJob], common: Sequence[str], parallel: in
     if threads is not None:
         env["OMP_NUM_THREADS"] = str(threads)
     env["PYTHONPATH"] = os.pathsep.join(  # the children import this checkout's posehead
-        p for p in (os.path.dirname(os.path.dirname(os.path.abspath(__file__))), env.get("PYTHONPATH")) if p)
+        p for p in (os.path.dirname(os.path.dirname(os.path.abspath(__file__))), env.get("PYTHONPATH")) if p
+    )
     pending, running, results = list(jobs), {}, {}
     try:
         while pending or running:
@@ -62,11 +64,17 @@ def run_train_jobs(jobs: Sequence[TrainJob], common: Sequence[str], parallel: in
                 job = pending.pop(0)
                 os.makedirs(job.out, exist_ok=True)
                 log = open(os.path.join(job.out, "train.out"), "w")
-                running[job.key] = (job, subprocess.Popen(train_command(job, common), stdout=log,
-                                                          stderr=subprocess.STDOUT, env=env), log, time.perf_counter())
+                running[job.key] = (
+                    job,
+                    subprocess.Popen(train_command(job, common), stdout=log, stderr=subprocess.STDOUT, env=env),
+                    log,
+                    time.perf_counter(),
+                )
                 if progress:
-                    print(f"  training {job.key} (job {len(results) + len(running)}/{len(jobs)}, log {log.name})",
-                          flush=True)
+                    print(
+                        f"  training {job.key} (job {len(results) + len(running)}/{len(jobs)}, log {log.name})",
+                        flush=True,
+                    )
             for key, (job, proc, log, t0) in list(running.items()):
                 if proc.poll() is None:
                     continue
@@ -78,7 +86,7 @@ def run_train_jobs(jobs: Sequence[TrainJob], common: Sequence[str], parallel: in
                     print(f"  {key}: {state} after {(time.perf_counter() - t0) / 60:.1f} min", flush=True)
             time.sleep(0.5)
     except KeyboardInterrupt:
-        for _, proc, log, _ in running.values():
+        for _, proc, _, _ in running.values():
             proc.send_signal(2)  # SIGINT: the step in flight finishes, then the checkpoint is written
         for _, proc, log, _ in running.values():
             proc.wait()

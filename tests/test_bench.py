@@ -24,8 +24,14 @@ FAMILIES = ["global", "shifted_window", "early_fusion", "deformable"]
 
 
 def _runs_here(family: str, impl: str, backward: bool = False) -> bool:
-    case = make_case(family, SHAPES[family]["small"], SHAPES[family]["small"].batch_for("cpu"), "cpu",
-                     torch.float32, requires_grad=backward)
+    case = make_case(
+        family,
+        SHAPES[family]["small"],
+        SHAPES[family]["small"].batch_for("cpu"),
+        "cpu",
+        torch.float32,
+        requires_grad=backward,
+    )
     record = attnops.registry.implementation(family, impl)
     with torch.set_grad_enabled(backward):
         return not record.not_supported_reasons(case.kwargs) and (record.differentiable or not backward)
@@ -40,8 +46,7 @@ def small_bench(tmp_path_factory):
 
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(io.StringIO()):
-        rc = attnops_main(["bench", "--shape", "small", "--max-seconds", "0.02", "--threads", "1",
-                           "--json", str(path)])
+        rc = attnops_main(["bench", "--shape", "small", "--max-seconds", "0.02", "--threads", "1", "--json", str(path)])
     assert rc == 0
     return buf.getvalue(), json.loads(path.read_text())
 
@@ -51,7 +56,9 @@ def test_prints_a_row_for_every_implementation_that_runs_here(small_bench):
     assert f"torch {torch.__version__}" in out and "1 threads" in out
     for family in FAMILIES:
         for impl in attnops.list_implementations(family):
-            row = f"| {family} | small | {impl} | cpu | float32 | {SHAPES[family]['small'].batch_for('cpu')} | forward |"
+            row = (
+                f"| {family} | small | {impl} | cpu | float32 | {SHAPES[family]['small'].batch_for('cpu')} | forward |"
+            )
             if _runs_here(family, impl):
                 assert row in out, f"no row for {family}:{impl}"
             else:
@@ -85,8 +92,17 @@ def test_rows_are_consistent(small_bench):
 
 
 def test_backward_rows_and_skips():
-    rows = run_bench(["small", "coco-enc"], "cpu", ["float32"], backward=True, families=["global"],
-                     max_seconds=0.01, warmup=1, min_runs=1, memory=False)
+    rows = run_bench(
+        ["small", "coco-enc"],
+        "cpu",
+        ["float32"],
+        backward=True,
+        families=["global"],
+        max_seconds=0.01,
+        warmup=1,
+        min_runs=1,
+        memory=False,
+    )
     measured = [r for r in rows if not r.skipped]
     passes = {(r.impl, r.pass_) for r in measured}
     for impl in attnops.list_implementations("global"):
@@ -105,12 +121,25 @@ def test_a_new_implementation_appears_in_the_bench():
     from attnops.global_attention import global_attention_reference
 
     op = attnops.get("global")
-    impl = Implementation("global", "bench_test_copy", lambda **kw: global_attention_reference(**kw),
-                          devices=("cpu",), dtypes=(torch.float32,))
+    impl = Implementation(
+        "global",
+        "bench_test_copy",
+        lambda **kw: global_attention_reference(**kw),
+        devices=("cpu",),
+        dtypes=(torch.float32,),
+    )
     attnops.register_implementation(impl)
     try:
-        rows = run_bench(["small"], "cpu", ["float32", "float64"], families=["global"], max_seconds=0.01,
-                         warmup=1, min_runs=1, memory=False)
+        rows = run_bench(
+            ["small"],
+            "cpu",
+            ["float32", "float64"],
+            families=["global"],
+            max_seconds=0.01,
+            warmup=1,
+            min_runs=1,
+            memory=False,
+        )
     finally:
         del op.implementations["bench_test_copy"]
     ours = {r.dtype: r for r in rows if r.impl == "bench_test_copy"}

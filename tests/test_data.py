@@ -202,8 +202,16 @@ def test_ycbv_names_and_posecnn_symmetries(tmp_path):
     info = {}
     for i in range(1, 22):
         write_ply(models / f"obj_{i:06d}.ply", mesh)
-        info[str(i)] = {"diameter": 70.7, "min_x": 0, "min_y": 0, "min_z": 0, "size_x": 50, "size_y": 50, "size_z": 50,
-                        "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}
+        info[str(i)] = {
+            "diameter": 70.7,
+            "min_x": 0,
+            "min_y": 0,
+            "min_z": 0,
+            "size_x": 50,
+            "size_y": 50,
+            "size_z": 50,
+            "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}],
+        }
     (models / "models_info.json").write_text(json.dumps(info))
     objects = BOPObjects.from_models_dir(str(models))
     assert objects.names == list(YCBV_OBJECT_NAMES)
@@ -234,15 +242,25 @@ def _scene_file(root: str, name: str) -> str:
     "edit, match",
     [
         (lambda gt: gt["1"][0].pop("cam_R_m2c"), r"scene_gt\.json: image 1, instance 0: missing field cam_R_m2c"),
-        (lambda gt: gt["0"][1].__setitem__("cam_R_m2c", [1, 0, 0, 0, 1, 0]),
-         r"scene_gt\.json: image 0, instance 1: cam_R_m2c must have 9 numbers, got 6"),
-        (lambda gt: gt["1"][0].__setitem__("cam_t_m2c", [1, "x", 3]),
-         r"scene_gt\.json: image 1, instance 0: cam_t_m2c must contain finite numbers only"),
+        (
+            lambda gt: gt["0"][1].__setitem__("cam_R_m2c", [1, 0, 0, 0, 1, 0]),
+            r"scene_gt\.json: image 0, instance 1: cam_R_m2c must have 9 numbers, got 6",
+        ),
+        (
+            lambda gt: gt["1"][0].__setitem__("cam_t_m2c", [1, "x", 3]),
+            r"scene_gt\.json: image 1, instance 0: cam_t_m2c must contain finite numbers only",
+        ),
         (lambda gt: gt["0"][0].__setitem__("obj_id", 99), r"scene_gt\.json: image 0, instance 0: obj_id 99"),
-        (lambda gt: gt["0"][0].__setitem__("cam_R_m2c", [2, 0, 0, 0, 1, 0, 0, 0, 1]),
-         r"scene_gt\.json: image 0, instance 0: cam_R_m2c is not a rotation"),
-        (lambda gt: gt["0"].append({"obj_id": 1, "cam_R_m2c": [1, 0, 0, 0, 1, 0, 0, 0, 1], "cam_t_m2c": [0, 0, 900]}),
-         r"scene_gt_info\.json: image 0: must list \d+ instances like scene_gt\.json"),
+        (
+            lambda gt: gt["0"][0].__setitem__("cam_R_m2c", [2, 0, 0, 0, 1, 0, 0, 0, 1]),
+            r"scene_gt\.json: image 0, instance 0: cam_R_m2c is not a rotation",
+        ),
+        (
+            lambda gt: gt["0"].append(
+                {"obj_id": 1, "cam_R_m2c": [1, 0, 0, 0, 1, 0, 0, 0, 1], "cam_t_m2c": [0, 0, 900]}
+            ),
+            r"scene_gt_info\.json: image 0: must list \d+ instances like scene_gt\.json",
+        ),
     ],
 )
 def test_broken_scene_gt_names_file_image_instance_and_field(tiny, tmp_path, edit, match):
@@ -404,7 +422,9 @@ def test_png_round_trip_and_filtered_pngs(tmp_path):
     np.testing.assert_array_equal(np.asarray(PIL.open(tmp_path / "a.png")), img)
     # Smooth content makes Pillow's encoder use the Sub/Up/Average/Paeth filters.
     yy, xx = np.mgrid[0:20, 0:24]
-    smooth = np.stack([xx * 9, yy * 11, (xx + yy) * 5], -1).astype(np.uint8) + rng.integers(0, 3, (20, 24, 3), dtype=np.uint8)
+    smooth = np.stack([xx * 9, yy * 11, (xx + yy) * 5], -1).astype(np.uint8) + rng.integers(
+        0, 3, (20, 24, 3), dtype=np.uint8
+    )
     for mode, arr in (("RGB", smooth), ("L", smooth[..., 0]), ("RGBA", np.dstack([smooth, smooth[..., :1]]))):
         PIL.fromarray(arr, mode).save(tmp_path / f"{mode}.png")
         expect = np.asarray(PIL.open(tmp_path / f"{mode}.png").convert("RGB"))
@@ -425,7 +445,9 @@ def _png_with_filter(path, img: np.ndarray, ftype: int) -> None:
             a = cur[x - 3] if x >= 3 else 0
             b, c = prev[x], (prev[x - 3] if x >= 3 else 0)
             p = a + b - c
-            paeth = a if abs(p - a) <= abs(p - b) and abs(p - a) <= abs(p - c) else (b if abs(p - b) <= abs(p - c) else c)
+            paeth = (
+                a if abs(p - a) <= abs(p - b) and abs(p - a) <= abs(p - c) else (b if abs(p - b) <= abs(p - c) else c)
+            )
             pred = (0, a, b, (a + b) // 2, paeth)[ftype]
             out[x] = (cur[x] - pred) & 0xFF
         raw += bytes([ftype]) + out.astype(np.uint8).tobytes()
@@ -435,8 +457,12 @@ def _png_with_filter(path, img: np.ndarray, ftype: int) -> None:
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
 
     with open(path, "wb") as f:
-        f.write(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
-                + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
+        f.write(
+            b"\x89PNG\r\n\x1a\n"
+            + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(raw))
+            + chunk(b"IEND", b"")
+        )
 
 
 @pytest.mark.parametrize("ftype", [0, 1, 2, 3, 4])

@@ -10,12 +10,12 @@ import torch
 import torch.nn.functional as F
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from registry_cases import implementations, optimised, require, tolerance
 from torch.utils._python_dispatch import TorchDispatchMode
 
 import attnops
 from attnops.deformable import MSDeformAttn, ms_deform_attn, ms_deform_attn_reference
 from attnops.deformable.inputs import check_ms_deform_inputs, level_start_index_from_shapes
-from registry_cases import implementations, optimised, require, tolerance
 
 IMPLS = implementations("deformable")  # every registered implementation, plugins included
 
@@ -26,12 +26,19 @@ def tolerances(impl: str, dtype: torch.dtype) -> dict:
 
 def supported(impl, value, shapes, starts, locations, weights, grad=True):
     """Skip unless ``impl`` runs these inputs (with its own reasons)."""
-    inputs = dict(value=value, spatial_shapes=shapes, level_start_index=starts,
-                  sampling_locations=locations, attention_weights=weights)
+    inputs = dict(
+        value=value,
+        spatial_shapes=shapes,
+        level_start_index=starts,
+        sampling_locations=locations,
+        attention_weights=weights,
+    )
     with torch.set_grad_enabled(grad):
         if grad:
-            inputs = {k: v.detach().requires_grad_() if isinstance(v, torch.Tensor) and v.is_floating_point() else v
-                      for k, v in inputs.items()}
+            inputs = {
+                k: v.detach().requires_grad_() if isinstance(v, torch.Tensor) and v.is_floating_point() else v
+                for k, v in inputs.items()
+            }
         require("deformable", impl, inputs)
 
 
@@ -100,7 +107,7 @@ def test_torch_matches_reference_float64(p):
     tol = tolerances("torch", torch.float64)
     torch.testing.assert_close(got, want, **tol)
     for name, g, w in zip(("value", "sampling_locations", "attention_weights"), got_grads, want_grads):
-        torch.testing.assert_close(g, w, **tol, msg=lambda m: f"grad {name}: {m}")
+        torch.testing.assert_close(g, w, **tol, msg=lambda m, name=name: f"grad {name}: {m}")
 
 
 @pytest.mark.parametrize("impl", IMPLS)
@@ -127,9 +134,7 @@ def test_gradcheck_float64(impl, p):
     value, shapes, starts, locations, weights = make_inputs(**p, grid_aligned=True)
     supported(impl, value, shapes, starts, locations, weights)
     args = [t.clone().requires_grad_() for t in (value, locations, weights)]
-    assert torch.autograd.gradcheck(
-        lambda v, l, w: ms_deform_attn(v, shapes, starts, l, w, impl=impl), args
-    ), impl
+    assert torch.autograd.gradcheck(lambda v, l, w: ms_deform_attn(v, shapes, starts, l, w, impl=impl), args), impl
 
 
 def test_gradcheck_torch_out_of_range_points():

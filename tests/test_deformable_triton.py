@@ -44,8 +44,8 @@ import attnops  # noqa: E402,F401
 from attnops.deformable import triton as triton_impl  # noqa: E402  (registers "triton")
 from attnops.deformable import triton_common  # noqa: E402
 from attnops.deformable import triton_kernels as kernels  # noqa: E402
-from attnops.deformable.triton_backward import fixed_point_scale  # noqa: E402
 from attnops.deformable.reference import ms_deform_attn_reference  # noqa: E402
+from attnops.deformable.triton_backward import fixed_point_scale  # noqa: E402
 from attnops.flops import ms_deform_attn_flops  # noqa: E402
 from attnops.registry import registry  # noqa: E402
 
@@ -60,6 +60,8 @@ _interpreter_usable = pytest.mark.skipif(
 def needs_interpreter(test):
     """Runs the Triton kernels under the interpreter: slow (every program in Python)."""
     return pytest.mark.slow(_interpreter_usable(test))
+
+
 not_in_child = pytest.mark.skipif(_CHILD, reason="ran in the parent process")
 
 F64 = torch.float64
@@ -348,9 +350,7 @@ def test_torch_compile_fullgraph_cpu(cpu_kernel):
     eager = f(*eager_inputs)
     got = compiled(*compiled_inputs)
     torch.testing.assert_close(got, eager)
-    for a, b in zip(
-        torch.autograd.grad(got, compiled_inputs), torch.autograd.grad(eager, eager_inputs)
-    ):
+    for a, b in zip(torch.autograd.grad(got, compiled_inputs), torch.autograd.grad(eager, eager_inputs)):
         torch.testing.assert_close(a, b)
 
 

@@ -7,12 +7,12 @@ import pytest
 import torch
 from hypothesis import given
 from hypothesis import strategies as st
+from registry_cases import implementations, optimised, require
+from registry_cases import tolerance as registry_tolerance
 
 from attnops.early_fusion import EarlyFusionAttention, EarlyFusionBlock, early_fusion_attention
 from attnops.global_attention import GlobalAttention, global_attention
 from attnops.registry import UnknownImplementationError, select
-from registry_cases import implementations, optimised, require
-from registry_cases import tolerance as registry_tolerance
 from attnops.shifted_window import ShiftedWindowAttention
 
 IMPLS = implementations("early_fusion")  # every registered implementation, plugins included
@@ -160,8 +160,10 @@ def set_impl(model: torch.nn.Module, impl: str) -> None:
 
 def tokens(B=2, H=5, W=7, No=4, C=12, seed=0):
     gen = torch.Generator().manual_seed(seed)
-    return (torch.randn(B, H, W, C, generator=gen, dtype=torch.float64),
-            torch.randn(B, No, C, generator=gen, dtype=torch.float64))
+    return (
+        torch.randn(B, H, W, C, generator=gen, dtype=torch.float64),
+        torch.randn(B, No, C, generator=gen, dtype=torch.float64),
+    )
 
 
 @pytest.mark.parametrize("impl", optimised("early_fusion"))

@@ -15,8 +15,8 @@ import torch
 from torch import nn
 
 from posehead.data import BOPDataset, SynthConfig, generate_dataset
-from posehead.engine import evaluate_model, train
-from posehead.evaluation import MeanPoseBaseline, write_evaluation
+from posehead.engine import train
+from posehead.evaluation import MeanPoseBaseline, evaluate_model, write_evaluation
 from posehead.recipe import TrainConfig
 
 TINY_MODEL = dict(d_model=32, n_heads=2, ffn_dim=64, encoder_layers=1, decoder_layers=2, num_objects=6, stem_channels=8)
@@ -52,8 +52,13 @@ class Oracle(nn.Module):
             decoy = (tg["labels"][0] + 1) % C if n else 0
             logits[b, N - 1, decoy], logits[b, N - 1, C] = 0.0, 0.0
         self.seen += B
-        return {"pred_logits": logits, "pred_boxes": torch.full((B, N, 4), 0.5),
-                "pred_keypoints": torch.zeros(B, N, 32, 2), "pred_rotation": R, "pred_translation": t}
+        return {
+            "pred_logits": logits,
+            "pred_boxes": torch.full((B, N, 4), 0.5),
+            "pred_keypoints": torch.zeros(B, N, 32, 2),
+            "pred_rotation": R,
+            "pred_translation": t,
+        }
 
 
 def test_oracle_scores_perfectly_and_a_2cm_shift_scores_0_8(data):
@@ -129,25 +134,69 @@ def test_mean_pose_baseline_predicts_the_training_means(data):
 
 
 def test_cli_evaluates_a_checkpoint_and_the_baseline(data, tmp_path):
-    cfg = TrainConfig(out=str(tmp_path / "run"), data=data, preset="baseline", model_overrides=TINY_MODEL,
-                      max_steps=2, batch_size=2, progress=False)
+    cfg = TrainConfig(
+        out=str(tmp_path / "run"),
+        data=data,
+        preset="baseline",
+        model_overrides=TINY_MODEL,
+        max_steps=2,
+        batch_size=2,
+        progress=False,
+    )
     train(cfg)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     out = tmp_path / "eval"
-    done = subprocess.run([sys.executable, "-m", "posehead", "evaluate", "--checkpoint", str(tmp_path / "run" / "last.pt"),
-                           "--split", "test", "--out", str(out), "--quiet"], capture_output=True, text=True, env=env,
-                          timeout=120)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "posehead",
+            "evaluate",
+            "--checkpoint",
+            str(tmp_path / "run" / "last.pt"),
+            "--split",
+            "test",
+            "--out",
+            str(out),
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
     assert done.returncode == 0, done.stderr
     assert "| Object | AUC ADD-S" in done.stdout
     m = json.load(open(out / "metrics.json"))
     assert m["preset"] == "baseline" and m["train_step"] == 2 and m["images"] == 4
     assert 0.0 <= m["auc_add_s"] <= 1.0 and os.path.getsize(out / "predictions.csv") > 0
     base = tmp_path / "base"
-    done = subprocess.run([sys.executable, "-m", "posehead", "evaluate", "--mean-pose-baseline", "--data", data,
-                           "--out", str(base), "--quiet"], capture_output=True, text=True, env=env, timeout=120)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "posehead",
+            "evaluate",
+            "--mean-pose-baseline",
+            "--data",
+            data,
+            "--out",
+            str(base),
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
     assert done.returncode == 0, done.stderr
     b = json.load(open(base / "metrics.json"))
     assert b["predictor"] == "mean_pose_baseline" and b["detected_fraction"] == 1.0 and not math.isnan(b["auc_add_s"])
-    bad = subprocess.run([sys.executable, "-m", "posehead", "evaluate", "--checkpoint", str(tmp_path / "nope.pt"),
-                          "--out", str(base)], capture_output=True, text=True, env=env, timeout=120)
+    bad = subprocess.run(
+        [sys.executable, "-m", "posehead", "evaluate", "--checkpoint", str(tmp_path / "nope.pt"), "--out", str(base)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
     assert bad.returncode == 2 and "nope.pt: checkpoint file missing" in bad.stderr

@@ -33,11 +33,13 @@ FAMILIES = ["global", "shifted_window", "early_fusion", "deformable"]
 # not a multiple of the window, ...).
 CASES = {
     "global": ShapeSpec("global", "test", dict(heads=3, Nq=7, Nk=11, d=8), {"default": 2}),
-    "shifted_window": ShapeSpec("shifted_window", "test", dict(heads=2, H=10, W=12, d=8, window=4, shift=2),
-                                {"default": 2}),
+    "shifted_window": ShapeSpec(
+        "shifted_window", "test", dict(heads=2, H=10, W=12, d=8, window=4, shift=2), {"default": 2}
+    ),
     "early_fusion": ShapeSpec("early_fusion", "test", dict(heads=2, Np=13, No=5, d=8), {"default": 2}),
-    "deformable": ShapeSpec("deformable", "test", dict(levels=((6, 5), (3, 3)), Q=7, heads=2, d=8, points=3),
-                            {"default": 2}),
+    "deformable": ShapeSpec(
+        "deformable", "test", dict(levels=((6, 5), (3, 3)), Q=7, heads=2, d=8, points=3), {"default": 2}
+    ),
 }
 BATCH = 2
 
@@ -80,10 +82,10 @@ def hand_forward_backward_flops(family: str, p: dict, fused: bool, B: int = BATC
 #: (device "*": every device).
 NOT_COUNTED_BY_FLOPCOUNTERMODE = {
     ("deformable", "reference", "*"): "grid_sample has no FLOP formula; deformable owner: register one for the "
-                                      "reference path (the bench uses attnops.flops instead)",
+    "reference path (the bench uses attnops.flops instead)",
     ("deformable", "torch", "*"): "embedding_bag gathers are not counted; deformable owner: route the 'torch' "
-                                  "implementation through the torch.library op with register_flop_formula "
-                                  "(the bench uses attnops.flops instead)",
+    "implementation through the torch.library op with register_flop_formula "
+    "(the bench uses attnops.flops instead)",
 }
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
@@ -96,8 +98,9 @@ def runnable_cases():
     for device in DEVICES:
         for family in FAMILIES:
             for impl in attnops.list_implementations(family):
-                reason = (NOT_COUNTED_BY_FLOPCOUNTERMODE.get((family, impl, device))
-                          or NOT_COUNTED_BY_FLOPCOUNTERMODE.get((family, impl, "*")))
+                reason = NOT_COUNTED_BY_FLOPCOUNTERMODE.get(
+                    (family, impl, device)
+                ) or NOT_COUNTED_BY_FLOPCOUNTERMODE.get((family, impl, "*"))
                 out.append(pytest.param(family, impl, device, reason, id=f"{family}-{impl}-{device}"))
     return out
 
@@ -184,8 +187,16 @@ def test_model_flops_include_deformable_formula():
     import posehead
     from posehead.measure import count_model_flops
 
-    tiny = dict(d_model=16, n_heads=2, ffn_dim=16, encoder_layers=1, decoder_layers=1, num_objects=2,
-                num_classes=3, stem_channels=8)
+    tiny = dict(
+        d_model=16,
+        n_heads=2,
+        ffn_dim=16,
+        encoder_layers=1,
+        decoder_layers=1,
+        num_objects=2,
+        num_classes=3,
+        stem_channels=8,
+    )
     images, K = torch.rand(1, 3, 64, 64), torch.eye(3)[None]
     counts = {}
     for impl in ("reference", "auto"):  # auto: the "torch" embedding_bag path on the CPU

@@ -100,7 +100,9 @@ def test_giou_properties():
     torch.testing.assert_close(G.generalized_box_iou(b, a), g.T)  # symmetric
     torch.testing.assert_close(torch.diagonal(G.generalized_box_iou(a, a)), torch.ones(6, dtype=torch.float64))
     # elementwise == diagonal of pairwise
-    torch.testing.assert_close(G.elementwise_generalized_box_iou(a, b[:6]), torch.diagonal(G.generalized_box_iou(a, b[:6])))
+    torch.testing.assert_close(
+        G.elementwise_generalized_box_iou(a, b[:6]), torch.diagonal(G.generalized_box_iou(a, b[:6]))
+    )
     # leading dims: batched == per batch
     A = G.box_cxcywh_to_xyxy(random_boxes_cxcywh(2, 4, gen=gen))
     Bx = G.box_cxcywh_to_xyxy(random_boxes_cxcywh(2, 3, gen=gen))
@@ -149,14 +151,20 @@ def test_box_keypoints_layout():
 
 
 def test_cross_ratio_of_thirds_is_four_thirds_in_3d_and_after_projection():
-    line = torch.tensor([0.0, 1 / 3, 2 / 3, 1.0], dtype=torch.float64)[:, None] * torch.tensor([[1.0, 2.0]], dtype=torch.float64)
+    line = torch.tensor([0.0, 1 / 3, 2 / 3, 1.0], dtype=torch.float64)[:, None] * torch.tensor(
+        [[1.0, 2.0]], dtype=torch.float64
+    )
     assert G.cross_ratio(line, eps=0).item() == pytest.approx(4 / 3, rel=1e-12)
     assert G.CROSS_RATIO_TARGET == pytest.approx(4 / 3)
     gen = torch.Generator().manual_seed(3)
     lo = -0.05 - 0.1 * torch.rand(6, 3, generator=gen, dtype=torch.float64)
     hi = 0.05 + 0.1 * torch.rand(6, 3, generator=gen, dtype=torch.float64)
     kp = G.box_keypoints(lo, hi)
-    R, t = random_rotations(6, 4), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64) + 0.1 * torch.randn(6, 3, generator=gen, dtype=torch.float64)
+    R, t = (
+        random_rotations(6, 4),
+        torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+        + 0.1 * torch.randn(6, 3, generator=gen, dtype=torch.float64),
+    )
     uv = G.project(G.transform_points(kp, R, t), random_K(6, gen))  # [6, 32, 2]
     normalised = uv / torch.tensor([640.0, 480.0], dtype=torch.float64)  # anisotropic scaling
     edges = torch.tensor(G.EDGE_KEYPOINT_INDICES)

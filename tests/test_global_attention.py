@@ -9,11 +9,11 @@ import pytest
 import torch
 from hypothesis import given
 from hypothesis import strategies as st
+from registry_cases import implementations, optimised, require
+from registry_cases import tolerance as registry_tolerance
 
 from attnops.global_attention import GlobalAttention, global_attention
 from attnops.registry import UnknownImplementationError, select
-from registry_cases import implementations, optimised, require
-from registry_cases import tolerance as registry_tolerance
 
 IMPLS = implementations("global")  # every registered implementation, plugins included
 
@@ -131,9 +131,7 @@ def test_gradcheck(impl, mask):
     q, k, v, key_padding_mask = make_inputs(p)
     args = [t.requires_grad_() for t in (q, k, v)]
     supported(impl, *args, key_padding_mask)
-    assert torch.autograd.gradcheck(
-        lambda q, k, v: global_attention(q, k, v, key_padding_mask, impl=impl), args
-    )
+    assert torch.autograd.gradcheck(lambda q, k, v: global_attention(q, k, v, key_padding_mask, impl=impl), args)
 
 
 def good_args():
@@ -262,7 +260,8 @@ def test_cuda_matches_reference_forward_and_backward(impl, dtype, p):
     if dtype == torch.float32:
         inputs = [t.requires_grad_() for t in (q, k, v)]
         grad_out = torch.randn_like(out)
-        grads = [torch.autograd.grad(global_attention(*inputs, mask, impl=i), inputs, grad_out)
-                 for i in ("reference", impl)]
+        grads = [
+            torch.autograd.grad(global_attention(*inputs, mask, impl=i), inputs, grad_out) for i in ("reference", impl)
+        ]
         for a, b in zip(*grads):
             torch.testing.assert_close(a, b, **tolerance(impl, dtype))

@@ -126,11 +126,24 @@ def test_ploss_and_sloss_known_values():
             assert expect < ((pts[label] @ Rz.T) - pts[label]).norm(dim=-1).mean()
         assert terms["loss_rotation"].item() == pytest.approx(expect.item(), rel=1e-5)
     # SLoss vanishes for a rotation by the cylinder's symmetry, PLoss does not
-    R15 = torch.tensor([[math.cos(math.pi / 12), -math.sin(math.pi / 12), 0], [math.sin(math.pi / 12), math.cos(math.pi / 12), 0], [0, 0, 1]])
+    R15 = torch.tensor(
+        [
+            [math.cos(math.pi / 12), -math.sin(math.pi / 12), 0],
+            [math.sin(math.pi / 12), math.cos(math.pi / 12), 0],
+            [0, 0, 1],
+        ]
+    )
     s = crit.loss_pose(R15[None], torch.zeros(1, 3), I[None], torch.zeros(1, 3), torch.tensor([1]), 1.0)
     assert s["loss_rotation"].item() < 1e-5
     # translation: L1 summed over x, y, z, divided by the number of boxes
-    t = crit.loss_pose(I.expand(2, 3, 3), torch.tensor([[0.01, -0.02, 0.03], [0.0, 0.0, 0.1]]), I.expand(2, 3, 3), torch.zeros(2, 3), torch.tensor([0, 2]), 4.0)
+    t = crit.loss_pose(
+        I.expand(2, 3, 3),
+        torch.tensor([[0.01, -0.02, 0.03], [0.0, 0.0, 0.1]]),
+        I.expand(2, 3, 3),
+        torch.zeros(2, 3),
+        torch.tensor([0, 2]),
+        4.0,
+    )
     assert t["loss_translation"].item() == pytest.approx((0.06 + 0.1) / 4)
 
 
@@ -167,7 +180,15 @@ def test_total_is_the_weighted_sum_over_final_and_aux_layers():
     out["pred_boxes"] = out["pred_boxes"] * 0.9 + 0.05 * torch.rand(2, 5, 4, generator=gen)
     out["pred_translation"] = out["pred_translation"] + 0.01
     out["aux_outputs"] = [outputs_at_target(targets, N=5, seed=s, logit=0.5) for s in (1, 2)]
-    weights = {"ce": 2.0, "bbox": 3.0, "giou": 0.5, "keypoints": 7.0, "cross_ratio": 1.5, "rotation": 4.0, "translation": 6.0}
+    weights = {
+        "ce": 2.0,
+        "bbox": 3.0,
+        "giou": 0.5,
+        "keypoints": 7.0,
+        "cross_ratio": 1.5,
+        "rotation": 4.0,
+        "translation": 6.0,
+    }
     crit = criterion(weights=weights)
     terms = crit(out, targets)
     names = [f"loss_{k}" for k in weights]
@@ -198,7 +219,9 @@ def test_loss_subset_needs_only_its_target_keys():
     targets = make_targets([2])
     det_only = [{"labels": t["labels"], "boxes": t["boxes"]} for t in targets]
     out = outputs_at_target(targets, N=4)
-    terms = criterion(losses=("labels", "boxes"))({"pred_logits": out["pred_logits"], "pred_boxes": out["pred_boxes"]}, det_only)
+    terms = criterion(losses=("labels", "boxes"))(
+        {"pred_logits": out["pred_logits"], "pred_boxes": out["pred_boxes"]}, det_only
+    )
     assert set(terms) == {"loss_ce", "loss_bbox", "loss_giou", "loss"}
 
 

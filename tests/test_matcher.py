@@ -13,7 +13,9 @@ def random_problem(B, N, C, sizes, seed):
     gen = torch.Generator().manual_seed(seed)
     outputs = {
         "pred_logits": torch.randn(B, N, C + 1, generator=gen),
-        "pred_boxes": torch.cat((torch.rand(B, N, 2, generator=gen), 0.05 + 0.4 * torch.rand(B, N, 2, generator=gen)), -1),
+        "pred_boxes": torch.cat(
+            (torch.rand(B, N, 2, generator=gen), 0.05 + 0.4 * torch.rand(B, N, 2, generator=gen)), -1
+        ),
     }
     targets = []
     for n in sizes:
@@ -29,12 +31,10 @@ def cost_matrix(logits, boxes, t, w=(1.0, 5.0, 2.0)):
     C = torch.zeros(N, n, dtype=torch.float64)
     for i in range(N):
         for j in range(n):
-            giou = generalized_box_iou(box_cxcywh_to_xyxy(boxes[i : i + 1]), box_cxcywh_to_xyxy(t["boxes"][j : j + 1]))[0, 0]
-            C[i, j] = (
-                -w[0] * prob[i, t["labels"][j]]
-                + w[1] * (boxes[i] - t["boxes"][j]).abs().sum()
-                - w[2] * giou
-            )
+            giou = generalized_box_iou(box_cxcywh_to_xyxy(boxes[i : i + 1]), box_cxcywh_to_xyxy(t["boxes"][j : j + 1]))[
+                0, 0
+            ]
+            C[i, j] = -w[0] * prob[i, t["labels"][j]] + w[1] * (boxes[i] - t["boxes"][j]).abs().sum() - w[2] * giou
     return C
 
 
@@ -53,7 +53,7 @@ def brute_force(C):
 @pytest.mark.parametrize("N,n", [(3, 3), (5, 3), (6, 1), (4, 4)])
 def test_matches_brute_force_optimum(seed, N, n):
     outputs, targets = random_problem(1, N, 4, [n], seed)
-    (i, j), = HungarianMatcher()(outputs, targets)
+    ((i, j),) = HungarianMatcher()(outputs, targets)
     assert i.dtype == j.dtype == torch.int64 and len(i) == len(j) == n
     assert len(set(i.tolist())) == n and sorted(j.tolist()) == list(range(n))
     assert bool((i[1:] > i[:-1]).all())  # prediction indices come sorted, as documented
@@ -64,7 +64,7 @@ def test_matches_brute_force_optimum(seed, N, n):
 def test_weights_change_the_cost_as_documented():
     outputs, targets = random_problem(1, 5, 3, [4], 11)
     for w in [(1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0), (2.0, 3.0, 0.5)]:
-        (i, j), = HungarianMatcher(*w)(outputs, targets)
+        ((i, j),) = HungarianMatcher(*w)(outputs, targets)
         C = cost_matrix(outputs["pred_logits"][0], outputs["pred_boxes"][0], targets[0], w)
         assert C[i, j].sum().item() == pytest.approx(brute_force(C), abs=1e-5)
 
@@ -90,7 +90,7 @@ def test_empty_targets():
 
 def test_more_targets_than_predictions_matches_every_prediction():
     outputs, targets = random_problem(1, 3, 4, [5], 7)
-    (i, j), = HungarianMatcher()(outputs, targets)
+    ((i, j),) = HungarianMatcher()(outputs, targets)
     assert sorted(i.tolist()) == [0, 1, 2] and len(set(j.tolist())) == 3
 
 
@@ -101,7 +101,7 @@ def test_perfect_predictions_are_matched_to_their_targets():
     outputs["pred_boxes"][0, perm] = targets[0]["boxes"]
     outputs["pred_logits"][0, perm] = -10.0
     outputs["pred_logits"][0, perm, targets[0]["labels"]] = 10.0
-    (i, j), = HungarianMatcher()(outputs, targets)
+    ((i, j),) = HungarianMatcher()(outputs, targets)
     assert torch.equal(perm[j], i)
 
 

@@ -15,7 +15,9 @@ def rotations(n, seed):
 
 
 def cube_corners(half=0.05):
-    return torch.tensor([[x, y, z] for x in (-half, half) for y in (-half, half) for z in (-half, half)], dtype=torch.float64)
+    return torch.tensor(
+        [[x, y, z] for x in (-half, half) for y in (-half, half) for z in (-half, half)], dtype=torch.float64
+    )
 
 
 def cylinder_points(n_angles=24, n_heights=5, radius=0.04, height=0.1):
@@ -180,14 +182,23 @@ def test_auc_is_the_step_integral_plus_the_documented_right_endpoint_term():
 def test_accuracy_within_diameter():
     e = [0.001, 0.009, 0.011, math.inf]
     assert M.accuracy_within_diameter(e, 0.1) == pytest.approx(0.5)
-    assert M.accuracy_within_diameter(e, [0.1, 0.05, 0.2, 1.0]) == pytest.approx(0.5)  # 0.001<0.01, 0.009>0.005, 0.011<0.02, inf
+    assert M.accuracy_within_diameter(e, [0.1, 0.05, 0.2, 1.0]) == pytest.approx(
+        0.5
+    )  # 0.001<0.01, 0.009>0.005, 0.011<0.02, inf
 
 
 def test_per_class_table_and_markdown():
     labels = [0, 0, 2, 2, 2]
     add_s_err = [0.0, 0.05, 0.01, 0.02, math.inf]
     add_err = [0.0, 0.08, 0.01, 0.03, math.inf]
-    rows = M.per_class_table(labels, add_s_err, add_err, diameters=[0.1, 0.2, 0.3], class_names=["a", "b", "c"], symmetric=[False, False, True])
+    rows = M.per_class_table(
+        labels,
+        add_s_err,
+        add_err,
+        diameters=[0.1, 0.2, 0.3],
+        class_names=["a", "b", "c"],
+        symmetric=[False, False, True],
+    )
     assert [r.name for r in rows] == ["a", "c*", "mean"]
     assert rows[0].auc_add_s == pytest.approx(M.auc([0.0, 0.05]))
     assert rows[1].auc_add_or_add_s == pytest.approx(M.auc([0.01, 0.03, math.inf]))
@@ -225,7 +236,11 @@ def test_instance_errors_end_to_end():
     logits[1, :, C] = 5.0  # image 1: no objects
     outputs = {"pred_logits": logits, "pred_rotation": R, "pred_translation": t}
     targets = [
-        {"labels": torch.tensor([2, 0, 1]), "rotation": R[0, [1, 3, 0]], "translation": t[0, [1, 3, 0]] + torch.tensor([0.0, 0.0, 0.0])},
+        {
+            "labels": torch.tensor([2, 0, 1]),
+            "rotation": R[0, [1, 3, 0]],
+            "translation": t[0, [1, 3, 0]] + torch.tensor([0.0, 0.0, 0.0]),
+        },
         {"labels": torch.tensor([1]), "rotation": R[1, :1], "translation": t[1, :1]},
     ]
     targets[0]["translation"][1] += torch.tensor([0.01, 0.0, 0.0])  # class 0 off by 1 cm

@@ -5,9 +5,9 @@ import torch
 
 import posehead
 from posehead import geometry as G
+from posehead.losses import HungarianPoseLoss
 from posehead.models.aggregation import QueryAggregation
 from posehead.models.heads import PoseHeadSet, decode_predictions
-from posehead.losses import HungarianPoseLoss
 
 PRESETS = posehead.list_presets()
 C = 3
@@ -17,7 +17,17 @@ ALL = PRESETS
 
 
 def tiny(preset, **kw):
-    base = dict(d_model=32, n_heads=4, ffn_dim=64, encoder_layers=1, decoder_layers=2, num_classes=C, num_objects=5, dropout=0.0, stem_channels=8)
+    base = dict(
+        d_model=32,
+        n_heads=4,
+        ffn_dim=64,
+        encoder_layers=1,
+        decoder_layers=2,
+        num_classes=C,
+        num_objects=5,
+        dropout=0.0,
+        stem_channels=8,
+    )
     if preset == "model_a":
         base["window_size"] = 4
     base.update(kw)
@@ -40,17 +50,23 @@ def targets_for(B, seed=0):
         out.append(
             {
                 "labels": torch.randint(0, C, (n,), generator=gen),
-                "boxes": torch.cat((0.3 + 0.4 * torch.rand(n, 2, generator=gen), 0.1 + 0.2 * torch.rand(n, 2, generator=gen)), -1),
+                "boxes": torch.cat(
+                    (0.3 + 0.4 * torch.rand(n, 2, generator=gen), 0.1 + 0.2 * torch.rand(n, 2, generator=gen)), -1
+                ),
                 "keypoints": kp,
                 "rotation": G.rot6d_to_matrix(torch.randn(n, 6, generator=gen)),
-                "translation": torch.cat((0.1 * torch.randn(n, 2, generator=gen), 1 + 0.1 * torch.rand(n, 1, generator=gen)), -1),
+                "translation": torch.cat(
+                    (0.1 * torch.randn(n, 2, generator=gen), 1 + 0.1 * torch.rand(n, 1, generator=gen)), -1
+                ),
             }
         )
     return out
 
 
 def criterion():
-    return HungarianPoseLoss(C, torch.randn(C, 30, 3, generator=torch.Generator().manual_seed(1)) * 0.05, [False, True, False])
+    return HungarianPoseLoss(
+        C, torch.randn(C, 30, 3, generator=torch.Generator().manual_seed(1)) * 0.05, [False, True, False]
+    )
 
 
 def check_outputs(out, B, N, layers):
@@ -89,7 +105,11 @@ def test_preset_forward_backward_and_one_step(preset, refine):
     # Zero gradients at the first step, by initialisation only: the hidden layers of the
     # zero-initialised Δ geometry heads, and (deformable encoder) the level embedding, which
     # reaches the output only through MSDeformAttn's zero-initialised offset/weight layers.
-    frozen_by_init = {n for n in params if refine and n.startswith("heads.sets.1.") and "embed.layers.2." not in n and "class" not in n}
+    frozen_by_init = {
+        n
+        for n in params
+        if refine and n.startswith("heads.sets.1.") and "embed.layers.2." not in n and "class" not in n
+    }
     if preset == "model_b":
         frozen_by_init.add("encoder.level_embed")
     assert set(with_grad) == set(params) - set(no_grad) - frozen_by_init
@@ -165,7 +185,9 @@ def test_aux_outputs_length_and_refinement_adds_deltas(refine):
     with torch.no_grad():
         for l in range(1, 3):
             raw = model.heads.sets[l if refine else 0](objects[l])
-            logit = torch.logit(layers[l]["pred_boxes"].double()) - (torch.logit(layers[l - 1]["pred_boxes"].double()) if refine else 0)
+            logit = torch.logit(layers[l]["pred_boxes"].double()) - (
+                torch.logit(layers[l - 1]["pred_boxes"].double()) if refine else 0
+            )
             torch.testing.assert_close(logit.float(), raw["box"], atol=2e-4, rtol=1e-3)
             dlogits = layers[l]["pred_logits"] - (layers[l - 1]["pred_logits"] if refine else 0)
             torch.testing.assert_close(dlogits, raw["logits"], atol=1e-5, rtol=1e-5)
@@ -252,7 +274,9 @@ def test_per_family_impl_reaches_each_operator():
     images, K = inputs()
     everywhere.load_state_dict(model.state_dict())
     with torch.no_grad():
-        torch.testing.assert_close(model.eval()(images, K)["pred_boxes"], everywhere.eval()(images, K)["pred_boxes"], atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(
+            model.eval()(images, K)["pred_boxes"], everywhere.eval()(images, K)["pred_boxes"], atol=1e-4, rtol=1e-4
+        )
 
 
 @pytest.mark.parametrize("aggregation", [1, 3])

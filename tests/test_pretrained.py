@@ -14,7 +14,8 @@ import posehead
 from posehead.cli import main as posehead_main
 from posehead.data import SynthConfig, generate_dataset
 from posehead.data.png import read_png
-from posehead.models import BENCHMARK, PRESETS, pretrained as pretrained_mod
+from posehead.models import BENCHMARK, PRESETS
+from posehead.models import pretrained as pretrained_mod
 
 
 def test_proposed_presets_aggregate_and_refine_the_baseline_does_not():
@@ -91,23 +92,60 @@ def test_benchmark_test_split_does_not_depend_on_the_training_images(tmp_path):
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
     root = tmp_path_factory.mktemp("data") / "tiny"
-    generate_dataset(root, SynthConfig(train_images=8, test_images=4, size=(32, 48), seed=3), workers=1,
-                     progress=False)
+    generate_dataset(root, SynthConfig(train_images=8, test_images=4, size=(32, 48), seed=3), workers=1, progress=False)
     return str(root)
 
 
 #: a tiny benchmark configuration for the tests (BENCHMARK with smaller widths and depths)
-TINY = {**BENCHMARK, "d_model": 32, "n_heads": 2, "ffn_dim": 32, "encoder_layers": 1, "decoder_layers": 1,
-        "num_objects": 4, "stem_channels": 8}
+TINY = {
+    **BENCHMARK,
+    "d_model": 32,
+    "n_heads": 2,
+    "ffn_dim": 32,
+    "encoder_layers": 1,
+    "decoder_layers": 1,
+    "num_objects": 4,
+    "stem_channels": 8,
+}
 
 
 def test_side_by_side_training_export_and_pretrained_rows(tiny_data, tmp_path, monkeypatch):
     out, weights = tmp_path / "report", tmp_path / "weights"
     sets = [a for k, v in TINY.items() if k != "num_classes" for a in ("--set", f"{k}={json.dumps(v)}")]
-    common = ["--data", tiny_data, "--presets", "baseline,model_c", "--batch-size", "2", "--fps-batch", "2",
-              "--fps-seconds", "0.05", "--threads", "1", "--quiet", "--no-plugins", *sets]
-    assert posehead_main(["report", "--out", str(out), "--steps-per-model", "2", "--train-jobs", "2",
-                          "--export-weights", str(weights), *common]) == 0
+    common = [
+        "--data",
+        tiny_data,
+        "--presets",
+        "baseline,model_c",
+        "--batch-size",
+        "2",
+        "--fps-batch",
+        "2",
+        "--fps-seconds",
+        "0.05",
+        "--threads",
+        "1",
+        "--quiet",
+        "--no-plugins",
+        *sets,
+    ]
+    assert (
+        posehead_main(
+            [
+                "report",
+                "--out",
+                str(out),
+                "--steps-per-model",
+                "2",
+                "--train-jobs",
+                "2",
+                "--export-weights",
+                str(weights),
+                *common,
+            ]
+        )
+        == 0
+    )
     report = json.loads((out / "report.json").read_text())
     for m in report["models"]:
         assert m["status"] == "done" and m["training"]["source"] == "trained" and m["training"]["steps"] == 2
@@ -128,6 +166,10 @@ def test_side_by_side_training_export_and_pretrained_rows(tiny_data, tmp_path, m
         assert m["training"]["source"] == "pretrained" and m["training"]["steps"] == 2
         assert m["accuracy"]["auc_add_s"] == pytest.approx(trained[m["key"]]["auc_add_s"], abs=0.02)
     # exporting needs trained models; --train needs --quick
-    assert posehead_main(["report", "--out", str(tmp_path / "x"), "--pretrained", "--export-weights",
-                          str(weights), *common]) == 2
+    assert (
+        posehead_main(
+            ["report", "--out", str(tmp_path / "x"), "--pretrained", "--export-weights", str(weights), *common]
+        )
+        == 2
+    )
     assert posehead_main(["report", "--out", str(tmp_path / "y"), "--train", *common]) == 2

@@ -25,9 +25,7 @@ BUILTIN_FAMILIES = ["deformable", "early_fusion", "global", "shifted_window"]
 def _toy_registry() -> Registry:
     reg = Registry(entry_point_group=None)
     reg.register_operator(Operator("toy", description="x + 1"))
-    reg.register_implementation(
-        Implementation("toy", "reference", fn=lambda x: x + 1, priority={"cpu": 0, "cuda": 0})
-    )
+    reg.register_implementation(Implementation("toy", "reference", fn=lambda x: x + 1, priority={"cpu": 0, "cuda": 0}))
     reg.register_implementation(
         Implementation(
             "toy",
@@ -42,9 +40,7 @@ def _toy_registry() -> Registry:
         Implementation("toy", "gpu_only", fn=lambda x: x + 1, devices=("cuda",), priority={"cuda": 50})
     )
     reg.register_implementation(
-        Implementation(
-            "toy", "missing", fn=lambda x: x, priority={"cpu": 99}, available=lambda: "pkg is not installed"
-        )
+        Implementation("toy", "missing", fn=lambda x: x, priority={"cpu": 99}, available=lambda: "pkg is not installed")
     )
     return reg
 
@@ -210,9 +206,7 @@ def test_cli_list_shows_every_family_and_plugin_failures(monkeypatch, capsys):
 
 
 def test_attnops_list_command_on_this_machine():
-    out = subprocess.run(
-        [sys.executable, "-m", "attnops", "list"], capture_output=True, text=True, check=True
-    ).stdout
+    out = subprocess.run([sys.executable, "-m", "attnops", "list"], capture_output=True, text=True, check=True).stdout
     for family in BUILTIN_FAMILIES:
         assert f"\n{family}:" in out or out.startswith(f"{family}:"), out
     assert "reference" in out

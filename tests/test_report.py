@@ -10,28 +10,61 @@ import pytest
 import torch
 
 import posehead
+from posehead.checkpoint import build_model_from_checkpoint, load_checkpoint
 from posehead.cli import main as posehead_main
 from posehead.data import SynthConfig, generate_dataset
-from posehead.checkpoint import build_model_from_checkpoint, load_checkpoint
 from posehead.measure import count_model_flops
 from posehead.report import model_specs
 
-TINY = ["--set", "d_model=32", "--set", "n_heads=2", "--set", "ffn_dim=32", "--set", "encoder_layers=1",
-        "--set", "decoder_layers=1", "--set", "num_objects=4", "--set", "stem_channels=8"]
+TINY = [
+    "--set",
+    "d_model=32",
+    "--set",
+    "n_heads=2",
+    "--set",
+    "ffn_dim=32",
+    "--set",
+    "encoder_layers=1",
+    "--set",
+    "decoder_layers=1",
+    "--set",
+    "num_objects=4",
+    "--set",
+    "stem_channels=8",
+]
 
 
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
     root = tmp_path_factory.mktemp("data") / "tiny"
-    generate_dataset(root, SynthConfig(train_images=8, test_images=4, size=(32, 48), seed=3), workers=1,
-                     progress=False)
+    generate_dataset(root, SynthConfig(train_images=8, test_images=4, size=(32, 48), seed=3), workers=1, progress=False)
     return str(root)
 
 
 def _report_args(data, out, *extra):
-    return ["report", "--data", data, "--out", str(out), "--presets", "baseline", "--steps-per-model", "3",
-            "--batch-size", "2", "--fps-batch", "2", "--fps-seconds", "0.05", "--threads", "1", "--quiet",
-            "--no-plugins", *TINY, *extra]
+    return [
+        "report",
+        "--data",
+        data,
+        "--out",
+        str(out),
+        "--presets",
+        "baseline",
+        "--steps-per-model",
+        "3",
+        "--batch-size",
+        "2",
+        "--fps-batch",
+        "2",
+        "--fps-seconds",
+        "0.05",
+        "--threads",
+        "1",
+        "--quiet",
+        "--no-plugins",
+        *TINY,
+        *extra,
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -59,8 +92,10 @@ def test_writes_markdown_json_and_plots(tiny_report):
     for png in ("accuracy_vs_fps.png", "flops_params.png"):
         assert (tiny_report / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     md = (tiny_report / "report.md").read_text()
-    assert ("| model | attention | AUC ADD-S | AUC ADD(-S) | ADD(-S) < 0.1d | × floor | other-seed test | params | "
-            "FLOPs | fps (CPU, batch 1) |") in md
+    assert (
+        "| model | attention | AUC ADD-S | AUC ADD(-S) | ADD(-S) < 0.1d | × floor | other-seed test | params | "
+        "FLOPs | fps (CPU, batch 1) |"
+    ) in md
     assert "| baseline | global (enc + dec) |" in md
     assert "3 optimiser steps per model" in md and "1 torch thread(s)" in md
     assert "**ADD-S** the mean distance from each predicted point to the nearest true one" in md  # the definitions
@@ -119,7 +154,9 @@ def test_checkpoint_and_resume(tiny_data, tiny_report, tmp_path):
 def test_operator_variants_and_errors(capsys):
     specs, notes = model_specs(["baseline"], ["deformable:reference", "global"], plugins=False)
     assert [(s.key, s.preset, s.overrides) for s in specs] == [
-        ("baseline", "baseline", {}), ("model_b[deformable:reference]", "model_b", {"impl": "reference"})]
+        ("baseline", "baseline", {}),
+        ("model_b[deformable:reference]", "model_b", {"impl": "reference"}),
+    ]
     with pytest.raises(ValueError, match="unknown operator family"):
         model_specs([], ["linear"])
     with pytest.raises(ValueError, match="unknown implementation"):

@@ -8,13 +8,12 @@ from unittest import mock
 
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
-
-from attnops.registry import UnknownImplementationError, select
 from registry_cases import implementations, optimised, require
 from registry_cases import tolerance as registry_tolerance
-from attnops.shifted_window.sdpa import _cached_tables
+
+from attnops.registry import UnknownImplementationError, select
 from attnops.shifted_window import (
     PatchMerging,
     ShiftedWindowAttention,
@@ -22,6 +21,7 @@ from attnops.shifted_window import (
     SwinStages,
     shifted_window_attention,
 )
+from attnops.shifted_window.sdpa import _cached_tables
 
 IMPLS = implementations("shifted_window")  # every registered implementation, plugins included
 
@@ -308,7 +308,9 @@ def test_swin_stages_rejects_inconsistent_config():
     ],
 )
 def test_cuda_matches_reference_forward_and_backward(impl, dtype, p):
-    q, k, v, table = (t.cuda() for t in make_inputs(p["B"], p["heads"], p["H"], p["W"], p["d"], p["window"], True, p["seed"], dtype))
+    q, k, v, table = (
+        t.cuda() for t in make_inputs(p["B"], p["heads"], p["H"], p["W"], p["d"], p["window"], True, p["seed"], dtype)
+    )
     table = table * 0.1 if p["bias"] else None
     w, s = p["window"], p["shift"]
     require("shifted_window", impl, dict(q=q, k=k, v=v, rel_pos_bias=table))

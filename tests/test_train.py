@@ -13,14 +13,15 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
-from posehead.data import SynthConfig, generate_dataset
 from posehead.checkpoint import CheckpointError, load_checkpoint
+from posehead.data import SynthConfig, generate_dataset
 from posehead.engine import train
 from posehead.recipe import EpochSampler, TrainConfig, learning_rate_factor
 
 # A model small enough for a few CPU steps a second; dropout on, to test the RNG restore.
-TINY_MODEL = dict(d_model=32, n_heads=2, ffn_dim=64, encoder_layers=1, decoder_layers=2, num_objects=6,
-                  stem_channels=8, dropout=0.1)
+TINY_MODEL = dict(
+    d_model=32, n_heads=2, ffn_dim=64, encoder_layers=1, decoder_layers=2, num_objects=6, stem_channels=8, dropout=0.1
+)
 
 
 @pytest.fixture(scope="module")
@@ -30,8 +31,19 @@ def data(tmp_path_factory) -> str:
 
 
 def _config(data, out, **kw) -> TrainConfig:
-    base = dict(out=str(out), data=data, preset="baseline", model_overrides=dict(TINY_MODEL), batch_size=2,
-                lr=1e-3, warmup_steps=2, progress=False, eval_every=100, log_every=1, device="cpu")
+    base = dict(
+        out=str(out),
+        data=data,
+        preset="baseline",
+        model_overrides=dict(TINY_MODEL),
+        batch_size=2,
+        lr=1e-3,
+        warmup_steps=2,
+        progress=False,
+        eval_every=100,
+        log_every=1,
+        device="cpu",
+    )
     base.update(kw)
     return TrainConfig(**base)
 
@@ -98,9 +110,17 @@ def test_loss_decreases_when_overfitting_two_images(tmp_path):
     cfg = SynthConfig(train_images=2, test_images=1, size=(48, 64), seed=11, objects_per_image=(2, 3))
     root = generate_dataset(tmp_path / "two", cfg, workers=1, progress=False)
     losses = []
-    result = train(_config(root, tmp_path / "run", max_steps=60, lr=2e-3, warmup_steps=5,
-                           model_overrides={**TINY_MODEL, "dropout": 0.0}),
-                   on_step=lambda step, values: losses.append(values["loss"]))
+    result = train(
+        _config(
+            root,
+            tmp_path / "run",
+            max_steps=60,
+            lr=2e-3,
+            warmup_steps=5,
+            model_overrides={**TINY_MODEL, "dropout": 0.0},
+        ),
+        on_step=lambda step, values: losses.append(values["loss"]),
+    )
     assert result.step == 60 and not result.interrupted
     first, last = sum(losses[:5]) / 5, sum(losses[-5:]) / 5
     assert last < 0.6 * first, f"loss went from {first:.3f} to {last:.3f}"
@@ -160,8 +180,14 @@ def _free_port() -> int:
 
 
 def _ddp_worker(rank: int, world: int, port: int, data: str, out: str) -> None:
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world),
-                      LOCAL_RANK=str(rank), POSEHEAD_DIST_TIMEOUT_S="300")  # a deadlock fails, never hangs
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1",
+        MASTER_PORT=str(port),
+        RANK=str(rank),
+        WORLD_SIZE=str(world),
+        LOCAL_RANK=str(rank),
+        POSEHEAD_DIST_TIMEOUT_S="300",
+    )  # a deadlock fails, never hangs
     torch.set_num_threads(1)
     result = train(_config(data, out, max_steps=4, device="cpu"))
     torch.save({"state": result.model.state_dict(), "step": result.step}, os.path.join(out, f"rank{rank}.pt"))
@@ -189,11 +215,36 @@ def test_two_process_gloo_ddp_keeps_ranks_identical(data, tmp_path):
 def test_one_process_under_torchrun_uses_the_process_group(data, tmp_path):
     """torchrun --nproc_per_node=1 runs the N-process path (process group, DDP, collectives)."""
     out = tmp_path / "one"
-    env = dict(os.environ, RANK="0", LOCAL_RANK="0", WORLD_SIZE="1", MASTER_ADDR="127.0.0.1",
-               MASTER_PORT=str(_free_port()), PYTHONPATH=os.getcwd())
+    env = dict(
+        os.environ,
+        RANK="0",
+        LOCAL_RANK="0",
+        WORLD_SIZE="1",
+        MASTER_ADDR="127.0.0.1",
+        MASTER_PORT=str(_free_port()),
+        PYTHONPATH=os.getcwd(),
+    )
     sets = sum((["--set", f"{k}={json.dumps(v)}"] for k, v in TINY_MODEL.items()), [])
-    cmd = [sys.executable, "-m", "posehead", "train", "--data", data, "--preset", "baseline", "--out", str(out),
-           "--max-steps", "2", "--batch-size", "2", "--device", "cpu", "--quiet", *sets]
+    cmd = [
+        sys.executable,
+        "-m",
+        "posehead",
+        "train",
+        "--data",
+        data,
+        "--preset",
+        "baseline",
+        "--out",
+        str(out),
+        "--max-steps",
+        "2",
+        "--batch-size",
+        "2",
+        "--device",
+        "cpu",
+        "--quiet",
+        *sets,
+    ]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "distributed: gloo backend, 1 process(es)" in proc.stderr
@@ -209,25 +260,87 @@ def test_one_process_under_torchrun_uses_the_process_group(data, tmp_path):
 def test_cli_train_then_resume_with_a_longer_budget(data, tmp_path):
     out = tmp_path / "cli"
     sets = sum((["--set", f"{k}={json.dumps(v)}"] for k, v in TINY_MODEL.items()), [])
-    cmd = [sys.executable, "-m", "posehead", "train", "--data", data, "--preset", "baseline", "--out", str(out),
-           "--max-steps", "2", "--batch-size", "2", "--quiet", *sets]
+    cmd = [
+        sys.executable,
+        "-m",
+        "posehead",
+        "train",
+        "--data",
+        data,
+        "--preset",
+        "baseline",
+        "--out",
+        str(out),
+        "--max-steps",
+        "2",
+        "--batch-size",
+        "2",
+        "--quiet",
+        *sets,
+    ]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120)
     assert done.returncode == 0, done.stderr
     ckpt = load_checkpoint(out / "last.pt")
     assert ckpt["step"] == 2 and ckpt["model_config"]["overrides"]["d_model"] == 32
-    more = subprocess.run([sys.executable, "-m", "posehead", "train", "--resume", str(out / "last.pt"), "--out",
-                           str(out), "--max-steps", "3", "--quiet"], capture_output=True, text=True, env=env, timeout=120)
+    more = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "posehead",
+            "train",
+            "--resume",
+            str(out / "last.pt"),
+            "--out",
+            str(out),
+            "--max-steps",
+            "3",
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
     assert more.returncode == 0, more.stderr
     assert load_checkpoint(out / "last.pt")["step"] == 3
-    bad = subprocess.run([sys.executable, "-m", "posehead", "train", "--data", data, "--out", str(out / "x"),
-                          "--preset", "nope", "--max-steps", "1", "--quiet"], capture_output=True, text=True, env=env,
-                         timeout=120)
+    bad = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "posehead",
+            "train",
+            "--data",
+            data,
+            "--out",
+            str(out / "x"),
+            "--preset",
+            "nope",
+            "--max-steps",
+            "1",
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
     assert bad.returncode == 2 and "unknown preset 'nope'" in bad.stderr
-    helptext = subprocess.run([sys.executable, "-m", "posehead", "train", "--help"], capture_output=True, text=True,
-                              timeout=60).stdout
-    for option in ("--data", "--preset", "--out", "--epochs", "--minutes", "--resume", "--batch-size", "--lr",
-                   "--device", "--workers"):
+    helptext = subprocess.run(
+        [sys.executable, "-m", "posehead", "train", "--help"], capture_output=True, text=True, timeout=60
+    ).stdout
+    for option in (
+        "--data",
+        "--preset",
+        "--out",
+        "--epochs",
+        "--minutes",
+        "--resume",
+        "--batch-size",
+        "--lr",
+        "--device",
+        "--workers",
+    ):
         assert option in helptext
 
 
@@ -242,7 +355,9 @@ def test_cuda_training_with_autocast_and_resume(data, tmp_path, amp):
     assert part.interrupted and part.step == 3
     ckpt = load_checkpoint(tmp_path / "part" / "last.pt")
     assert "cuda" in ckpt["rng"][0] and (amp != "fp16" or "scaler" in ckpt)
-    rest = train(_config(data, tmp_path / "part", max_steps=6, device="cuda", amp=amp), resume=tmp_path / "part" / "last.pt")
+    rest = train(
+        _config(data, tmp_path / "part", max_steps=6, device="cuda", amp=amp), resume=tmp_path / "part" / "last.pt"
+    )
     assert rest.step == 6
     # CUDA kernels are not all deterministic: close, not bitwise
     for (k, a), b in zip(whole.model.state_dict().items(), rest.model.state_dict().values()):

@@ -31,8 +31,9 @@ class Case:
         return self.function(**self.kwargs, impl=impl)
 
 
-def _deformable_inputs(p: Mapping[str, Any], B: int, device: str, dtype: torch.dtype, gen: torch.Generator,
-                       requires_grad: bool) -> tuple[dict[str, Any], list[torch.Tensor]]:
+def _deformable_inputs(
+    p: Mapping[str, Any], B: int, device: str, dtype: torch.dtype, gen: torch.Generator, requires_grad: bool
+) -> tuple[dict[str, Any], list[torch.Tensor]]:
     """Deformable DETR-like inputs: queries sample a few pixels around their reference point.
 
     Encoder shapes (``Q=None``): one query per token, reference = the token's centre.
@@ -47,8 +48,9 @@ def _deformable_inputs(p: Mapping[str, Any], B: int, device: str, dtype: torch.d
     if p["Q"] is None:
         refs = []
         for h, w in levels:
-            y, x = torch.meshgrid((torch.arange(h, device=device) + 0.5) / h, (torch.arange(w, device=device) + 0.5) / w,
-                                  indexing="ij")
+            y, x = torch.meshgrid(
+                (torch.arange(h, device=device) + 0.5) / h, (torch.arange(w, device=device) + 0.5) / w, indexing="ij"
+            )
             refs.append(torch.stack([x.flatten(), y.flatten()], -1))
         ref = torch.cat(refs)[None].expand(B, S, 2)  # (B, Q=S, 2)
     else:
@@ -62,13 +64,27 @@ def _deformable_inputs(p: Mapping[str, Any], B: int, device: str, dtype: torch.d
     grads = [value, locations, weights]
     for t in grads:
         t.requires_grad_(requires_grad)
-    kwargs = dict(value=value, spatial_shapes=shapes, level_start_index=starts, sampling_locations=locations,
-                  attention_weights=weights)
+    kwargs = dict(
+        value=value,
+        spatial_shapes=shapes,
+        level_start_index=starts,
+        sampling_locations=locations,
+        attention_weights=weights,
+    )
     return kwargs, grads
 
 
-def make_case(family: str, spec: ShapeSpec, batch: int, device: str, dtype: torch.dtype, *,
-              requires_grad: bool = False, seed: int = 0, reg: Registry = registry) -> Case:
+def make_case(
+    family: str,
+    spec: ShapeSpec,
+    batch: int,
+    device: str,
+    dtype: torch.dtype,
+    *,
+    requires_grad: bool = False,
+    seed: int = 0,
+    reg: Registry = registry,
+) -> Case:
     """Random inputs for ``family`` at ``spec`` (batch ``batch``) on ``device`` in ``dtype``."""
     gen = torch.Generator(device=device).manual_seed(seed)
     p = spec.params
@@ -91,8 +107,7 @@ def make_case(family: str, spec: ShapeSpec, batch: int, device: str, dtype: torc
     elif family == "early_fusion":
         q_obj, k_obj, v_obj = (rand(B, p["heads"], p["No"], p["d"]) for _ in range(3))
         k_patch, v_patch = (rand(B, p["heads"], p["Np"], p["d"]) for _ in range(2))
-        kwargs = dict(q_obj=q_obj, k_patch=k_patch, v_patch=v_patch, k_obj=k_obj, v_obj=v_obj,
-                      patch_padding_mask=None)
+        kwargs = dict(q_obj=q_obj, k_patch=k_patch, v_patch=v_patch, k_obj=k_obj, v_obj=v_obj, patch_padding_mask=None)
         grads = [q_obj, k_patch, v_patch, k_obj, v_obj]
     elif family == "deformable":
         kwargs, grads = _deformable_inputs(p, B, device, dtype, gen, requires_grad)

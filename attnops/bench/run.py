@@ -62,6 +62,7 @@ def _dtype_name(dt: torch.dtype) -> str:
 
 def _run_pass(case: Case, impl: str, backward: bool) -> Callable[[], Any]:
     if not backward:
+
         def forward() -> Any:
             with torch.no_grad():
                 return case.call(impl)
@@ -126,8 +127,18 @@ def run_bench(
             spec = SHAPES.get(family, {}).get(shape)
             if spec is None:
                 known = ", ".join(SHAPES.get(family, {})) or "none (no benchmark inputs for this family)"
-                rows.append(BenchRow(family, shape, "*", device, "*", 0, "forward",
-                                     skipped=f"no shape {shape!r} for {family}; its shapes: {known}"))
+                rows.append(
+                    BenchRow(
+                        family,
+                        shape,
+                        "*",
+                        device,
+                        "*",
+                        0,
+                        "forward",
+                        skipped=f"no shape {shape!r} for {family}; its shapes: {known}",
+                    )
+                )
                 continue
             B = batch or spec.batch_for(device)
             names = reg.list_implementations(family)
@@ -137,9 +148,26 @@ def run_bench(
             for dtype_name in dtypes:
                 dtype = parse_dtype(dtype_name)
                 for bwd in passes:
-                    rows += _bench_case(family, spec, B, device, dtype, bwd, names, reg, impls,
-                                        dict(max_seconds=max_seconds, warmup=warmup, min_runs=min_runs,
-                                             compile=compile, cuda_graph=cuda_graph, memory=memory), progress)
+                    rows += _bench_case(
+                        family,
+                        spec,
+                        B,
+                        device,
+                        dtype,
+                        bwd,
+                        names,
+                        reg,
+                        impls,
+                        dict(
+                            max_seconds=max_seconds,
+                            warmup=warmup,
+                            min_runs=min_runs,
+                            compile=compile,
+                            cuda_graph=cuda_graph,
+                            memory=memory,
+                        ),
+                        progress,
+                    )
     return rows
 
 

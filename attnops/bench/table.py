@@ -30,8 +30,22 @@ def _bytes(n: int | None) -> str:
 
 def format_table(rows: Sequence[BenchRow]) -> str:
     """A markdown table of the rows; skipped ones listed after it with their reasons."""
-    header = ["family", "shape", "impl", "device", "dtype", "batch", "pass", "FLOPs", "median ms",
-              "GFLOP/s", "vs reference", "peak mem", "max |Δ| vs ref", "rel err vs ref"]
+    header = [
+        "family",
+        "shape",
+        "impl",
+        "device",
+        "dtype",
+        "batch",
+        "pass",
+        "FLOPs",
+        "median ms",
+        "GFLOP/s",
+        "vs reference",
+        "peak mem",
+        "max |Δ| vs ref",
+        "rel err vs ref",
+    ]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     skipped = []
     for r in rows:
@@ -40,10 +54,19 @@ def format_table(rows: Sequence[BenchRow]) -> str:
             continue
         mem = _bytes(r.peak_memory_bytes)
         cells = [
-            r.family, r.shape, r.impl, r.device, r.dtype, str(r.batch), r.pass_, _si(r.flops),
+            r.family,
+            r.shape,
+            r.impl,
+            r.device,
+            r.dtype,
+            str(r.batch),
+            r.pass_,
+            _si(r.flops),
             f"{r.median_s * 1e3:.3f}" if r.median_s is not None else "-",
             f"{r.gflops:.1f}" if r.gflops is not None and math.isfinite(r.gflops) else "-",
-            f"{r.speedup_vs_reference:.2f}x" if r.speedup_vs_reference is not None else ("1.00x" if r.impl == "reference" else "-"),
+            f"{r.speedup_vs_reference:.2f}x"
+            if r.speedup_vs_reference is not None
+            else ("1.00x" if r.impl == "reference" else "-"),
             mem,
             f"{r.max_abs_diff_vs_reference:.2e}" if r.max_abs_diff_vs_reference is not None else "-",
             f"{r.rel_err_vs_reference:.1e}" if r.rel_err_vs_reference is not None else "-",

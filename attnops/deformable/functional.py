@@ -46,9 +46,7 @@ def ms_deform_attn(
         ValueError: inputs that don't fit together (the message names the argument), or an
             implementation that cannot run them (the message lists why).
     """
-    inputs = MSDeformInputs.validate(
-        value, spatial_shapes, level_start_index, sampling_locations, attention_weights
-    )
+    inputs = MSDeformInputs.validate(value, spatial_shapes, level_start_index, sampling_locations, attention_weights)
     return select(OPERATOR, impl, inputs).fn(**inputs)
 
 

@@ -53,10 +53,7 @@ _INT_DTYPES = (torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64)
 
 def _check_integer_tensor(name: str, t: torch.Tensor) -> None:
     if t.dtype not in _INT_DTYPES:
-        raise ValueError(
-            f"{name} must be an integer tensor (int64 or int32), got {t.dtype}; "
-            f"convert it with .long()"
-        )
+        raise ValueError(f"{name} must be an integer tensor (int64 or int32), got {t.dtype}; convert it with .long()")
 
 
 def _shapes_from_sequence(spatial_shapes: Sequence[Sequence[int]]) -> tuple[tuple[int, int], ...]:
@@ -64,25 +61,25 @@ def _shapes_from_sequence(spatial_shapes: Sequence[Sequence[int]]) -> tuple[tupl
     items = tuple(spatial_shapes)  # read once: the fast path and the checks see the same pairs
     # fast path (every call with a list): lists/tuples of two positive Python ints
     if items and all(
-        type(pair) in (tuple, list) and len(pair) == 2 and type(pair[0]) is int and type(pair[1]) is int
-        and pair[0] > 0 and pair[1] > 0
+        type(pair) in (tuple, list)
+        and len(pair) == 2
+        and type(pair[0]) is int
+        and type(pair[1]) is int
+        and pair[0] > 0
+        and pair[1] > 0
         for pair in items
     ):
         return tuple((h, w) for h, w in items)
     pairs = []
     for level, pair in enumerate(items):
         if isinstance(pair, torch.Tensor) or not isinstance(pair, Sequence) or len(pair) != 2:
-            raise ValueError(
-                f"spatial_shapes[{level}] must be an (H, W) pair of ints, got {pair!r}"
-            )
+            raise ValueError(f"spatial_shapes[{level}] must be an (H, W) pair of ints, got {pair!r}")
         try:
             if any(isinstance(v, (bool, float)) for v in pair):
                 raise TypeError
             h, w = (operator.index(v) for v in pair)
         except TypeError:
-            raise ValueError(
-                f"spatial_shapes[{level}] must be an (H, W) pair of ints, got {pair!r}"
-            ) from None
+            raise ValueError(f"spatial_shapes[{level}] must be an (H, W) pair of ints, got {pair!r}") from None
         if h <= 0 or w <= 0:
             raise ValueError(f"spatial_shapes[{level}] must be positive (H, W), got ({h}, {w})")
         pairs.append((h, w))
@@ -162,9 +159,7 @@ def check_ms_deform_inputs(
     check_floating("value", value)
     check_floating("sampling_locations", sampling_locations)
     check_floating("attention_weights", attention_weights)
-    check_same_device(
-        value=value, sampling_locations=sampling_locations, attention_weights=attention_weights
-    )
+    check_same_device(value=value, sampling_locations=sampling_locations, attention_weights=attention_weights)
     B, S, M, D = value.shape
 
     if isinstance(spatial_shapes, torch.Tensor):
@@ -172,8 +167,7 @@ def check_ms_deform_inputs(
         _check_integer_tensor("spatial_shapes", spatial_shapes)
         if spatial_shapes.shape[1] != 2:
             raise ValueError(
-                f"spatial_shapes must have shape (L, 2) as (H, W) per level, "
-                f"got {tuple(spatial_shapes.shape)}"
+                f"spatial_shapes must have shape (L, 2) as (H, W) per level, got {tuple(spatial_shapes.shape)}"
             )
         if spatial_shapes.device != value.device:
             raise ValueError(
@@ -186,9 +180,7 @@ def check_ms_deform_inputs(
         total = None  # on CUDA, summing H*W would be a sync: skipped there
         if spatial_shapes.device.type == "cpu":
             if bool((spatial_shapes <= 0).any()):
-                raise ValueError(
-                    f"spatial_shapes must be positive (H, W), got {spatial_shapes.tolist()}"
-                )
+                raise ValueError(f"spatial_shapes must be positive (H, W), got {spatial_shapes.tolist()}")
             total = int((spatial_shapes[:, 0].long() * spatial_shapes[:, 1].long()).sum())
         shapes: torch.Tensor | tuple[tuple[int, int], ...] = spatial_shapes
     elif isinstance(spatial_shapes, Sequence) and not isinstance(spatial_shapes, (str, bytes)):
@@ -202,8 +194,7 @@ def check_ms_deform_inputs(
         )
     if total is not None and total != S:
         raise ValueError(
-            f"spatial_shapes must cover value's S={S} tokens (value.shape[1]) with "
-            f"sum(H*W) == S, got sum(H*W)={total}"
+            f"spatial_shapes must cover value's S={S} tokens (value.shape[1]) with sum(H*W) == S, got sum(H*W)={total}"
         )
 
     if level_start_index is not None:
@@ -212,8 +203,7 @@ def check_ms_deform_inputs(
         check_shape("level_start_index", level_start_index, (L,), "(L,) with L = len(spatial_shapes)")
         if level_start_index.device != value.device:
             raise ValueError(
-                f"level_start_index must be on value's device ({value.device}), got it on "
-                f"{level_start_index.device}"
+                f"level_start_index must be on value's device ({value.device}), got it on {level_start_index.device}"
             )
 
     Q, P = sampling_locations.shape[1], sampling_locations.shape[4]
@@ -258,9 +248,7 @@ class MSDeformInputs(Inputs):
     ) -> MSDeformInputs:
         """Check the arguments (``ValueError`` naming the argument, see
         :func:`check_ms_deform_inputs`) and normalise them, once."""
-        shapes = check_ms_deform_inputs(
-            value, spatial_shapes, level_start_index, sampling_locations, attention_weights
-        )
+        shapes = check_ms_deform_inputs(value, spatial_shapes, level_start_index, sampling_locations, attention_weights)
         if level_start_index is None:
             if isinstance(shapes, torch.Tensor):
                 level_start_index = _starts_of_tensor(shapes, value.device)

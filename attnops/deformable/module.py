@@ -47,9 +47,7 @@ class MSDeformAttn(nn.Module):
         for name, v in sizes.items():
             check_positive_int(name, v)
         if d_model % n_heads != 0:
-            raise ValueError(
-                f"d_model must be divisible by n_heads, got d_model={d_model} and n_heads={n_heads}"
-            )
+            raise ValueError(f"d_model must be divisible by n_heads, got d_model={d_model} and n_heads={n_heads}")
         if impl != "auto":
             registry.implementation("deformable", impl)  # unknown names fail here, not in forward
         self.d_model = d_model
@@ -131,8 +129,7 @@ class MSDeformAttn(nn.Module):
         n_given = len(input_spatial_shapes)
         if n_given != self.n_levels:
             raise ValueError(
-                f"input_spatial_shapes has {n_given} levels but this module was built with "
-                f"n_levels={self.n_levels}"
+                f"input_spatial_shapes has {n_given} levels but this module was built with n_levels={self.n_levels}"
             )
 
         value = self.value_proj(input_flatten)

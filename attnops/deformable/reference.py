@@ -17,7 +17,9 @@ __all__ = ["ms_deform_attn_reference", "near_bilinear_kink"]
 
 
 @implementation(
-    "deformable", "reference", priority={"cpu": 0, "cuda": 0},
+    "deformable",
+    "reference",
+    priority={"cpu": 0, "cuda": 0},
     description="grid_sample per level (Deformable DETR's ms_deform_attn_core_pytorch); the ground truth",
 )
 def ms_deform_attn_reference(
@@ -44,9 +46,7 @@ def ms_deform_attn_reference(
     B, S, M, D = value.shape
     _, Q, _, L, P, _ = sampling_locations.shape
     shapes = shapes_as_list(spatial_shapes)  # a CUDA tensor is read back here (a sync)
-    compute = torch.promote_types(
-        torch.promote_types(value.dtype, sampling_locations.dtype), attention_weights.dtype
-    )
+    compute = torch.promote_types(torch.promote_types(value.dtype, sampling_locations.dtype), attention_weights.dtype)
 
     value_per_level = value.to(compute).split([h * w for h, w in shapes], dim=1)
     grids = 2 * sampling_locations.to(compute) - 1  # grid_sample wants [-1, 1]
@@ -57,9 +57,7 @@ def ms_deform_attn_reference(
         # (B, Q, M, P, 2) -> (B, M, Q, P, 2) -> (B*M, Q, P, 2)
         g = grids[:, :, :, level].transpose(1, 2).flatten(0, 1)
         # (B*M, D, Q, P)
-        samples.append(
-            F.grid_sample(v, g, mode="bilinear", padding_mode="zeros", align_corners=False)
-        )
+        samples.append(F.grid_sample(v, g, mode="bilinear", padding_mode="zeros", align_corners=False))
     # (B, Q, M, L, P) -> (B, M, Q, L, P) -> (B*M, 1, Q, L*P)
     weights = attention_weights.to(compute).transpose(1, 2).reshape(B * M, 1, Q, L * P)
     # (B*M, D, Q, L, P) -> (B*M, D, Q, L*P) -> sum -> (B*M, D, Q)

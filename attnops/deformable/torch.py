@@ -55,7 +55,7 @@ __all__ = ["ms_deform_attn_torch", "TOLERANCES"]
 TOLERANCES = {
     torch.float64: (1e-10, 1e-8),
     torch.float32: (2e-5, 1e-4),
-    torch.float16: (2e-3, 2e-2),   # computed in float32, one rounding to float16 at the end
+    torch.float16: (2e-3, 2e-2),  # computed in float32, one rounding to float16 at the end
     torch.bfloat16: (1e-2, 2e-2),  # computed in float32, one rounding to bfloat16 at the end
 }
 
@@ -68,17 +68,17 @@ _CHUNK_ENTRIES = 2**21  # corners per piece of the index arithmetic: temporaries
 class _Geometry:
     """Index arithmetic for one (levels, B, M, P, device, dtype): small constant tensors."""
 
-    rows: int                 # rows of the padded table, B * M * sum((H+4) * (W+4))
+    rows: int  # rows of the padded table, B * M * sum((H+4) * (W+4))
     index_dtype: torch.dtype  # int32 where it fits
-    scale: torch.Tensor       # (L*P, 2) (W, H) per point: location -> pixel
-    shift: torch.Tensor       # (L*P, 2) 1.5: pixel centre i sits at padded coordinate i + 2.5
-    lower: torch.Tensor       # (L*P, 2) zeros, the smallest padded coordinate
-    upper: torch.Tensor       # (L*P, 2) the largest, (W+2, H+2)
+    scale: torch.Tensor  # (L*P, 2) (W, H) per point: location -> pixel
+    shift: torch.Tensor  # (L*P, 2) 1.5: pixel centre i sits at padded coordinate i + 2.5
+    lower: torch.Tensor  # (L*P, 2) zeros, the smallest padded coordinate
+    upper: torch.Tensor  # (L*P, 2) the largest, (W+2, H+2)
     row_stride: torch.Tensor  # (L*P,) padded width W+4: one step in y
-    base: torch.Tensor        # (B, 1, M, L*P) table row of padded pixel (0, 0) per (b, m, level)
-    corner: torch.Tensor      # (4, L*P) row offsets of the corners (y0x0, y0x1, y1x0, y1x1)
+    base: torch.Tensor  # (B, 1, M, L*P) table row of padded pixel (0, 0) per (b, m, level)
+    corner: torch.Tensor  # (4, L*P) row offsets of the corners (y0x0, y0x1, y1x0, y1x1)
     level_starts: tuple[int, ...]  # first padded row of each level inside one (b, m) block
-    level_sizes: tuple[int, ...]   # padded rows of each level, (H+4) * (W+4)
+    level_sizes: tuple[int, ...]  # padded rows of each level, (H+4) * (W+4)
     corner_shifts: tuple[tuple[int, ...], ...]  # [c][level] = corner[c] of that level
 
 
@@ -111,6 +111,7 @@ def _geometry(
     block = torch.arange(B * M, dtype=torch.int64).view(B, 1, M, 1) * per_block
     base = (block + per_point(list(level_starts), torch.int64)).to(index_dtype)
     corner = torch.stack([torch.zeros_like(wp), torch.ones_like(wp), wp, wp + 1])
+
     def to(t: torch.Tensor) -> torch.Tensor:
         return to_device_without_sync(t, device)
 
@@ -168,9 +169,9 @@ class _Corners:
     """Corner rows and weights of n = (batches x queries x M) output rows' points."""
 
     idx00: torch.Tensor  # (n, L*P) table row of each point's top-left corner
-    frac: torch.Tensor   # (n, L*P, 2) (fx, fy), the point's position inside its pixel cell
-    idx: torch.Tensor    # (n, 4, L*P) rows of the corners (y0x0, y0x1, y1x0, y1x1)
-    cw: torch.Tensor     # (n, 4, L*P) their weights, bilinear x attention
+    frac: torch.Tensor  # (n, L*P, 2) (fx, fy), the point's position inside its pixel cell
+    idx: torch.Tensor  # (n, 4, L*P) rows of the corners (y0x0, y0x1, y1x0, y1x1)
+    cw: torch.Tensor  # (n, 4, L*P) their weights, bilinear x attention
 
     @classmethod
     def empty(cls, n: int, LP: int, geo: _Geometry, dtype: torch.dtype, device: torch.device):
@@ -182,14 +183,12 @@ class _Corners:
             torch.empty(n, 4, LP, **floats),
         )
 
-    def rows(self, start: int, stop: int) -> "_Corners":
+    def rows(self, start: int, stop: int) -> _Corners:
         # (not dataclasses.astuple: it deep-copies, and these must be views)
         return _Corners(*(t[start:stop] for t in (self.idx00, self.frac, self.idx, self.cw)))
 
 
-def _corners(
-    locations: torch.Tensor, weights: torch.Tensor, base: torch.Tensor, geo: _Geometry, out: _Corners
-) -> None:
+def _corners(locations: torch.Tensor, weights: torch.Tensor, base: torch.Tensor, geo: _Geometry, out: _Corners) -> None:
     """Fill ``out`` with the corners of every sampling point.
 
     Args:
@@ -258,9 +257,7 @@ def _corner_dots(grad_rows: torch.Tensor, table: torch.Tensor, idx: torch.Tensor
     return dots.values().view(n, K)
 
 
-def _transposed_product(
-    grad_rows: torch.Tensor, idx00: torch.Tensor, cw: torch.Tensor, geo: _Geometry
-) -> torch.Tensor:
+def _transposed_product(grad_rows: torch.Tensor, idx00: torch.Tensor, cw: torch.Tensor, geo: _Geometry) -> torch.Tensor:
     """grad_table[r] = sum over (i, k) with idx[i, k] == r of cw[i, k] * grad_rows[i].
 
     The points are grouped by their top-left row with one stable sort (the sums then run
@@ -329,9 +326,7 @@ def _forward(value, shapes, sampling_locations, attention_weights, keep: bool):
 class _MSDeformAttnTorch(torch.autograd.Function):
     @staticmethod
     def forward(ctx, value, shapes, sampling_locations, attention_weights):
-        out, (geo, table, weights, kept) = _forward(
-            value, shapes, sampling_locations, attention_weights, keep=True
-        )
+        out, (geo, table, weights, kept) = _forward(value, shapes, sampling_locations, attention_weights, keep=True)
         ctx.save_for_backward(table, weights, kept.idx00, kept.frac, kept.idx, kept.cw)
         ctx.meta = (shapes, geo, value.dtype, sampling_locations.dtype, attention_weights.dtype)
         ctx.sizes = (*value.shape, *sampling_locations.shape[1:2], *sampling_locations.shape[3:5])
@@ -387,7 +382,10 @@ def _point_grads(grad_rows, table, idx, frac, weights, grad_pix, grad_weight) ->
 # Opaque to torch.compile (one graph break): the index arithmetic uses out= views and
 # host-side caches that dynamo would otherwise split into many graphs.
 @implementation(
-    "deformable", "torch", priority={"cpu": 10, "cuda": 5}, tolerances=TOLERANCES,
+    "deformable",
+    "torch",
+    priority={"cpu": 10, "cuda": 5},
+    tolerances=TOLERANCES,
     description="embedding_bag gather-sum, hand-written sort-based backward; fp16/bf16 computed in fp32",
 )
 @torch.compiler.disable

@@ -111,10 +111,7 @@ def kernels_interpreted() -> bool:
 
     from .triton_forward import _ms_deform_attn_fwd_kernel
 
-    return all(
-        type(fn).__name__ == "InterpretedFunction"
-        for fn in (_ms_deform_attn_fwd_kernel, tl.sum, tl.zeros)
-    )
+    return all(type(fn).__name__ == "InterpretedFunction" for fn in (_ms_deform_attn_fwd_kernel, tl.sum, tl.zeros))
 
 
 _CPU_KERNELS = ("torch", "triton")
@@ -232,9 +229,7 @@ def _ms_deform_attn_op(
 ) -> Tensor:
     if not validated:
         _check_op_inputs(value, spatial_shapes, sampling_locations, attention_weights)
-    return _kernels().ms_deform_attn_forward_triton(
-        value, spatial_shapes, sampling_locations, attention_weights
-    )
+    return _kernels().ms_deform_attn_forward_triton(value, spatial_shapes, sampling_locations, attention_weights)
 
 
 @_ms_deform_attn_op.register_kernel("cpu")
@@ -250,9 +245,7 @@ def _ms_deform_attn_cpu(
     if not validated:
         _check_op_inputs(value, spatial_shapes, sampling_locations, attention_weights)
     if cpu_kernel == "triton":
-        return _kernels().ms_deform_attn_forward_triton(
-            value, spatial_shapes, sampling_locations, attention_weights
-        )
+        return _kernels().ms_deform_attn_forward_triton(value, spatial_shapes, sampling_locations, attention_weights)
     from .torch import ms_deform_attn_torch
 
     return ms_deform_attn_torch(value, spatial_shapes, None, sampling_locations, attention_weights)
@@ -273,9 +266,7 @@ def _ms_deform_attn_fake(
     return value.new_empty(B, sampling_locations.shape[1], M * D)
 
 
-@torch.library.custom_op(
-    "attnops::ms_deform_attn_backward", mutates_args=(), device_types="cuda"
-)
+@torch.library.custom_op("attnops::ms_deform_attn_backward", mutates_args=(), device_types="cuda")
 def _ms_deform_attn_backward_op(
     grad_output: Tensor,
     value: Tensor,
@@ -315,14 +306,17 @@ def _ms_deform_attn_backward_cpu(
             attention_weights,
             deterministic=deterministic,
         )
-    return ms_deform_attn_backward_cpu(
-        grad_output, value, spatial_shapes, sampling_locations, attention_weights
-    )
+    return ms_deform_attn_backward_cpu(grad_output, value, spatial_shapes, sampling_locations, attention_weights)
 
 
 @_ms_deform_attn_backward_op.register_fake
 def _ms_deform_attn_backward_fake(
-    grad_output, value, spatial_shapes, sampling_locations, attention_weights, deterministic,
+    grad_output,
+    value,
+    spatial_shapes,
+    sampling_locations,
+    attention_weights,
+    deterministic,
     cpu_kernel="torch",
 ):
     return (
@@ -392,8 +386,7 @@ def _shapes_on_device(spatial_shapes: SpatialShapes, device: torch.device) -> Te
         pairs = tuple(tuple(int(v) for v in pair) for pair in spatial_shapes)
     except (TypeError, ValueError):
         raise ValueError(
-            "spatial_shapes must be an (L, 2) integer tensor or a list of (H, W) pairs, "
-            f"got {spatial_shapes!r}"
+            f"spatial_shapes must be an (L, 2) integer tensor or a list of (H, W) pairs, got {spatial_shapes!r}"
         ) from None
     if torch.compiler.is_compiling():
         return torch.tensor(pairs, dtype=torch.int64, device=device)
@@ -421,11 +414,17 @@ def _interpreter_dtypes(inputs) -> list[str]:
 
 
 @implementation(
-    "deformable", "triton", devices=("cuda", "cpu") if _INTERPRET else ("cuda",),
-    priority={"cuda": 20}, available=triton_unavailable_reason, check=_interpreter_dtypes,
-    tolerances=TOLERANCES, description=(
+    "deformable",
+    "triton",
+    devices=("cuda", "cpu") if _INTERPRET else ("cuda",),
+    priority={"cuda": 20},
+    available=triton_unavailable_reason,
+    check=_interpreter_dtypes,
+    tolerances=TOLERANCES,
+    description=(
         "Triton kernels via torch.library (compile/opcheck/FlopCounter); fp32 accumulation; "
-        "deterministic backward under use_deterministic_algorithms"),
+        "deterministic backward under use_deterministic_algorithms"
+    ),
 )
 def ms_deform_attn_triton(
     value: Tensor,
@@ -444,6 +443,4 @@ def ms_deform_attn_triton(
     (``"torch"``); CUDA tensors always run the Triton kernels.
     """
     shapes = _shapes_on_device(spatial_shapes, value.device)
-    return torch.ops.attnops.ms_deform_attn(
-        value, shapes, sampling_locations, attention_weights, cpu_kernel, True
-    )
+    return torch.ops.attnops.ms_deform_attn(value, shapes, sampling_locations, attention_weights, cpu_kernel, True)

@@ -130,9 +130,7 @@ def _ms_deform_attn_bwd_kernel(
             grad_y = a * h.to(cdt) * ((1.0 - fx) * (d10 - d00) + fx * (d11 - d01))
             tl.store(grad_attn_base + sample, grad_a.to(grad_attn_ptr.dtype.element_ty), mask=valid)
             tl.store(grad_loc_base + 2 * sample, grad_x.to(grad_loc_ptr.dtype.element_ty), mask=valid)
-            tl.store(
-                grad_loc_base + 2 * sample + 1, grad_y.to(grad_loc_ptr.dtype.element_ty), mask=valid
-            )
+            tl.store(grad_loc_base + 2 * sample + 1, grad_y.to(grad_loc_ptr.dtype.element_ty), mask=valid)
             # grad_value[corner row] += a * w_corner * grad_out row
             c00 = (a * w00)[:, :, None] * g3
             c01 = (a * w01)[:, :, None] * g3
@@ -153,9 +151,7 @@ def _ms_deform_attn_bwd_kernel(
 
 
 @triton.jit
-def _fixed_point_to_float_kernel(
-    fixed_ptr, out_ptr, inv_scale_ptr, N, BLOCK: tl.constexpr, USE_INT64: tl.constexpr
-):
+def _fixed_point_to_float_kernel(fixed_ptr, out_ptr, inv_scale_ptr, N, BLOCK: tl.constexpr, USE_INT64: tl.constexpr):
     pid = tl.program_id(0)
     if USE_INT64:
         offsets = pid.to(tl.int64) * BLOCK + tl.arange(0, BLOCK)
@@ -179,9 +175,7 @@ def fixed_point_scale(
     """
     # one pass each, no |x| temporaries: max|g| is exact in any dtype, the sums are float64
     g_max = torch.linalg.vector_norm(grad_out.detach(), ord=math.inf).to(torch.float64)
-    a_mass = torch.linalg.vector_norm(
-        attention_weights.detach(), ord=1, dim=(1, 3, 4), dtype=torch.float64
-    ).amax()
+    a_mass = torch.linalg.vector_norm(attention_weights.detach(), ord=1, dim=(1, 3, 4), dtype=torch.float64).amax()
     bound = g_max * a_mass * (1.0 + 2.0**-10)
     # 2**k must be a normal number of the compute dtype: k in [-126, 120] for float32
     # (a float32 bound above 2**187 is out of range), [-959, 1021] for float64
@@ -242,9 +236,22 @@ def ms_deform_attn_backward_triton(
     n_qblocks = triton.cdiv(Q, cfg.block_q)
     grid = (n_qblocks * M * B,)
     _ms_deform_attn_bwd_kernel[grid](
-        value, shapes, loc, attn, grad_output,
-        accumulator, grad_loc, grad_attn, scale,
-        S, Q, M, L, P, L * P, n_qblocks,
+        value,
+        shapes,
+        loc,
+        attn,
+        grad_output,
+        accumulator,
+        grad_loc,
+        grad_attn,
+        scale,
+        S,
+        Q,
+        M,
+        L,
+        P,
+        L * P,
+        n_qblocks,
         D=D,
         BLOCK_Q=cfg.block_q,
         BLOCK_P=cfg.block_p,
@@ -258,7 +265,12 @@ def ms_deform_attn_backward_triton(
         n = value.numel()
         block = 2048
         _fixed_point_to_float_kernel[(triton.cdiv(n, block),)](
-            accumulator, grad_value, inv_scale, n, BLOCK=block, USE_INT64=_use_int64(value),
+            accumulator,
+            grad_value,
+            inv_scale,
+            n,
+            BLOCK=block,
+            USE_INT64=_use_int64(value),
             num_warps=4,
         )
     elif accumulator is not grad_value:

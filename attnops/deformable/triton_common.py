@@ -58,8 +58,9 @@ _INT32_SAFE_NUMEL = 2**30
 # --------------------------------------------------------------------------- helpers
 # (few and coarse: under the interpreter every jit-function call costs ~2 ms)
 @triton.jit
-def _program_setup(n_qblocks, Q, M, BLOCK_Q: tl.constexpr, USE_INT64: tl.constexpr, IS_F64: tl.constexpr,
-                   BLOCK_D: tl.constexpr):
+def _program_setup(
+    n_qblocks, Q, M, BLOCK_Q: tl.constexpr, USE_INT64: tl.constexpr, IS_F64: tl.constexpr, BLOCK_D: tl.constexpr
+):
     """Queries, head and batch of this program (from the folded 1-D program id), a zero of
     the compute dtype (float32 or float64) shaped like the [BLOCK_Q, BLOCK_D] output, and
     ``first``, the (b, q, m) row of the program's first query (int64 scalar): per-sample
@@ -81,8 +82,22 @@ def _program_setup(n_qblocks, Q, M, BLOCK_Q: tl.constexpr, USE_INT64: tl.constex
 
 
 @triton.jit
-def _chunk_samples(loc_ptr, attn_ptr, lrow, q_mask, lvl, p0, P, LP, h, w, start, BLOCK_P: tl.constexpr,
-                   cdt: tl.constexpr, idt: tl.constexpr):
+def _chunk_samples(
+    loc_ptr,
+    attn_ptr,
+    lrow,
+    q_mask,
+    lvl,
+    p0,
+    P,
+    LP,
+    h,
+    w,
+    start,
+    BLOCK_P: tl.constexpr,
+    cdt: tl.constexpr,
+    idt: tl.constexpr,
+):
     """The samples of one chunk: points ``p0 .. p0 + BLOCK_P - 1`` of level ``lvl`` (height
     ``h``, width ``w``, first row ``start`` in S: scalars) of the program's queries.
 

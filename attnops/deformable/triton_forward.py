@@ -124,8 +124,18 @@ def ms_deform_attn_forward_triton(
     n_qblocks = triton.cdiv(Q, cfg.block_q)
     grid = (n_qblocks * M * B,)
     _ms_deform_attn_fwd_kernel[grid](
-        value, shapes, loc, attn, out,
-        S, Q, M, L, P, L * P, n_qblocks,
+        value,
+        shapes,
+        loc,
+        attn,
+        out,
+        S,
+        Q,
+        M,
+        L,
+        P,
+        L * P,
+        n_qblocks,
         D=D,
         BLOCK_Q=cfg.block_q,
         BLOCK_P=cfg.block_p,

@@ -29,8 +29,11 @@ class EarlyFusionInputs(Inputs):
         """Raise ``ValueError`` naming the argument if the tensors don't fit together."""
         tensors = {"q_obj": q_obj, "k_patch": k_patch, "v_patch": v_patch, "k_obj": k_obj, "v_obj": v_obj}
         layouts = {
-            "q_obj": "(B, heads, No, d)", "k_obj": "(B, heads, No, d)", "v_obj": "(B, heads, No, d)",
-            "k_patch": "(B, heads, Np, d)", "v_patch": "(B, heads, Np, d)",
+            "q_obj": "(B, heads, No, d)",
+            "k_obj": "(B, heads, No, d)",
+            "v_obj": "(B, heads, No, d)",
+            "k_patch": "(B, heads, Np, d)",
+            "v_patch": "(B, heads, Np, d)",
         }
         for name, t in tensors.items():
             check_ndim(name, t, 4, layouts[name])

@@ -51,8 +51,7 @@ class EarlyFusionAttention(nn.Module):
         if window_size is None:
             if shift_size != 0:
                 raise ValueError(
-                    f"shift_size must be 0 when window_size is None (global patch attention), "
-                    f"got {shift_size!r}"
+                    f"shift_size must be 0 when window_size is None (global patch attention), got {shift_size!r}"
                 )
         else:
             check_window_args(window_size, shift_size)
@@ -69,9 +68,7 @@ class EarlyFusionAttention(nn.Module):
         else:
             self.relative_position_bias_table = relative_position_bias_table(n_heads, window_size)
 
-    def forward(
-        self, patches: torch.Tensor, queries: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, patches: torch.Tensor, queries: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """patches (B, H, W, C), queries (B, No, C) → (patches_out (B, H, W, C),
         queries_out (B, No, C))."""
         check_ndim("patches", patches, 4, "(B, H, W, C)")
@@ -80,8 +77,7 @@ class EarlyFusionAttention(nn.Module):
             check_channels(name, t, self.d_model)
         if queries.shape[0] != patches.shape[0]:
             raise ValueError(
-                f"queries must have the batch size of patches ({patches.shape[0]}), "
-                f"got shape {tuple(queries.shape)}"
+                f"queries must have the batch size of patches ({patches.shape[0]}), got shape {tuple(queries.shape)}"
             )
         B, H, W, C = patches.shape
         No, heads, hd = queries.shape[1], self.n_heads, C // self.n_heads
@@ -95,13 +91,15 @@ class EarlyFusionAttention(nn.Module):
             patch_out = global_attention(q_patch.flatten(2, 3), k_patch, v_patch, impl=self.impl)
         else:
             patch_out = shifted_window_attention(
-                q_patch, k_patch.unflatten(2, (H, W)), v_patch.unflatten(2, (H, W)),
-                self.window_size, self.shift_size, self.relative_position_bias_table,
+                q_patch,
+                k_patch.unflatten(2, (H, W)),
+                v_patch.unflatten(2, (H, W)),
+                self.window_size,
+                self.shift_size,
+                self.relative_position_bias_table,
                 impl=self.impl,
             ).flatten(2, 3)  # (B, heads, H*W, hd)
-        query_out = early_fusion_attention(
-            q_obj, k_patch, v_patch, k_obj, v_obj, impl=self.impl
-        )  # (B, heads, No, hd)
+        query_out = early_fusion_attention(q_obj, k_patch, v_patch, k_obj, v_obj, impl=self.impl)  # (B, heads, No, hd)
 
         patches_out = self.proj(patch_out.transpose(1, 2).reshape(B, H, W, C))
         queries_out = self.proj(query_out.transpose(1, 2).reshape(B, No, C))
@@ -138,9 +136,7 @@ class EarlyFusionBlock(nn.Module):
         self.norm2 = nn.LayerNorm(d_model)
         self.mlp = block_mlp(d_model, mlp_ratio)
 
-    def forward(
-        self, patches: torch.Tensor, queries: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, patches: torch.Tensor, queries: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """patches (B, H, W, C), queries (B, No, C) → same shapes."""
         p, q = self.attn(self.norm1(patches), self.norm1(queries))
         patches, queries = patches + p, queries + q

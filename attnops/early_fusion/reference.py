@@ -11,7 +11,10 @@ from ..tolerances import REFERENCE_TOLERANCES
 
 
 @implementation(
-    "early_fusion", "reference", priority={"cpu": 0, "cuda": 0}, tolerances=REFERENCE_TOLERANCES,
+    "early_fusion",
+    "reference",
+    priority={"cpu": 0, "cuda": 0},
+    tolerances=REFERENCE_TOLERANCES,
     description="two score blocks, one explicit softmax; readable ground truth",
 )
 def early_fusion_attention_reference(

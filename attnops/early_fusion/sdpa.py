@@ -10,7 +10,10 @@ from ..tolerances import SDPA_TOLERANCES
 
 
 @implementation(
-    "early_fusion", "sdpa", priority={"cpu": 10, "cuda": 10}, tolerances=SDPA_TOLERANCES,
+    "early_fusion",
+    "sdpa",
+    priority={"cpu": 10, "cuda": 10},
+    tolerances=SDPA_TOLERANCES,
     description="F.scaled_dot_product_attention over concatenated patch + query keys",
 )
 def early_fusion_attention_sdpa(

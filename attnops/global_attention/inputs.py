@@ -42,8 +42,7 @@ class GlobalInputs(Inputs):
             check_ndim("key_padding_mask", key_padding_mask, 2, "(B, Nk)")
             if key_padding_mask.dtype != torch.bool:
                 raise ValueError(
-                    f"key_padding_mask must be a bool tensor (True = ignore the key), "
-                    f"got {key_padding_mask.dtype}"
+                    f"key_padding_mask must be a bool tensor (True = ignore the key), got {key_padding_mask.dtype}"
                 )
             check_shape("key_padding_mask", key_padding_mask, (B, k.shape[2]), "(B, Nk)")
         return cls(q, k, v, key_padding_mask)

@@ -79,8 +79,7 @@ class GlobalAttention(nn.Module):
             check_channels(name, t, self.d_model)
         if value.shape[:2] != key.shape[:2]:
             raise ValueError(
-                f"value must have the (B, Nk) of key {tuple(key.shape[:2])}, "
-                f"got shape {tuple(value.shape)}"
+                f"value must have the (B, Nk) of key {tuple(key.shape[:2])}, got shape {tuple(value.shape)}"
             )
         B, Nq, C = query.shape
         out = global_attention(

@@ -11,7 +11,10 @@ from ..tolerances import REFERENCE_TOLERANCES
 
 
 @implementation(
-    "global", "reference", priority={"cpu": 0, "cuda": 0}, tolerances=REFERENCE_TOLERANCES,
+    "global",
+    "reference",
+    priority={"cpu": 0, "cuda": 0},
+    tolerances=REFERENCE_TOLERANCES,
     description="explicit softmax in the input dtype; readable ground truth",
 )
 def global_attention_reference(

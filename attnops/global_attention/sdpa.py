@@ -14,7 +14,10 @@ from ..tolerances import SDPA_TOLERANCES
 
 
 @implementation(
-    "global", "sdpa", priority={"cpu": 10, "cuda": 10}, tolerances=SDPA_TOLERANCES,
+    "global",
+    "sdpa",
+    priority={"cpu": 10, "cuda": 10},
+    tolerances=SDPA_TOLERANCES,
     description="F.scaled_dot_product_attention (flash / memory-efficient / CPU kernels)",
 )
 def global_attention_sdpa(

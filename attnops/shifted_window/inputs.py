@@ -18,8 +18,7 @@ def check_window_args(window_size: object, shift_size: object) -> None:
         raise ValueError(f"shift_size must be an int in [0, window_size), got {shift_size!r}")
     if not 0 <= shift_size < window_size:
         raise ValueError(
-            f"shift_size must be in [0, window_size={window_size}), got {shift_size} "
-            "(Swin uses 0 and window_size // 2)"
+            f"shift_size must be in [0, window_size={window_size}), got {shift_size} (Swin uses 0 and window_size // 2)"
         )
 
 
@@ -55,7 +54,9 @@ class ShiftedWindowInputs(Inputs):
             check_ndim("rel_pos_bias", rel_pos_bias, 2, "(heads, (2*window_size-1)**2)")
             check_floating("rel_pos_bias", rel_pos_bias)
             check_shape(
-                "rel_pos_bias", rel_pos_bias, (heads, side * side),
+                "rel_pos_bias",
+                rel_pos_bias,
+                (heads, side * side),
                 f"(heads, (2*window_size-1)**2) for heads={heads}, window_size={window_size}",
             )
             rel_pos_bias = rel_pos_bias.to(q.dtype)

@@ -65,7 +65,12 @@ class ShiftedWindowAttention(nn.Module):
         qkv = self.qkv(x).view(B, H, W, 3, self.n_heads, C // self.n_heads)
         q, k, v = qkv.permute(3, 0, 4, 1, 2, 5)  # each (B, heads, H, W, C / heads)
         out = shifted_window_attention(
-            q, k, v, self.window_size, self.shift_size, self.relative_position_bias_table,
+            q,
+            k,
+            v,
+            self.window_size,
+            self.shift_size,
+            self.relative_position_bias_table,
             impl=self.impl,
         )  # (B, heads, H, W, C / heads)
         return self.proj(out.permute(0, 2, 3, 1, 4).reshape(B, H, W, C))

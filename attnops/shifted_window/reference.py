@@ -27,9 +27,7 @@ def relative_position_index(window_size: int, device: torch.device | None = None
     """(N, N) long, N = w*w: Swin's index into a ``(2w-1)**2`` bias table of the offset
     (Δrow, Δcol) = query minus key between two positions of a window (row-major)."""
     w = window_size
-    rows, cols = torch.meshgrid(
-        torch.arange(w, device=device), torch.arange(w, device=device), indexing="ij"
-    )
+    rows, cols = torch.meshgrid(torch.arange(w, device=device), torch.arange(w, device=device), indexing="ij")
     rows, cols = rows.flatten(), cols.flatten()  # (N,)
     d_row = rows[:, None] - rows[None, :]  # (N, N) in [-(w-1), w-1]
     d_col = cols[:, None] - cols[None, :]
@@ -108,7 +106,10 @@ def window_attention_allowed(
 
 
 @implementation(
-    "shifted_window", "reference", priority={"cpu": 0, "cuda": 0}, tolerances=REFERENCE_TOLERANCES,
+    "shifted_window",
+    "reference",
+    priority={"cpu": 0, "cuda": 0},
+    tolerances=REFERENCE_TOLERANCES,
     description="pad, roll, window partition, explicit masked softmax; readable ground truth",
 )
 def shifted_window_attention_reference(

@@ -81,7 +81,10 @@ def _tables(H: int, W: int, w: int, s: int, device: torch.device, dtype: torch.d
 
 
 @implementation(
-    "shifted_window", "sdpa", priority={"cpu": 10, "cuda": 10}, tolerances=SDPA_TOLERANCES,
+    "shifted_window",
+    "sdpa",
+    priority={"cpu": 10, "cuda": 10},
+    tolerances=SDPA_TOLERANCES,
     description="reference windowing + one F.scaled_dot_product_attention with an additive mask",
 )
 def shifted_window_attention_sdpa(

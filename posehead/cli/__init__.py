@@ -37,4 +37,3 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     args.command_line = "posehead " + shlex.join(sys.argv[1:] if argv is None else argv)  # for provenance records
     return int(args.func(args) or 0)
-

@@ -13,8 +13,7 @@ import torch
 
 from ..checkpoint import CheckpointError, build_model_from_checkpoint, load_checkpoint
 from ..data import BOPDataset, BOPFormatError, ensure_default_dataset
-from ..engine import evaluate_model
-from ..evaluation import MeanPoseBaseline, write_evaluation
+from ..evaluation import MeanPoseBaseline, evaluate_model, write_evaluation
 from ..models import build_model, list_presets
 from ..recipe import TrainConfig, open_datasets
 from .args import parse_size, positive_int
@@ -32,31 +31,59 @@ def add_subparser(subparsers) -> None:
     )
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", metavar="CKPT", help="a last.pt written by posehead train")
-    src.add_argument("--pretrained", metavar="PRESET", choices=list_presets(),
-                     help="the reference weights of PRESET (posehead/weights), at the benchmark configuration; "
-                     "default data: the embedded synthetic benchmark")
-    src.add_argument("--mean-pose-baseline", action="store_true",
-                     help="evaluate the mean-training-pose predictor (fitted on the training split's annotations)")
-    p.add_argument("--data", default=None,
-                   help="BOP dataset folder; default: the checkpoint's training data (or the embedded synthetic "
-                   "dataset)")
+    src.add_argument(
+        "--pretrained",
+        metavar="PRESET",
+        choices=list_presets(),
+        help="the reference weights of PRESET (posehead/weights), at the benchmark configuration; "
+        "default data: the embedded synthetic benchmark",
+    )
+    src.add_argument(
+        "--mean-pose-baseline",
+        action="store_true",
+        help="evaluate the mean-training-pose predictor (fitted on the training split's annotations)",
+    )
+    p.add_argument(
+        "--data",
+        default=None,
+        help="BOP dataset folder; default: the checkpoint's training data (or the embedded synthetic dataset)",
+    )
     p.add_argument("--split", default="test", help="split folder to evaluate (default test)")
-    p.add_argument("--train-split", default=None,
-                   help="with --mean-pose-baseline: split(s) the mean is taken over (default: as posehead train)")
-    p.add_argument("--keyframes", default=None,
-                   help="only these images: a keyframe.txt ('0048/000001' lines) or a BOP test_targets json")
+    p.add_argument(
+        "--train-split",
+        default=None,
+        help="with --mean-pose-baseline: split(s) the mean is taken over (default: as posehead train)",
+    )
+    p.add_argument(
+        "--keyframes",
+        default=None,
+        help="only these images: a keyframe.txt ('0048/000001' lines) or a BOP test_targets json",
+    )
     p.add_argument("--out", required=True, help="output folder for predictions.csv, metrics.json, table.md")
     p.add_argument("--batch-size", type=positive_int, default=8, help="images per forward pass (default 8)")
     p.add_argument("--device", default="auto", help="auto (default), cpu, cuda, cuda:1")
-    p.add_argument("--amp", choices=("auto", "bf16", "fp16", "off"), default="auto",
-                   help="autocast on GPU (auto = bf16); CPU runs float32")
-    p.add_argument("--image-size", type=parse_size, default=None,
-                   help="resize images to HEIGHTxWIDTH (default: the checkpoint's training size)")
+    p.add_argument(
+        "--amp",
+        choices=("auto", "bf16", "fp16", "off"),
+        default="auto",
+        help="autocast on GPU (auto = bf16); CPU runs float32",
+    )
+    p.add_argument(
+        "--image-size",
+        type=parse_size,
+        default=None,
+        help="resize images to HEIGHTxWIDTH (default: the checkpoint's training size)",
+    )
     p.add_argument("--max-images", type=positive_int, default=None, help="evaluate the first N images only")
-    p.add_argument("--min-visib-fract", type=float, default=0.1,
-                   help="ground-truth instances less visible than this are not scored (default 0.1)")
-    p.add_argument("--points", type=positive_int, default=1000,
-                   help="model points per object for ADD/ADD-S (default 1000)")
+    p.add_argument(
+        "--min-visib-fract",
+        type=float,
+        default=0.1,
+        help="ground-truth instances less visible than this are not scored (default 0.1)",
+    )
+    p.add_argument(
+        "--points", type=positive_int, default=1000, help="model points per object for ADD/ADD-S (default 1000)"
+    )
     p.add_argument("--workers", type=int, default=0, help="data loader processes (default 0)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -64,42 +91,73 @@ def add_subparser(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     try:
-        device = torch.device("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" \
+        device = (
+            torch.device("cuda" if torch.cuda.is_available() else "cpu")
+            if args.device == "auto"
             else torch.device(args.device)
+        )
         ckpt = load_checkpoint(args.checkpoint) if args.checkpoint else None
         cfg = ckpt["config"] if ckpt else {}
         data = args.data or cfg.get("data") or ensure_default_dataset(progress=not args.quiet)
         image_size = args.image_size or (tuple(cfg["image_size"]) if cfg.get("image_size") else None)
-        dataset = BOPDataset(data, args.split, image_size=image_size, min_visib_fract=args.min_visib_fract,
-                             keyframes=args.keyframes)
+        dataset = BOPDataset(
+            data, args.split, image_size=image_size, min_visib_fract=args.min_visib_fract, keyframes=args.keyframes
+        )
         if args.pretrained:
             model = build_model(args.pretrained, pretrained=True)
             prov = model.pretrained
             if dataset.objects.names != list(prov["dataset"]["classes"]):
-                raise ValueError(f"the {args.pretrained} reference weights were trained on objects "
-                                 f"{prov['dataset']['classes']}, but {data} has {dataset.objects.names}")
-            extra = {"title": f"{args.pretrained} reference weights on {args.split}", "preset": args.pretrained,
-                     "weights": f"posehead/weights/{args.pretrained}.pt", "train_step": prov["training"]["steps"],
-                     "train_minutes": prov["training"]["minutes"]}
+                raise ValueError(
+                    f"the {args.pretrained} reference weights were trained on objects "
+                    f"{prov['dataset']['classes']}, but {data} has {dataset.objects.names}"
+                )
+            extra = {
+                "title": f"{args.pretrained} reference weights on {args.split}",
+                "preset": args.pretrained,
+                "weights": f"posehead/weights/{args.pretrained}.pt",
+                "train_step": prov["training"]["steps"],
+                "train_minutes": prov["training"]["minutes"],
+            }
         elif ckpt:
             if dataset.objects.names != list(ckpt["dataset"]["names"]):
-                raise ValueError(f"{args.checkpoint} was trained on objects {ckpt['dataset']['names']}, "
-                                 f"but {data} has {dataset.objects.names}")
+                raise ValueError(
+                    f"{args.checkpoint} was trained on objects {ckpt['dataset']['names']}, "
+                    f"but {data} has {dataset.objects.names}"
+                )
             model = build_model_from_checkpoint(ckpt)
-            extra = {"title": f"{ckpt['config']['preset']} on {args.split}", "checkpoint": args.checkpoint,
-                     "preset": ckpt["config"]["preset"], "train_step": ckpt["step"],
-                     "train_minutes": ckpt["elapsed_s"] / 60.0}
+            extra = {
+                "title": f"{ckpt['config']['preset']} on {args.split}",
+                "checkpoint": args.checkpoint,
+                "preset": ckpt["config"]["preset"],
+                "train_step": ckpt["step"],
+                "train_minutes": ckpt["elapsed_s"] / 60.0,
+            }
         else:
-            tcfg = TrainConfig(out=args.out, data=data, train_split=args.train_split or "auto", test_split="",
-                               image_size=image_size, min_visib_fract=args.min_visib_fract, max_steps=1,
-                               progress=not args.quiet)
+            tcfg = TrainConfig(
+                out=args.out,
+                data=data,
+                train_split=args.train_split or "auto",
+                test_split="",
+                image_size=image_size,
+                min_visib_fract=args.min_visib_fract,
+                max_steps=1,
+                progress=not args.quiet,
+            )
             train_set, _, objects = open_datasets(tcfg)
             model = MeanPoseBaseline.fit(train_set, len(objects))
             extra = {"title": f"mean training pose baseline on {args.split}", "predictor": "mean_pose_baseline"}
         model.to(device)
-        result = evaluate_model(model, dataset, device=device, batch_size=args.batch_size, amp=args.amp,
-                                max_images=args.max_images, eval_points=args.points, workers=args.workers,
-                                progress=not args.quiet)
+        result = evaluate_model(
+            model,
+            dataset,
+            device=device,
+            batch_size=args.batch_size,
+            amp=args.amp,
+            max_images=args.max_images,
+            eval_points=args.points,
+            workers=args.workers,
+            progress=not args.quiet,
+        )
         extra["data"] = data
         paths = write_evaluation(result, args.out, extra)
     except (ValueError, FileNotFoundError, BOPFormatError, CheckpointError) as e:
@@ -107,6 +165,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     print(result.table())
     s = result.summary()
-    print(f"\nmean AUC ADD-S {100 * s['auc_add_s']:.1f}, AUC ADD(-S) {100 * s['auc_add_or_add_s']:.1f} over "
-          f"{s['instances']} instances; wrote {', '.join(paths.values())}")
+    print(
+        f"\nmean AUC ADD-S {100 * s['auc_add_s']:.1f}, AUC ADD(-S) {100 * s['auc_add_or_add_s']:.1f} over "
+        f"{s['instances']} instances; wrote {', '.join(paths.values())}"
+    )
     return 0

@@ -35,42 +35,93 @@ def add_subparser(subparsers) -> None:
         "pose accuracy; writes OUT/report.md, OUT/report.json and PNG plots, updated after every model.",
     )
     p.add_argument("--out", default="report", help="output folder (default ./report)")
-    p.add_argument("--quick", action="store_true",
-                   help="the benchmark configuration on a 2-core CPU in a few minutes: evaluate the reference "
-                   "weights of every preset and measure params, FLOPs and fps: "
-                   + ", ".join(f"{k}={v}" for k, v in QUICK.items() if k != "model_overrides")
-                   + "; model " + json.dumps(QUICK["model_overrides"]))
-    p.add_argument("--train", action="store_true",
-                   help="with --quick: retrain every preset instead of loading the reference weights ("
-                   + ", ".join(f"{k}={v}" for k, v in QUICK_TRAIN.items() if k != "pretrained")
-                   + "; about 15 min on a 2-core CPU)")
-    p.add_argument("--pretrained", action="store_true",
-                   help="evaluate the reference weights (posehead/weights) instead of training (--quick's default)")
-    p.add_argument("--train-images", type=positive_int, default=None,
-                   help="training images of the embedded synthetic benchmark (default 400; rendered once, cached)")
-    p.add_argument("--train-jobs", type=positive_int, default=None,
-                   help="train this many models side by side on the device, each its own process (default 1)")
-    p.add_argument("--holdout-seed", type=int, default=None,
-                   help="also score every model on a test split rendered from this seed (--quick: 1)")
-    p.add_argument("--export-weights", default=None, metavar="DIR",
-                   help="write every trained preset as reference weights (DIR/PRESET.pt, float16, and "
-                   "DIR/PRESET.json, its provenance); posehead/weights is where build_model(pretrained=True) reads")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="the benchmark configuration on a 2-core CPU in a few minutes: evaluate the reference "
+        "weights of every preset and measure params, FLOPs and fps: "
+        + ", ".join(f"{k}={v}" for k, v in QUICK.items() if k != "model_overrides")
+        + "; model "
+        + json.dumps(QUICK["model_overrides"]),
+    )
+    p.add_argument(
+        "--train",
+        action="store_true",
+        help="with --quick: retrain every preset instead of loading the reference weights ("
+        + ", ".join(f"{k}={v}" for k, v in QUICK_TRAIN.items() if k != "pretrained")
+        + "; about 15 min on a 2-core CPU)",
+    )
+    p.add_argument(
+        "--pretrained",
+        action="store_true",
+        help="evaluate the reference weights (posehead/weights) instead of training (--quick's default)",
+    )
+    p.add_argument(
+        "--train-images",
+        type=positive_int,
+        default=None,
+        help="training images of the embedded synthetic benchmark (default 400; rendered once, cached)",
+    )
+    p.add_argument(
+        "--train-jobs",
+        type=positive_int,
+        default=None,
+        help="train this many models side by side on the device, each its own process (default 1)",
+    )
+    p.add_argument(
+        "--holdout-seed",
+        type=int,
+        default=None,
+        help="also score every model on a test split rendered from this seed (--quick: 1)",
+    )
+    p.add_argument(
+        "--export-weights",
+        default=None,
+        metavar="DIR",
+        help="write every trained preset as reference weights (DIR/PRESET.pt, float16, and "
+        "DIR/PRESET.json, its provenance); posehead/weights is where build_model(pretrained=True) reads",
+    )
     p.add_argument("--data", default=None, help="BOP dataset folder (default: the embedded synthetic benchmark)")
-    p.add_argument("--presets", default=",".join(PRESET_ORDER),
-                   help="comma-separated presets to include (default all four; '' for none)")
-    p.add_argument("--operator", action="append", default=[], metavar="FAMILY[:IMPL]",
-                   help="also measure the preset built around FAMILY with implementation IMPL (repeatable), "
-                   "e.g. deformable:reference")
-    p.add_argument("--no-plugins", action="store_true",
-                   help="leave out third-party implementations found in the attnops.operators plugin group")
-    p.add_argument("--checkpoint", action="append", default=[], type=parse_checkpoint, metavar="MODEL=PATH",
-                   help="evaluate this checkpoint for MODEL instead of training it (repeatable)")
-    p.add_argument("--minutes-per-model", type=positive_float, default=None,
-                   help="training budget per model in wall-clock minutes")
+    p.add_argument(
+        "--presets",
+        default=",".join(PRESET_ORDER),
+        help="comma-separated presets to include (default all four; '' for none)",
+    )
+    p.add_argument(
+        "--operator",
+        action="append",
+        default=[],
+        metavar="FAMILY[:IMPL]",
+        help="also measure the preset built around FAMILY with implementation IMPL (repeatable), "
+        "e.g. deformable:reference",
+    )
+    p.add_argument(
+        "--no-plugins",
+        action="store_true",
+        help="leave out third-party implementations found in the attnops.operators plugin group",
+    )
+    p.add_argument(
+        "--checkpoint",
+        action="append",
+        default=[],
+        type=parse_checkpoint,
+        metavar="MODEL=PATH",
+        help="evaluate this checkpoint for MODEL instead of training it (repeatable)",
+    )
+    p.add_argument(
+        "--minutes-per-model", type=positive_float, default=None, help="training budget per model in wall-clock minutes"
+    )
     p.add_argument("--steps-per-model", type=positive_int, default=None, help="training budget in optimiser steps")
     p.add_argument("--image-size", type=parse_size, default=None, help="resize images to HEIGHTxWIDTH")
-    p.add_argument("--set", dest="overrides", type=parse_override, action="append", default=[],
-                   metavar="KEY=VALUE", help="model override for every model (JSON value; repeatable)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        type=parse_override,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="model override for every model (JSON value; repeatable)",
+    )
     p.add_argument("--batch-size", type=positive_int, default=None, help="training / evaluation batch (default 8)")
     p.add_argument("--lr", type=positive_float, default=None, help="peak learning rate (default 1e-4; quick 1e-3)")
     p.add_argument("--warmup-steps", type=non_negative_int, default=None, help="linear warm-up steps")
@@ -79,14 +130,21 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--train-split", default="auto", help="training split(s) (default: as posehead train)")
     p.add_argument("--fps-batch", type=positive_int, default=None, help="the larger fps batch (default 8)")
     p.add_argument("--fps-seconds", type=positive_float, default=None, help="timed seconds per fps figure (default 2)")
-    p.add_argument("--cuda-dtype", choices=("bfloat16", "float16", "float32"), default="bfloat16",
-                   help="autocast dtype of the CUDA fps figures (float32 is always measured too)")
+    p.add_argument(
+        "--cuda-dtype",
+        choices=("bfloat16", "float16", "float32"),
+        default="bfloat16",
+        help="autocast dtype of the CUDA fps figures (float32 is always measured too)",
+    )
     p.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads (quick: 1)")
     p.add_argument("--device", default="auto", help="training / evaluation device: auto (default), cpu, cuda")
     p.add_argument("--seed", type=int, default=0, help="seed of weights and data order (default 0)")
     p.add_argument("--workers", type=non_negative_int, default=0, help="data loader processes (default 0)")
-    p.add_argument("--resume", action="store_true",
-                   help="reuse finished models of OUT/report.json (same settings) and resume an interrupted one")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="reuse finished models of OUT/report.json (same settings) and resume an interrupted one",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=run)
 
@@ -108,25 +166,48 @@ def settings_from_args(args: argparse.Namespace) -> ReportSettings:
         raise ValueError(f"unknown preset(s) {unknown}; presets: {', '.join(list_presets())}")
     checkpoints = dict(args.checkpoint)
     minutes = args.minutes_per_model
-    steps = args.steps_per_model if args.steps_per_model is not None else (
-        None if minutes else q.get("steps_per_model"))
+    steps = (
+        args.steps_per_model if args.steps_per_model is not None else (None if minutes else q.get("steps_per_model"))
+    )
     s = ReportSettings(
-        out=args.out, data=args.data, presets=presets, operators=tuple(args.operator), checkpoints=checkpoints,
-        plugins=not args.no_plugins, quick=args.quick, image_size=pick("image_size", None),
+        out=args.out,
+        data=args.data,
+        presets=presets,
+        operators=tuple(args.operator),
+        checkpoints=checkpoints,
+        plugins=not args.no_plugins,
+        quick=args.quick,
+        image_size=pick("image_size", None),
         model_overrides={**q.get("model_overrides", {}), **dict(args.overrides)},
-        minutes_per_model=minutes, steps_per_model=steps,
-        batch_size=pick("batch_size", 8), lr=pick("lr", 1e-4), warmup_steps=pick("warmup_steps", 100),
-        train_split=args.train_split, test_split=args.test_split, eval_images=pick("eval_images", None),
-        fps_batch=pick("fps_batch", 8), fps_seconds=pick("fps_seconds", 2.0), cuda_dtype=args.cuda_dtype,
-        threads=pick("threads", None), device=args.device, seed=args.seed, workers=args.workers,
-        progress=not args.quiet, resume=args.resume, pretrained=args.pretrained or q.get("pretrained", False),
-        train_images=pick("train_images", None), train_jobs=pick("train_jobs", 1),
-        holdout_seed=pick("holdout_seed", None), export_weights=args.export_weights,
+        minutes_per_model=minutes,
+        steps_per_model=steps,
+        batch_size=pick("batch_size", 8),
+        lr=pick("lr", 1e-4),
+        warmup_steps=pick("warmup_steps", 100),
+        train_split=args.train_split,
+        test_split=args.test_split,
+        eval_images=pick("eval_images", None),
+        fps_batch=pick("fps_batch", 8),
+        fps_seconds=pick("fps_seconds", 2.0),
+        cuda_dtype=args.cuda_dtype,
+        threads=pick("threads", None),
+        device=args.device,
+        seed=args.seed,
+        workers=args.workers,
+        progress=not args.quiet,
+        resume=args.resume,
+        pretrained=args.pretrained or q.get("pretrained", False),
+        train_images=pick("train_images", None),
+        train_jobs=pick("train_jobs", 1),
+        holdout_seed=pick("holdout_seed", None),
+        export_weights=args.export_weights,
         command=getattr(args, "command_line", None),
     )
     if s.export_weights and s.pretrained:
-        raise ValueError("--export-weights writes trained models; it cannot go with the reference weights "
-                         "(--quick without --train, or --pretrained)")
+        raise ValueError(
+            "--export-weights writes trained models; it cannot go with the reference weights "
+            "(--quick without --train, or --pretrained)"
+        )
     return s
 
 
@@ -142,20 +223,27 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError("nothing to measure: give --presets, --operator or plugin implementations")
         untrained = [sp.key for sp in specs if not (sp.checkpoint or sp.pretrained)]
         if untrained and _needs_budget(s):
-            raise ValueError(f"{', '.join(untrained)} need a training budget: --steps-per-model or "
-                             "--minutes-per-model (or --quick, --pretrained, or --checkpoint MODEL=PATH)")
+            raise ValueError(
+                f"{', '.join(untrained)} need a training budget: --steps-per-model or "
+                "--minutes-per-model (or --quick, --pretrained, or --checkpoint MODEL=PATH)"
+            )
         start = time.perf_counter()
         report = run_report(s)
     except KeyboardInterrupt:
-        print(f"\ninterrupted: partial report in {os.path.join(args.out, 'report.md')}; "
-              "continue with the same command plus --resume", file=sys.stderr)
+        print(
+            f"\ninterrupted: partial report in {os.path.join(args.out, 'report.md')}; "
+            "continue with the same command plus --resume",
+            file=sys.stderr,
+        )
         return 130
     except (ValueError, FileNotFoundError, BOPFormatError, CheckpointError) as e:
         print(f"posehead report: error: {e}", file=sys.stderr)
         return 2
     with open(os.path.join(s.out, "report.md")) as f:
         print("\n" + f.read())
-    print(f"wrote {os.path.join(s.out, 'report.md')}, report.json and plots in "
-          f"{(time.perf_counter() - start) / 60:.1f} min")
+    print(
+        f"wrote {os.path.join(s.out, 'report.md')}, report.json and plots in "
+        f"{(time.perf_counter() - start) / 60:.1f} min"
+    )
     failed = [m["key"] for m in report["models"] if m.get("status") != "done"]
     return 1 if failed else 0

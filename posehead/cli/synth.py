@@ -20,16 +20,35 @@ def add_subparser(subparsers) -> None:
     )
     p.add_argument("--out", required=True, help="output folder (must be absent or empty)")
     p.add_argument("--seed", type=int, default=0, help="random seed; same seed, same bytes (default 0)")
-    p.add_argument("--images", type=non_negative_int, default=None,
-                   help="number of training images (split train_synt; default 400)")
-    p.add_argument("--test-images", type=non_negative_int, default=None,
-                   help="number of test images (split test; default 200)")
-    p.add_argument("--size", type=parse_size, default=None,
-                   help="image HEIGHTxWIDTH in pixels, e.g. 96x128 (default); YCB-V's camera is scaled to it")
-    p.add_argument("--objects", type=positive_int, nargs=2, metavar=("MIN", "MAX"), default=None,
-                   help="objects per image, drawn uniformly in [MIN, MAX] (default 3 6; at most 8)")
-    p.add_argument("--workers", type=positive_int, default=None,
-                   help="render processes (default: every CPU core); output does not depend on it")
+    p.add_argument(
+        "--images",
+        type=non_negative_int,
+        default=None,
+        help="number of training images (split train_synt; default 400)",
+    )
+    p.add_argument(
+        "--test-images", type=non_negative_int, default=None, help="number of test images (split test; default 200)"
+    )
+    p.add_argument(
+        "--size",
+        type=parse_size,
+        default=None,
+        help="image HEIGHTxWIDTH in pixels, e.g. 96x128 (default); YCB-V's camera is scaled to it",
+    )
+    p.add_argument(
+        "--objects",
+        type=positive_int,
+        nargs=2,
+        metavar=("MIN", "MAX"),
+        default=None,
+        help="objects per image, drawn uniformly in [MIN, MAX] (default 3 6; at most 8)",
+    )
+    p.add_argument(
+        "--workers",
+        type=positive_int,
+        default=None,
+        help="render processes (default: every CPU core); output does not depend on it",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -47,6 +66,8 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, FileExistsError) as e:
         print(f"posehead synth: error: {e}", file=sys.stderr)
         return 2
-    print(f"wrote {config.train_images} {config.train_split} + {config.test_images} {config.test_split} images "
-          f"of {config.size[0]}x{config.size[1]} to {args.out}")
+    print(
+        f"wrote {config.train_images} {config.train_split} + {config.test_images} {config.test_split} images "
+        f"of {config.size[0]}x{config.size[1]} to {args.out}"
+    )
     return 0

@@ -22,57 +22,122 @@ def add_subparser(subparsers) -> None:
         "autocast. Checkpoints OUT/last.pt every epoch and on Ctrl-C/SIGTERM; --resume continues exactly. "
         "Several processes: torchrun --nproc-per-node N -m posehead train ...",
     )
-    p.add_argument("--data", default=None,
-                   help="BOP dataset folder (models/, train_*/, test/); default: the embedded synthetic "
-                   "dataset, generated on first use under $POSEHEAD_DATA or ~/.cache/posehead")
-    p.add_argument("--preset", default=None, help="model preset of posehead.build_model: baseline, model_a, "
-                   "model_b (default), model_c")
-    p.add_argument("--set", dest="overrides", type=parse_override, action="append", default=[],
-                   metavar="KEY=VALUE", help="model override passed to build_model, VALUE as JSON "
-                   "(repeatable: --set d_model=64 --set num_decoder_layers=2)")
-    p.add_argument("--loss-weight", dest="loss_weights", type=parse_override, action="append", default=[],
-                   metavar="NAME=VALUE", help="loss weight override, NAME a posehead.losses.LossWeights field "
-                   "(ce, bbox, giou, keypoints, cross_ratio, rotation, translation), e.g. --loss-weight ce=2")
-    p.add_argument("--matcher-cost", dest="matcher_costs", type=parse_override, action="append", default=[],
-                   metavar="NAME=VALUE", help="Hungarian matching cost override: class (default 1), bbox (5), "
-                   "giou (2), e.g. --matcher-cost class=5")
+    p.add_argument(
+        "--data",
+        default=None,
+        help="BOP dataset folder (models/, train_*/, test/); default: the embedded synthetic "
+        "dataset, generated on first use under $POSEHEAD_DATA or ~/.cache/posehead",
+    )
+    p.add_argument(
+        "--preset",
+        default=None,
+        help="model preset of posehead.build_model: baseline, model_a, model_b (default), model_c",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        type=parse_override,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="model override passed to build_model, VALUE as JSON "
+        "(repeatable: --set d_model=64 --set num_decoder_layers=2)",
+    )
+    p.add_argument(
+        "--loss-weight",
+        dest="loss_weights",
+        type=parse_override,
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="loss weight override, NAME a posehead.losses.LossWeights field "
+        "(ce, bbox, giou, keypoints, cross_ratio, rotation, translation), e.g. --loss-weight ce=2",
+    )
+    p.add_argument(
+        "--matcher-cost",
+        dest="matcher_costs",
+        type=parse_override,
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="Hungarian matching cost override: class (default 1), bbox (5), giou (2), e.g. --matcher-cost class=5",
+    )
     p.add_argument("--out", required=True, help="output folder: last.pt, train_log.jsonl, config.json")
     budget = p.add_argument_group("budget (at least one; the run ends at the first reached)")
     budget.add_argument("--epochs", type=positive_int, default=None, help="number of passes over the training split")
-    budget.add_argument("--minutes", type=positive_float, default=None,
-                        help="wall-clock training minutes (evaluation excluded); the LR schedule follows time")
+    budget.add_argument(
+        "--minutes",
+        type=positive_float,
+        default=None,
+        help="wall-clock training minutes (evaluation excluded); the LR schedule follows time",
+    )
     budget.add_argument("--max-steps", type=positive_int, default=None, help="optimiser steps")
-    p.add_argument("--resume", default=None, metavar="CKPT",
-                   help="continue the run of this checkpoint (its settings are reused; budget options given "
-                   "here replace its budget)")
+    p.add_argument(
+        "--resume",
+        default=None,
+        metavar="CKPT",
+        help="continue the run of this checkpoint (its settings are reused; budget options given "
+        "here replace its budget)",
+    )
     p.add_argument("--batch-size", type=positive_int, default=None, help="images per step per process (default 8)")
     p.add_argument("--lr", type=positive_float, default=None, help="peak AdamW learning rate (default 1e-4)")
     p.add_argument("--weight-decay", type=float, default=None, help="AdamW weight decay (default 1e-4)")
     p.add_argument("--warmup-steps", type=int, default=None, help="linear warm-up steps (default 100)")
     p.add_argument("--clip-grad", type=float, default=None, help="gradient max-norm, 0 = off (default 0.1)")
-    p.add_argument("--amp", choices=("auto", "bf16", "fp16", "off"), default=None,
-                   help="autocast on GPU: auto = bf16 (default); CPU always runs float32")
+    p.add_argument(
+        "--amp",
+        choices=("auto", "bf16", "fp16", "off"),
+        default=None,
+        help="autocast on GPU: auto = bf16 (default); CPU always runs float32",
+    )
     p.add_argument("--device", default=None, help="auto (default: cuda if available), cpu, cuda, cuda:1")
     p.add_argument("--workers", type=int, default=None, help="data loader processes (default 0 = in-process)")
     p.add_argument("--seed", type=int, default=None, help="seed of initial weights and data order (default 0)")
     p.add_argument("--image-size", type=parse_size, default=None, help="resize images to HEIGHTxWIDTH")
-    p.add_argument("--train-split", default=None,
-                   help="training split folder(s), comma-separated (default: the first of train_synt, "
-                   "train_pbr, train_real, train)")
+    p.add_argument(
+        "--train-split",
+        default=None,
+        help="training split folder(s), comma-separated (default: the first of train_synt, "
+        "train_pbr, train_real, train)",
+    )
     p.add_argument("--test-split", default=None, help="split evaluated during training (default test)")
     p.add_argument("--eval-every", type=positive_int, default=None, help="evaluate every N epochs (default 1)")
-    p.add_argument("--eval-images", type=positive_int, default=None,
-                   help="evaluate on the first N test images only (default all; under DDP rank 0 evaluates "
-                   "while the others wait, so keep it short for large test sets)")
-    p.add_argument("--min-visib-fract", type=float, default=None,
-                   help="ignore instances less visible than this (default 0.1)")
+    p.add_argument(
+        "--eval-images",
+        type=positive_int,
+        default=None,
+        help="evaluate on the first N test images only (default all; under DDP rank 0 evaluates "
+        "while the others wait, so keep it short for large test sets)",
+    )
+    p.add_argument(
+        "--min-visib-fract", type=float, default=None, help="ignore instances less visible than this (default 0.1)"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
 
-_CLI_FIELDS = ("data", "preset", "epochs", "minutes", "max_steps", "batch_size", "lr", "weight_decay", "warmup_steps",
-               "clip_grad", "amp", "device", "workers", "seed", "image_size", "train_split", "test_split",
-               "eval_every", "eval_images", "min_visib_fract")
+_CLI_FIELDS = (
+    "data",
+    "preset",
+    "epochs",
+    "minutes",
+    "max_steps",
+    "batch_size",
+    "lr",
+    "weight_decay",
+    "warmup_steps",
+    "clip_grad",
+    "amp",
+    "device",
+    "workers",
+    "seed",
+    "image_size",
+    "train_split",
+    "test_split",
+    "eval_every",
+    "eval_images",
+    "min_visib_fract",
+)
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
@@ -90,8 +155,13 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
             if getattr(args, key):
                 base[key] = {**base.get(key, {}), **dict(getattr(args, key))}
     else:
-        base = {**given, "out": args.out, "model_overrides": dict(args.overrides),
-                "loss_weights": dict(args.loss_weights), "matcher_costs": dict(args.matcher_costs)}
+        base = {
+            **given,
+            "out": args.out,
+            "model_overrides": dict(args.overrides),
+            "loss_weights": dict(args.loss_weights),
+            "matcher_costs": dict(args.matcher_costs),
+        }
     base["progress"] = not args.quiet
     return TrainConfig.from_dict(base)
 

@@ -98,9 +98,13 @@ class BOPDataset(Dataset):
         self.objects = BOPObjects.from_models_dir(os.path.join(self.root, "models"), object_names, symmetric)
         split_dir = os.path.join(self.root, split)
         if not os.path.isdir(split_dir):
-            have = sorted(d for d in os.listdir(self.root) if os.path.isdir(os.path.join(self.root, d)) and d != "models")
+            have = sorted(
+                d for d in os.listdir(self.root) if os.path.isdir(os.path.join(self.root, d)) and d != "models"
+            )
             raise BOPFormatError(f"{split_dir}: split folder missing (folders here: {have})")
-        scene_ids = sorted(int(d) for d in os.listdir(split_dir) if d.isdigit() and os.path.isdir(os.path.join(split_dir, d)))
+        scene_ids = sorted(
+            int(d) for d in os.listdir(split_dir) if d.isdigit() and os.path.isdir(os.path.join(split_dir, d))
+        )
         if scenes is not None:
             missing = sorted(set(scenes) - set(scene_ids))
             if missing:
@@ -119,20 +123,25 @@ class BOPDataset(Dataset):
             have = {(r.scene_id, r.im_id) for r in records}
             missing = sorted(wanted - have)
             if missing:
-                raise BOPFormatError(f"{keyframes}: {len(missing)} keyframes are not images of {split_dir}, "
-                                     f"first {missing[0][0]}/{missing[0][1]}")
+                raise BOPFormatError(
+                    f"{keyframes}: {len(missing)} keyframes are not images of {split_dir}, "
+                    f"first {missing[0][0]}/{missing[0][1]}"
+                )
             records = [r for r in records if (r.scene_id, r.im_id) in wanted]
         if skip_empty:
-            records = [r for r in records if any(i.visib_fract >= min_visib_fract and i.visib_fract > 0
-                                                 for i in r.instances)]
+            records = [
+                r for r in records if any(i.visib_fract >= min_visib_fract and i.visib_fract > 0 for i in r.instances)
+            ]
         self.records = records
 
     def __len__(self) -> int:
         return len(self.records)
 
     def __repr__(self) -> str:
-        return (f"BOPDataset({self.root!r}, split={self.split!r}, images={len(self)}, "
-                f"objects={len(self.objects)}, image_size={self.image_size})")
+        return (
+            f"BOPDataset({self.root!r}, split={self.split!r}, images={len(self)}, "
+            f"objects={len(self.objects)}, image_size={self.image_size})"
+        )
 
     def annotations(self, index: int) -> tuple[np.ndarray, dict]:
         """The target of image ``index`` without reading the image: (K (3,3), target dict).
@@ -197,8 +206,9 @@ class BOPDataset(Dataset):
         K = rec.K
         if self.image_size is not None and (h, w) != self.image_size:
             K = _resized_K(K, self.image_size[1] / w, self.image_size[0] / h)
-            image = F.interpolate(image[None], size=self.image_size, mode="bilinear", align_corners=False,
-                                  antialias=True)[0].clamp_(0, 1)
+            image = F.interpolate(
+                image[None], size=self.image_size, mode="bilinear", align_corners=False, antialias=True
+            )[0].clamp_(0, 1)
             h, w = self.image_size
         return image, torch.tensor(K, dtype=torch.float32), self._target(rec, K, h, w)
 
@@ -218,6 +228,8 @@ def collate(batch):
     images, Ks, targets = zip(*batch)
     sizes = {tuple(im.shape) for im in images}
     if len(sizes) > 1:
-        raise ValueError(f"images of different sizes {sorted(sizes)} in one batch; give the dataset an "
-                         "image_size so they are resized to one size")
+        raise ValueError(
+            f"images of different sizes {sorted(sizes)} in one batch; give the dataset an "
+            "image_size so they are resized to one size"
+        )
     return torch.stack(images), torch.stack(Ks), list(targets)

@@ -112,8 +112,9 @@ class ImageRecord:
 
 def load_scene(scene_dir: str, scene_id: int, known_obj_ids: set[int]) -> list[ImageRecord]:
     """Validate and read one scene's three json files; every error names file, image, instance, field."""
-    cam_path, gt_path, info_path = (os.path.join(scene_dir, n) for n in
-                                    ("scene_camera.json", "scene_gt.json", "scene_gt_info.json"))
+    cam_path, gt_path, info_path = (
+        os.path.join(scene_dir, n) for n in ("scene_camera.json", "scene_gt.json", "scene_gt_info.json")
+    )
     cams, gts, infos = load_json(cam_path), load_json(gt_path), load_json(info_path)
     for path, obj in ((cam_path, cams), (gt_path, gts), (info_path, infos)):
         if not isinstance(obj, dict):
@@ -133,17 +134,21 @@ def load_scene(scene_dir: str, scene_id: int, known_obj_ids: set[int]) -> list[I
             raise BOPFormatError(f"{cam_path}: image {im_id}: expected an object, got {type(cam).__name__}")
         K = np.array(numbers_field(f"{cam_path}: image {im_id}", cam, "cam_K", 9)).reshape(3, 3)
         if K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise BOPFormatError(f"{cam_path}: image {im_id}: cam_K focal lengths must be positive, got "
-                                 f"fx={K[0, 0]}, fy={K[1, 1]}")
+            raise BOPFormatError(
+                f"{cam_path}: image {im_id}: cam_K focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}"
+            )
         gt_list, info_list = gts[key], infos.get(key)
         if not isinstance(gt_list, list):
-            raise BOPFormatError(f"{gt_path}: image {im_id}: expected a list of instances, got {type(gt_list).__name__}")
+            raise BOPFormatError(
+                f"{gt_path}: image {im_id}: expected a list of instances, got {type(gt_list).__name__}"
+            )
         if info_list is None:
             raise BOPFormatError(f"{info_path}: image {im_id}: missing (scene_gt.json lists it)")
         if not isinstance(info_list, list) or len(info_list) != len(gt_list):
             got = len(info_list) if isinstance(info_list, list) else type(info_list).__name__
-            raise BOPFormatError(f"{info_path}: image {im_id}: must list {len(gt_list)} instances like "
-                                 f"scene_gt.json, got {got}")
+            raise BOPFormatError(
+                f"{info_path}: image {im_id}: must list {len(gt_list)} instances like scene_gt.json, got {got}"
+            )
         instances = []
         for i, (gt, info) in enumerate(zip(gt_list, info_list)):
             w_gt, w_info = f"{gt_path}: image {im_id}, instance {i}", f"{info_path}: image {im_id}, instance {i}"
@@ -154,19 +159,29 @@ def load_scene(scene_dir: str, scene_id: int, known_obj_ids: set[int]) -> list[I
             if isinstance(obj_id, bool) or not isinstance(obj_id, int):
                 raise BOPFormatError(f"{w_gt}: obj_id must be an integer, got {obj_id!r}")
             if obj_id not in known_obj_ids:
-                raise BOPFormatError(f"{w_gt}: obj_id {obj_id} is not in models/models_info.json "
-                                     f"(known: {sorted(known_obj_ids)})")
+                raise BOPFormatError(
+                    f"{w_gt}: obj_id {obj_id} is not in models/models_info.json (known: {sorted(known_obj_ids)})"
+                )
             R = np.array(numbers_field(w_gt, gt, "cam_R_m2c", 9)).reshape(3, 3)
             if not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0:
                 raise BOPFormatError(f"{w_gt}: cam_R_m2c is not a rotation matrix (R R^T != I or det < 0)")
             t = np.array(numbers_field(w_gt, gt, "cam_t_m2c", 3)) / 1000.0
             visib = number(w_info, info, "visib_fract")
-            instances.append(Instance(obj_id, R, t, np.array(numbers_field(w_info, info, "bbox_obj", 4)),
-                                       np.array(numbers_field(w_info, info, "bbox_visib", 4)), visib))
+            instances.append(
+                Instance(
+                    obj_id,
+                    R,
+                    t,
+                    np.array(numbers_field(w_info, info, "bbox_obj", 4)),
+                    np.array(numbers_field(w_info, info, "bbox_visib", 4)),
+                    visib,
+                )
+            )
         name = rgb_files.get(f"{im_id:06d}")
         if name is None:
-            raise BOPFormatError(f"{os.path.join(rgb_dir, f'{im_id:06d}.png')}: image file missing "
-                                 f"(scene_gt.json lists image {im_id})")
+            raise BOPFormatError(
+                f"{os.path.join(rgb_dir, f'{im_id:06d}.png')}: image file missing (scene_gt.json lists image {im_id})"
+            )
         records.append(ImageRecord(scene_id, im_id, os.path.join(rgb_dir, name), K, instances))
     return records
 

@@ -19,11 +19,27 @@ from .ply import PlyFormatError, read_ply, sample_surface_points
 __all__ = ["YCBV_OBJECT_NAMES", "YCBV_SYMMETRIC_NAMES", "BOPObjects", "ObjectInfo", "box_keypoints_3d"]
 
 YCBV_OBJECT_NAMES = (
-    "002_master_chef_can", "003_cracker_box", "004_sugar_box", "005_tomato_soup_can",
-    "006_mustard_bottle", "007_tuna_fish_can", "008_pudding_box", "009_gelatin_box",
-    "010_potted_meat_can", "011_banana", "019_pitcher_base", "021_bleach_cleanser",
-    "024_bowl", "025_mug", "035_power_drill", "036_wood_block", "037_scissors",
-    "040_large_marker", "051_large_clamp", "052_extra_large_clamp", "061_foam_brick",
+    "002_master_chef_can",
+    "003_cracker_box",
+    "004_sugar_box",
+    "005_tomato_soup_can",
+    "006_mustard_bottle",
+    "007_tuna_fish_can",
+    "008_pudding_box",
+    "009_gelatin_box",
+    "010_potted_meat_can",
+    "011_banana",
+    "019_pitcher_base",
+    "021_bleach_cleanser",
+    "024_bowl",
+    "025_mug",
+    "035_power_drill",
+    "036_wood_block",
+    "037_scissors",
+    "040_large_marker",
+    "051_large_clamp",
+    "052_extra_large_clamp",
+    "061_foam_brick",
 )
 """YCB-V object names, in BOP obj_id order 1..21."""
 
@@ -99,7 +115,7 @@ class BOPObjects:
         models_dir: str,
         object_names: Sequence[str] | None = None,
         symmetric: str | Sequence[str] = "auto",
-    ) -> "BOPObjects":
+    ) -> BOPObjects:
         """Read ``models_info.json``. ``object_names`` (obj_id order) overrides the names;
         ``symmetric`` is a list of names, ``"models_info"`` (objects with any symmetry) or
         ``"auto"`` (PoseCNN's five for YCB-V, else ``"models_info"``)."""
@@ -134,15 +150,18 @@ class BOPObjects:
             if not os.path.isfile(model_path):
                 raise BOPFormatError(f"{model_path}: model file missing (models_info.json lists obj_id {obj_id})")
             name = entry.get("name", f"obj_{obj_id:06d}")
-            objects.append(ObjectInfo(obj_id, str(name), diameter / 1000.0, box_min, box_size, model_path,
-                                      discrete, continuous))
-        if object_names is None and [o.obj_id for o in objects] == list(range(1, 22)) and \
-                os.path.basename(os.path.dirname(os.path.abspath(models_dir))).startswith("ycbv"):
+            objects.append(
+                ObjectInfo(obj_id, str(name), diameter / 1000.0, box_min, box_size, model_path, discrete, continuous)
+            )
+        if (
+            object_names is None
+            and [o.obj_id for o in objects] == list(range(1, 22))
+            and os.path.basename(os.path.dirname(os.path.abspath(models_dir))).startswith("ycbv")
+        ):
             object_names = YCBV_OBJECT_NAMES
         if object_names is not None:
             if len(object_names) != len(objects):
-                raise BOPFormatError(
-                    f"{path}: {len(objects)} objects, but {len(object_names)} object names were given")
+                raise BOPFormatError(f"{path}: {len(objects)} objects, but {len(object_names)} object names were given")
             for o, n in zip(objects, object_names):
                 o.name = n
         names = [o.name for o in objects]

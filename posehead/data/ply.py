@@ -19,10 +19,22 @@ class PlyFormatError(ValueError):
 
 
 _PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
-    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
 }
 
 
@@ -106,7 +118,7 @@ def read_ply(path: str | os.PathLike) -> PlyMesh:
                 n = len(el.properties) * el.count
                 if pos + n > len(tokens):
                     raise PlyFormatError(f"{path}: element {el.name!r} truncated")
-                table = np.array(tokens[pos:pos + n], dtype=np.float64).reshape(el.count, -1)
+                table = np.array(tokens[pos : pos + n], dtype=np.float64).reshape(el.count, -1)
                 pos += n
                 cols = {p[0]: table[:, i] for i, p in enumerate(el.properties)}
             else:
@@ -114,10 +126,13 @@ def read_ply(path: str | os.PathLike) -> PlyMesh:
                 for _ in range(el.count):
                     for p in el.properties:
                         if len(p) == 3:
-                            k = int(tokens[pos]); pos += 1
-                            cols[p[0]].append(np.array(tokens[pos:pos + k], dtype=np.int64)); pos += k
+                            k = int(tokens[pos])
+                            pos += 1
+                            cols[p[0]].append(np.array(tokens[pos : pos + k], dtype=np.int64))
+                            pos += k
                         else:
-                            cols[p[0]].append(float(tokens[pos])); pos += 1
+                            cols[p[0]].append(float(tokens[pos]))
+                            pos += 1
         else:
             if not has_list:
                 dt = np.dtype([(p[0], endian + p[1]) for p in el.properties])
@@ -133,12 +148,14 @@ def read_ply(path: str | os.PathLike) -> PlyMesh:
                     for p in el.properties:
                         if len(p) == 3:
                             cdt, idt = np.dtype(endian + p[1]), np.dtype(endian + p[2])
-                            k = int(np.frombuffer(body, cdt, 1, pos)[0]); pos += cdt.itemsize
+                            k = int(np.frombuffer(body, cdt, 1, pos)[0])
+                            pos += cdt.itemsize
                             cols[p[0]].append(np.frombuffer(body, idt, k, pos).astype(np.int64))
                             pos += idt.itemsize * k
                         else:
                             dt1 = np.dtype(endian + p[1])
-                            cols[p[0]].append(np.frombuffer(body, dt1, 1, pos)[0]); pos += dt1.itemsize
+                            cols[p[0]].append(np.frombuffer(body, dt1, 1, pos)[0])
+                            pos += dt1.itemsize
         if el.name == "vertex":
             try:
                 vertices = np.stack([np.asarray(cols[c], np.float64) for c in ("x", "y", "z")], 1)
@@ -166,9 +183,15 @@ def write_ply(path: str | os.PathLike, mesh: PlyMesh) -> None:
     v = np.ascontiguousarray(mesh.vertices, "<f4")
     faces = np.asarray(mesh.faces, np.int64)
     header = [
-        "ply", "format binary_little_endian 1.0", "comment written by posehead",
-        f"element vertex {len(v)}", "property float x", "property float y", "property float z",
-        f"element face {len(faces)}", "property list uchar int vertex_indices",
+        "ply",
+        "format binary_little_endian 1.0",
+        "comment written by posehead",
+        f"element vertex {len(v)}",
+        "property float x",
+        "property float y",
+        "property float z",
+        f"element face {len(faces)}",
+        "property list uchar int vertex_indices",
     ]
     fields = [("n", "u1"), ("idx", "<i4", (3,))]
     if mesh.face_colors is not None:

@@ -41,8 +41,12 @@ def write_png(path: str | os.PathLike, rgb: np.ndarray, compress_level: int = 6)
     raw = np.concatenate([np.zeros((h, 1), np.uint8), rgb.reshape(h, w * 3)], axis=1)
     ihdr = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)
     with open(path, "wb") as f:
-        f.write(_SIGNATURE + _chunk(b"IHDR", ihdr) + _chunk(b"IDAT", zlib.compress(raw.tobytes(), compress_level))
-                + _chunk(b"IEND", b""))
+        f.write(
+            _SIGNATURE
+            + _chunk(b"IHDR", ihdr)
+            + _chunk(b"IDAT", zlib.compress(raw.tobytes(), compress_level))
+            + _chunk(b"IEND", b"")
+        )
 
 
 def _unfilter(data: np.ndarray, h: int, stride: int, bpp: int, path: str) -> np.ndarray:
@@ -86,8 +90,8 @@ def read_png(path: str | os.PathLike) -> np.ndarray:
         raise ImageReadError(f"{path}: not a PNG file (bad signature)")
     pos, idat, palette, header = 8, [], None, None
     while pos + 8 <= len(blob):
-        (length,), kind = struct.unpack(">I", blob[pos:pos + 4]), blob[pos + 4:pos + 8]
-        data = blob[pos + 8:pos + 8 + length]
+        (length,), kind = struct.unpack(">I", blob[pos : pos + 4]), blob[pos + 4 : pos + 8]
+        data = blob[pos + 8 : pos + 8 + length]
         if len(data) != length:
             raise ImageReadError(f"{path}: PNG chunk {kind!r} truncated")
         pos += 12 + length
@@ -106,7 +110,8 @@ def read_png(path: str | os.PathLike) -> np.ndarray:
     if depth != 8 or interlace != 0 or channels is None:
         raise ImageReadError(
             f"{path}: PNG with bit depth {depth}, colour type {color}, interlace {interlace} needs Pillow "
-            "(pip install pillow); the built-in reader handles 8-bit non-interlaced PNGs only")
+            "(pip install pillow); the built-in reader handles 8-bit non-interlaced PNGs only"
+        )
     try:
         data = np.frombuffer(zlib.decompress(b"".join(idat)), np.uint8)
     except zlib.error as e:

@@ -55,14 +55,18 @@ class SynthConfig:
 
     def __post_init__(self):
         if self.train_images < 0 or self.test_images < 0 or self.train_images + self.test_images == 0:
-            raise ValueError(f"need a positive number of images, got train_images={self.train_images}, "
-                             f"test_images={self.test_images}")
+            raise ValueError(
+                f"need a positive number of images, got train_images={self.train_images}, "
+                f"test_images={self.test_images}"
+            )
         if len(self.size) != 2 or min(self.size) < 16:
             raise ValueError(f"size must be (H, W) with both sides >= 16 pixels, got {self.size}")
         lo, hi = self.objects_per_image
         if not 1 <= lo <= hi <= len(SYNTHETIC_OBJECTS):
-            raise ValueError(f"objects_per_image must satisfy 1 <= min <= max <= {len(SYNTHETIC_OBJECTS)}, "
-                             f"got {self.objects_per_image}")
+            raise ValueError(
+                f"objects_per_image must satisfy 1 <= min <= max <= {len(SYNTHETIC_OBJECTS)}, "
+                f"got {self.objects_per_image}"
+            )
         if self.images_per_scene <= 0:
             raise ValueError(f"images_per_scene must be positive, got {self.images_per_scene}")
 
@@ -87,8 +91,9 @@ def _write_json(path: str, obj) -> None:
         json.dump(obj, f, indent=1)
 
 
-def generate_dataset(out: str | os.PathLike, config: SynthConfig = DEFAULT_CONFIG, *, workers: int | None = None,
-                     progress: bool = True) -> str:
+def generate_dataset(
+    out: str | os.PathLike, config: SynthConfig = DEFAULT_CONFIG, *, workers: int | None = None, progress: bool = True
+) -> str:
     """Write a BOP-format dataset to ``out`` (created; must be empty or absent). Returns ``out``."""
     out = os.fspath(out)
     if os.path.exists(out) and os.listdir(out):
@@ -103,8 +108,10 @@ def generate_dataset(out: str | os.PathLike, config: SynthConfig = DEFAULT_CONFI
         info[str(i)] = models_info_entry(obj)
     _write_json(os.path.join(models, "models_info.json"), info)
     K = scaled_intrinsics(h, w)
-    _write_json(os.path.join(out, "camera.json"), {
-        "cx": K[0, 2], "cy": K[1, 2], "fx": K[0, 0], "fy": K[1, 1], "depth_scale": 1.0, "height": h, "width": w})
+    _write_json(
+        os.path.join(out, "camera.json"),
+        {"cx": K[0, 2], "cy": K[1, 2], "fx": K[0, 0], "fy": K[1, 1], "depth_scale": 1.0, "height": h, "width": w},
+    )
     splits = [(config.train_split, config.train_images), (config.test_split, config.test_images)]
     seqs = np.random.SeedSequence(config.seed).spawn(len(splits))
     jobs = []  # (split, scene, im_id, seed)
@@ -118,7 +125,8 @@ def generate_dataset(out: str | os.PathLike, config: SynthConfig = DEFAULT_CONFI
     results = pool.map(_render_job, args, chunksize=8) if pool else map(_render_job, args)
     try:
         for (split, scene, im_id, _), (rgb, gt, gt_info) in tqdm(
-                zip(jobs, results), total=len(jobs), desc=f"synth {os.path.basename(out)}", disable=not progress):
+            zip(jobs, results), total=len(jobs), desc=f"synth {os.path.basename(out)}", disable=not progress
+        ):
             d = os.path.join(out, split, f"{scene:06d}")
             if (split, scene) not in scenes:
                 os.makedirs(os.path.join(d, "rgb"), exist_ok=True)
@@ -142,8 +150,10 @@ def generate_dataset(out: str | os.PathLike, config: SynthConfig = DEFAULT_CONFI
                 counts: dict = {}
                 for g in gt:
                     counts[g["obj_id"]] = counts.get(g["obj_id"], 0) + 1
-                targets += [{"im_id": int(im_id), "inst_count": c, "obj_id": o, "scene_id": scene}
-                            for o, c in sorted(counts.items())]
+                targets += [
+                    {"im_id": int(im_id), "inst_count": c, "obj_id": o, "scene_id": scene}
+                    for o, c in sorted(counts.items())
+                ]
     if targets:
         _write_json(os.path.join(out, f"{config.test_split}_targets_bop19.json"), targets)
     _write_json(os.path.join(out, "posehead_synth.json"), {"generator": "posehead.data.synthetic", **config.to_json()})
@@ -157,8 +167,9 @@ def default_dataset_dir(config: SynthConfig = DEFAULT_CONFIG) -> str:
     return os.path.join(base, f"synthetic-v1-{w}x{h}-n{config.train_images}+{config.test_images}-s{config.seed}")
 
 
-def ensure_default_dataset(root: str | os.PathLike | None = None, config: SynthConfig = DEFAULT_CONFIG,
-                           *, progress: bool = True) -> str:
+def ensure_default_dataset(
+    root: str | os.PathLike | None = None, config: SynthConfig = DEFAULT_CONFIG, *, progress: bool = True
+) -> str:
     """The default synthetic dataset's folder, generating it first when missing or incomplete.
 
     Generation writes to a temporary sibling folder and renames it into place, so concurrent
@@ -168,8 +179,10 @@ def ensure_default_dataset(root: str | os.PathLike | None = None, config: SynthC
     if os.path.isfile(marker):
         return root
     if os.path.exists(root) and os.listdir(root):
-        raise FileExistsError(f"{root}: exists but is not a complete posehead synthetic dataset "
-                              f"(no {os.path.basename(marker)}); remove it or pass another folder")
+        raise FileExistsError(
+            f"{root}: exists but is not a complete posehead synthetic dataset "
+            f"(no {os.path.basename(marker)}); remove it or pass another folder"
+        )
     parent = os.path.dirname(os.path.abspath(root))
     os.makedirs(parent, exist_ok=True)
     tmp = tempfile.mkdtemp(prefix=".tmp-synth-", dir=parent)

@@ -14,9 +14,18 @@ __all__ = ["SYNTHETIC_OBJECTS", "SyntheticObject", "models_info_entry"]
 
 
 _PALETTE = {
-    "red": (200, 30, 35), "green": (40, 160, 60), "blue": (35, 70, 200), "yellow": (235, 200, 40),
-    "white": (235, 235, 230), "black": (30, 30, 35), "orange": (240, 120, 20), "cyan": (40, 190, 200),
-    "magenta": (190, 40, 160), "brown": (130, 80, 40), "gray": (130, 130, 135), "pink": (240, 150, 170),
+    "red": (200, 30, 35),
+    "green": (40, 160, 60),
+    "blue": (35, 70, 200),
+    "yellow": (235, 200, 40),
+    "white": (235, 235, 230),
+    "black": (30, 30, 35),
+    "orange": (240, 120, 20),
+    "cyan": (40, 190, 200),
+    "magenta": (190, 40, 160),
+    "brown": (130, 80, 40),
+    "gray": (130, 130, 135),
+    "pink": (240, 150, 170),
 }
 
 
@@ -69,7 +78,10 @@ def _prism(width, depth, height, colors):
 def _merge(*parts):
     vs, fs, cs, off = [], [], [], 0
     for v, f, c in parts:
-        vs.append(v); fs.append(f + off); cs.append(c); off += len(v)
+        vs.append(v)
+        fs.append(f + off)
+        cs.append(c)
+        off += len(v)
     v = np.concatenate(vs)
     v -= (v.max(0) + v.min(0)) / 2  # centre the bounding box on the origin
     return v, np.concatenate(fs), np.concatenate(cs)
@@ -103,20 +115,36 @@ def _make_objects() -> tuple[SyntheticObject, ...]:
     seg = 16
     return (
         SyntheticObject("cereal_box", _box((60, 150, 200), ["red", "yellow", "blue", "green", "white", "black"])),
-        SyntheticObject("soup_can", _frustum(35, 35, 110, _bands(seg, ["gray", "red", "white", "red"]),
-                                             ("gray", "white")),
-                        symmetries_continuous=({"axis": [0, 0, 1], "offset": [0, 0, 0]},)),
-        SyntheticObject("mug", _merge(
-            _frustum(40, 40, 95, _striped(seg, ["cyan", "cyan"], "magenta"), ("black", "cyan")),
-            _box((30, 14, 60), ["magenta"] * 6, center=(52, 0, 0)))),
-        SyntheticObject("brick", _box((45, 70, 100), ["orange", "orange", "brown", "brown", "pink", "pink"]),
-                        symmetries_discrete=tuple(_rot_diag(*d) for d in ((1, -1, -1), (-1, 1, -1), (-1, -1, 1)))),
+        SyntheticObject(
+            "soup_can",
+            _frustum(35, 35, 110, _bands(seg, ["gray", "red", "white", "red"]), ("gray", "white")),
+            symmetries_continuous=({"axis": [0, 0, 1], "offset": [0, 0, 0]},),
+        ),
+        SyntheticObject(
+            "mug",
+            _merge(
+                _frustum(40, 40, 95, _striped(seg, ["cyan", "cyan"], "magenta"), ("black", "cyan")),
+                _box((30, 14, 60), ["magenta"] * 6, center=(52, 0, 0)),
+            ),
+        ),
+        SyntheticObject(
+            "brick",
+            _box((45, 70, 100), ["orange", "orange", "brown", "brown", "pink", "pink"]),
+            symmetries_discrete=tuple(_rot_diag(*d) for d in ((1, -1, -1), (-1, 1, -1), (-1, -1, 1))),
+        ),
         SyntheticObject("wedge", _prism(120, 60, 80, ["green", "yellow", "blue", "red", "white"])),
-        SyntheticObject("drill", _merge(
-            _box((150, 50, 50), ["yellow", "black", "yellow", "yellow", "gray", "yellow"], center=(25, 0, 60)),
-            _box((45, 45, 130), ["black", "black", "blue", "black", "green", "black"], center=(0, 0, 0)))),
-        SyntheticObject("bowl", _frustum(40, 75, 55, _bands(seg, ["blue", "white", "blue"]), ("black", "yellow")),
-                        symmetries_continuous=({"axis": [0, 0, 1], "offset": [0, 0, 0]},)),
+        SyntheticObject(
+            "drill",
+            _merge(
+                _box((150, 50, 50), ["yellow", "black", "yellow", "yellow", "gray", "yellow"], center=(25, 0, 60)),
+                _box((45, 45, 130), ["black", "black", "blue", "black", "green", "black"], center=(0, 0, 0)),
+            ),
+        ),
+        SyntheticObject(
+            "bowl",
+            _frustum(40, 75, 55, _bands(seg, ["blue", "white", "blue"]), ("black", "yellow")),
+            symmetries_continuous=({"axis": [0, 0, 1], "offset": [0, 0, 0]},),
+        ),
         SyntheticObject("flat_box", _box((140, 100, 35), ["cyan", "pink", "green", "orange", "magenta", "white"])),
     )
 
@@ -130,9 +158,16 @@ def models_info_entry(obj: SyntheticObject) -> dict:
     v = obj.mesh[0]
     lo, hi = v.min(0), v.max(0)
     d = np.sqrt(((v[:, None] - v[None]) ** 2).sum(-1)).max()
-    entry = {"diameter": float(d), "min_x": float(lo[0]), "min_y": float(lo[1]), "min_z": float(lo[2]),
-             "size_x": float(hi[0] - lo[0]), "size_y": float(hi[1] - lo[1]), "size_z": float(hi[2] - lo[2]),
-             "name": obj.name}
+    entry = {
+        "diameter": float(d),
+        "min_x": float(lo[0]),
+        "min_y": float(lo[1]),
+        "min_z": float(lo[2]),
+        "size_x": float(hi[0] - lo[0]),
+        "size_y": float(hi[1] - lo[1]),
+        "size_z": float(hi[2] - lo[2]),
+        "name": obj.name,
+    }
     if obj.symmetries_discrete:
         entry["symmetries_discrete"] = [m.reshape(-1).tolist() for m in obj.symmetries_discrete]
     if obj.symmetries_continuous:

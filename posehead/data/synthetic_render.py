@@ -26,11 +26,13 @@ def scaled_intrinsics(height: int, width: int) -> np.ndarray:
 def _random_rotation(rng: np.random.Generator) -> np.ndarray:
     q = rng.normal(size=4)
     w, x, y, z = q / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def _rasterise(uv: np.ndarray, z: np.ndarray, faces: np.ndarray, shape: tuple[int, int], offset: int):
@@ -46,7 +48,7 @@ def _rasterise(uv: np.ndarray, z: np.ndarray, faces: np.ndarray, shape: tuple[in
     x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w - 1), min(y1, h - 1)
     if x0 > x1 or y0 > y1:
         return depth, face_id
-    ys, xs = np.mgrid[y0:y1 + 1, x0:x1 + 1]
+    ys, xs = np.mgrid[y0 : y1 + 1, x0 : x1 + 1]
     # Pixel (i, j) covers [j, j+1) x [i, i+1) in canvas units; sample at its centre.
     px = np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], 1)  # (P, 2)
     a, b, c = p[faces[:, 0]], p[faces[:, 1]], p[faces[:, 2]]  # (T, 2)
@@ -58,8 +60,9 @@ def _rasterise(uv: np.ndarray, z: np.ndarray, faces: np.ndarray, shape: tuple[in
     a, b, c, area = a[keep], b[keep], c[keep], area[keep]
 
     def edge(p0, p1):  # (T, P) signed area of (p0, p1, px)
-        return ((p1[:, None, 0] - p0[:, None, 0]) * (px[None, :, 1] - p0[:, None, 1])
-                - (p1[:, None, 1] - p0[:, None, 1]) * (px[None, :, 0] - p0[:, None, 0]))
+        return (p1[:, None, 0] - p0[:, None, 0]) * (px[None, :, 1] - p0[:, None, 1]) - (
+            p1[:, None, 1] - p0[:, None, 1]
+        ) * (px[None, :, 0] - p0[:, None, 0])
 
     w0, w1, w2 = edge(b, c) / area[:, None], edge(c, a) / area[:, None], edge(a, b) / area[:, None]
     inside = (w0 >= 0) & (w1 >= 0) & (w2 >= 0)
@@ -70,11 +73,11 @@ def _rasterise(uv: np.ndarray, z: np.ndarray, faces: np.ndarray, shape: tuple[in
     best = dz.argmin(0)
     dmin = dz[best, np.arange(px.shape[0])]
     hit = np.isfinite(dmin)
-    sub_d = depth[y0:y1 + 1, x0:x1 + 1].reshape(-1)
-    sub_f = face_id[y0:y1 + 1, x0:x1 + 1].reshape(-1)
+    sub_d = depth[y0 : y1 + 1, x0 : x1 + 1].reshape(-1)
+    sub_f = face_id[y0 : y1 + 1, x0 : x1 + 1].reshape(-1)
     sub_d[hit], sub_f[hit] = dmin[hit], idx[best[hit]]
-    depth[y0:y1 + 1, x0:x1 + 1] = sub_d.reshape(y1 - y0 + 1, x1 - x0 + 1)
-    face_id[y0:y1 + 1, x0:x1 + 1] = sub_f.reshape(y1 - y0 + 1, x1 - x0 + 1)
+    depth[y0 : y1 + 1, x0 : x1 + 1] = sub_d.reshape(y1 - y0 + 1, x1 - x0 + 1)
+    face_id[y0 : y1 + 1, x0 : x1 + 1] = sub_f.reshape(y1 - y0 + 1, x1 - x0 + 1)
     return depth, face_id
 
 
@@ -89,8 +92,13 @@ def _background(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     return img
 
 
-def render_scene(seed_seq: np.random.SeedSequence, height: int, width: int,
-                 objects_per_image: tuple[int, int], objects=SYNTHETIC_OBJECTS):
+def render_scene(
+    seed_seq: np.random.SeedSequence,
+    height: int,
+    width: int,
+    objects_per_image: tuple[int, int],
+    objects=SYNTHETIC_OBJECTS,
+):
     """One image and its annotations. Returns (rgb (H,W,3) uint8, gt list, gt_info list) where
     gt / gt_info are BOP ``scene_gt`` / ``scene_gt_info`` entries of this image."""
     rng = np.random.default_rng(seed_seq)
@@ -136,12 +144,17 @@ def render_scene(seed_seq: np.random.SeedSequence, height: int, width: int,
             in_image = np.isfinite(stack[k])
             visible = in_image & any_hit & (front == k)
             img[visible] = colors[k][crop][visible]
-            gt.append({"cam_R_m2c": R.reshape(-1).tolist(), "cam_t_m2c": (t * 1000.0).tolist(),
-                       "obj_id": int(oi) + 1})
-            info.append({"bbox_obj": _bbox(full, -margin), "bbox_visib": _bbox(visible, 0),
-                         "px_count_all": int(full.sum()), "px_count_valid": int(in_image.sum()),
-                         "px_count_visib": int(visible.sum()),
-                         "visib_fract": float(visible.sum() / max(full.sum(), 1))})
+            gt.append({"cam_R_m2c": R.reshape(-1).tolist(), "cam_t_m2c": (t * 1000.0).tolist(), "obj_id": int(oi) + 1})
+            info.append(
+                {
+                    "bbox_obj": _bbox(full, -margin),
+                    "bbox_visib": _bbox(visible, 0),
+                    "px_count_all": int(full.sum()),
+                    "px_count_valid": int(in_image.sum()),
+                    "px_count_visib": int(visible.sum()),
+                    "visib_fract": float(visible.sum() / max(full.sum(), 1)),
+                }
+            )
     img = img + rng.normal(0, 3, img.shape)  # sensor noise over objects too
     return np.clip(img, 0, 255).astype(np.uint8), gt, info
 

@@ -85,7 +85,16 @@ class PoseHeadConfig:
         self._check_early_fusion()
 
     def _check_positive_ints(self) -> None:
-        for name in ("num_classes", "num_objects", "aggregation", "d_model", "n_heads", "ffn_dim", "decoder_layers", "n_points"):
+        for name in (
+            "num_classes",
+            "num_objects",
+            "aggregation",
+            "d_model",
+            "n_heads",
+            "ffn_dim",
+            "decoder_layers",
+            "n_points",
+        ):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
                 raise ValueError(f"{name} must be a positive int, got {v!r}")
@@ -95,13 +104,17 @@ class PoseHeadConfig:
         if self.encoder not in encoders:
             raise ValueError(f"encoder must be one of {encoders} (attnops operator names), got {self.encoder!r}")
         if self.decoder_cross_attention not in CROSS_ATTENTIONS:
-            raise ValueError(f"decoder_cross_attention must be one of {CROSS_ATTENTIONS}, got {self.decoder_cross_attention!r}")
+            raise ValueError(
+                f"decoder_cross_attention must be one of {CROSS_ATTENTIONS}, got {self.decoder_cross_attention!r}"
+            )
         for op in {self.encoder, self.decoder_cross_attention}:
             attnops.get(op)  # an operator missing from the registry fails here, by name
 
     def _check_encoder_layers(self) -> None:
         if self.encoder_layers < 0 or (self.encoder_layers == 0 and self.encoder in ("shifted_window", "early_fusion")):
-            raise ValueError(f"encoder_layers must be >= 1 for {self.encoder!r} (>= 0 otherwise), got {self.encoder_layers}")
+            raise ValueError(
+                f"encoder_layers must be >= 1 for {self.encoder!r} (>= 0 otherwise), got {self.encoder_layers}"
+            )
 
     def _check_width(self) -> None:
         if self.d_model % self.n_heads or self.d_model % 4:

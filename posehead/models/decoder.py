@@ -5,9 +5,10 @@ Cross-attention is one of :data:`CROSS_ATTENTIONS` (``PoseHeadConfig.decoder_cro
 
 from __future__ import annotations
 
-import attnops
 import torch
 from torch import Tensor, nn
+
+import attnops
 
 from .embedding import EncoderMemory, feed_forward
 
@@ -25,8 +26,16 @@ class DecoderLayer(nn.Module):
     """
 
     def __init__(
-        self, d: int, n_heads: int, ffn_dim: int, dropout: float, cross: str, n_levels: int, n_points: int,
-        self_attn_impl: str = "auto", cross_attn_impl: str = "auto",
+        self,
+        d: int,
+        n_heads: int,
+        ffn_dim: int,
+        dropout: float,
+        cross: str,
+        n_levels: int,
+        n_points: int,
+        self_attn_impl: str = "auto",
+        cross_attn_impl: str = "auto",
     ) -> None:
         super().__init__()
         self.cross = cross
@@ -44,10 +53,17 @@ class DecoderLayer(nn.Module):
         tgt = self.norm1(tgt + self.dropout(self.self_attn(q, q, tgt)))
         if self.cross == "deformable":
             attn = self.cross_attn(
-                tgt + query_pos, reference_points, memory.tokens, list(memory.shapes), memory.level_start_index, memory.padding_mask
+                tgt + query_pos,
+                reference_points,
+                memory.tokens,
+                list(memory.shapes),
+                memory.level_start_index,
+                memory.padding_mask,
             )
         else:
-            attn = self.cross_attn(tgt + query_pos, memory.tokens + memory.pos, memory.tokens, key_padding_mask=memory.padding_mask)
+            attn = self.cross_attn(
+                tgt + query_pos, memory.tokens + memory.pos, memory.tokens, key_padding_mask=memory.padding_mask
+            )
         tgt = self.norm2(tgt + self.dropout(attn))
         return self.norm3(tgt + self.dropout(self.ffn(tgt)))
 
@@ -60,8 +76,17 @@ class PoseDecoder(nn.Module):
     """
 
     def __init__(
-        self, d: int, n_heads: int, ffn_dim: int, num_layers: int, dropout: float, cross: str, n_levels: int, n_points: int,
-        self_attn_impl: str = "auto", cross_attn_impl: str = "auto",
+        self,
+        d: int,
+        n_heads: int,
+        ffn_dim: int,
+        num_layers: int,
+        dropout: float,
+        cross: str,
+        n_levels: int,
+        n_points: int,
+        self_attn_impl: str = "auto",
+        cross_attn_impl: str = "auto",
     ) -> None:
         super().__init__()
         self.n_levels = n_levels

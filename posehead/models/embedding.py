@@ -49,7 +49,9 @@ class EncoderMemory:
         return dataclasses.replace(self, **changes)
 
 
-def sine_position_encoding(H: int, W: int, d: int, device: torch.device, dtype: torch.dtype, temperature: float = 10000.0) -> Tensor:
+def sine_position_encoding(
+    H: int, W: int, d: int, device: torch.device, dtype: torch.dtype, temperature: float = 10000.0
+) -> Tensor:
     """DETR's 2D sine encoding ``(H, W, d)``: ``d/2`` channels for y, then ``d/2`` for x.
 
     Positions are normalised to ``(i + 0.5) / H · 2π`` (Deformable DETR's variant), so maps of
@@ -120,7 +122,12 @@ class PatchEmbedding(nn.Module):
     """
 
     def __init__(
-        self, strides: Sequence[int], d_out: int, stem_channels: int = 0, in_channels: int = 3, pad_multiple: int | None = None
+        self,
+        strides: Sequence[int],
+        d_out: int,
+        stem_channels: int = 0,
+        in_channels: int = 3,
+        pad_multiple: int | None = None,
     ) -> None:
         super().__init__()
         self.strides = tuple(int(s) for s in strides)
@@ -132,7 +139,9 @@ class PatchEmbedding(nn.Module):
         if stem_channels > 0:
             bad = [s for s in self.strides if s % 4]
             if bad:
-                raise ValueError(f"with a conv stem (stride 4) every stride must be a multiple of 4, got {self.strides}")
+                raise ValueError(
+                    f"with a conv stem (stride 4) every stride must be a multiple of 4, got {self.strides}"
+                )
             half = max(1, stem_channels // 2)
             self.stem: nn.Module = nn.Sequential(
                 nn.Conv2d(in_channels, half, 3, stride=2, padding=1, bias=False),
@@ -147,7 +156,9 @@ class PatchEmbedding(nn.Module):
             self.stem = nn.Identity()
             base, channels = 1, in_channels
         self.base_stride = base
-        self.proj = nn.ModuleList(nn.Conv2d(channels, d_out, kernel_size=s // base, stride=s // base) for s in self.strides)
+        self.proj = nn.ModuleList(
+            nn.Conv2d(channels, d_out, kernel_size=s // base, stride=s // base) for s in self.strides
+        )
         self.norms = nn.ModuleList(nn.LayerNorm(d_out) for _ in self.strides)
 
     def forward(self, images: Tensor) -> tuple[list[Tensor], list[Tensor | None]]:

@@ -22,9 +22,10 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
-import attnops
 import torch
 from torch import Tensor, nn
+
+import attnops
 
 from .embedding import EncoderMemory, PatchEmbedding, feed_forward, flatten_levels
 
@@ -90,7 +91,16 @@ class GlobalEncoderLayer(nn.Module):
 class GlobalEncoder(nn.Module):
     """Global self-attention over all tokens of all levels (DETR; the baseline uses one level)."""
 
-    def __init__(self, d: int, n_heads: int, ffn_dim: int, num_layers: int, n_levels: int, dropout: float = 0.0, impl: str = "auto") -> None:
+    def __init__(
+        self,
+        d: int,
+        n_heads: int,
+        ffn_dim: int,
+        num_layers: int,
+        n_levels: int,
+        dropout: float = 0.0,
+        impl: str = "auto",
+    ) -> None:
         super().__init__()
         self.level_embed = nn.Parameter(torch.randn(n_levels, d) * 0.02)
         self.layers = nn.ModuleList(GlobalEncoderLayer(d, n_heads, ffn_dim, dropout, impl) for _ in range(num_layers))
@@ -103,7 +113,9 @@ class GlobalEncoder(nn.Module):
         return memory.replace(tokens=x), queries
 
 
-def encoder_reference_points(shapes: Sequence[tuple[int, int]], n_levels: int, device: torch.device, dtype: torch.dtype) -> Tensor:
+def encoder_reference_points(
+    shapes: Sequence[tuple[int, int]], n_levels: int, device: torch.device, dtype: torch.dtype
+) -> Tensor:
     """Each token's centre, normalised to [0, 1], repeated for every level: ``(1, S, L, 2)`` (x, y)."""
     refs = []
     for H, W in shapes:
@@ -119,7 +131,9 @@ def encoder_reference_points(shapes: Sequence[tuple[int, int]], n_levels: int, d
 class DeformableEncoderLayer(nn.Module):
     """Deformable DETR's encoder layer: multi-scale deformable self-attention + FFN, post-norm."""
 
-    def __init__(self, d: int, n_heads: int, ffn_dim: int, n_levels: int, n_points: int, dropout: float, impl: str) -> None:
+    def __init__(
+        self, d: int, n_heads: int, ffn_dim: int, n_levels: int, n_points: int, dropout: float, impl: str
+    ) -> None:
         super().__init__()
         self.self_attn = attnops.MSDeformAttn(d, n_levels, n_heads, n_points, impl=impl)
         self.norm1, self.norm2 = nn.LayerNorm(d), nn.LayerNorm(d)
@@ -138,7 +152,15 @@ class DeformableEncoder(nn.Module):
     """Multi-resolution deformable encoder (Deformable DETR) over ``n_levels`` token maps."""
 
     def __init__(
-        self, d: int, n_heads: int, ffn_dim: int, num_layers: int, n_levels: int, n_points: int = 4, dropout: float = 0.0, impl: str = "auto"
+        self,
+        d: int,
+        n_heads: int,
+        ffn_dim: int,
+        num_layers: int,
+        n_levels: int,
+        n_points: int = 4,
+        dropout: float = 0.0,
+        impl: str = "auto",
     ) -> None:
         super().__init__()
         self.n_levels = n_levels
@@ -246,7 +268,9 @@ class EarlyFusionEncoder(nn.Module):
 @register_encoder("global")
 def build_global(c: PoseHeadConfig) -> tuple[PatchEmbedding, nn.Module]:
     patch_embed = PatchEmbedding(c.strides, c.d_model, c.stem_channels)
-    return patch_embed, GlobalEncoder(c.d_model, c.n_heads, c.ffn_dim, c.encoder_layers, len(c.strides), c.dropout, c.impl_for("global"))
+    return patch_embed, GlobalEncoder(
+        c.d_model, c.n_heads, c.ffn_dim, c.encoder_layers, len(c.strides), c.dropout, c.impl_for("global")
+    )
 
 
 @register_encoder("shifted_window")
@@ -257,7 +281,14 @@ def build_shifted_window(c: PoseHeadConfig) -> tuple[PatchEmbedding, nn.Module]:
     heads = tuple(max(1, dim // head_dim) for dim in dims)
     patch_embed = PatchEmbedding(c.strides, dims[0], c.stem_channels, pad_multiple=c.strides[0] * 2 ** (len(dims) - 1))
     encoder = SwinEncoder(
-        dims[0], dims, depths, heads, d, c.memory_stages, c.window_size, c.impl_for("shifted_window")  # type: ignore[arg-type]
+        dims[0],
+        dims,
+        depths,
+        heads,
+        d,
+        c.memory_stages,
+        c.window_size,
+        c.impl_for("shifted_window"),  # type: ignore[arg-type]
     )
     return patch_embed, encoder
 
@@ -266,7 +297,14 @@ def build_shifted_window(c: PoseHeadConfig) -> tuple[PatchEmbedding, nn.Module]:
 def build_deformable(c: PoseHeadConfig) -> tuple[PatchEmbedding, nn.Module]:
     patch_embed = PatchEmbedding(c.strides, c.d_model, c.stem_channels)
     encoder = DeformableEncoder(
-        c.d_model, c.n_heads, c.ffn_dim, c.encoder_layers, len(c.strides), c.n_points, c.dropout, c.impl_for("deformable")
+        c.d_model,
+        c.n_heads,
+        c.ffn_dim,
+        c.encoder_layers,
+        len(c.strides),
+        c.n_points,
+        c.dropout,
+        c.impl_for("deformable"),
     )
     return patch_embed, encoder
 
@@ -275,4 +313,6 @@ def build_deformable(c: PoseHeadConfig) -> tuple[PatchEmbedding, nn.Module]:
 def build_early_fusion(c: PoseHeadConfig) -> tuple[PatchEmbedding, nn.Module]:
     patch_embed = PatchEmbedding(c.strides, c.d_model, c.stem_channels)
     d = c.d_model
-    return patch_embed, EarlyFusionEncoder(d, c.n_heads, c.encoder_layers, c.ffn_dim / d, c.window_size, c.impl_for("early_fusion"))
+    return patch_embed, EarlyFusionEncoder(
+        d, c.n_heads, c.encoder_layers, c.ffn_dim / d, c.window_size, c.impl_for("early_fusion")
+    )

@@ -180,7 +180,9 @@ class PoseHeads(nn.Module):
         if len(embeddings) != self.num_layers:
             raise ValueError(f"expected {self.num_layers} layer outputs, got {len(embeddings)}")
         if self.anchored != (anchors is not None):
-            raise ValueError(f"anchors must be given exactly when the heads are anchored ({self.anchored}), got {anchors is not None}")
+            raise ValueError(
+                f"anchors must be given exactly when the heads are anchored ({self.anchored}), got {anchors is not None}"
+            )
         outputs, previous = [], None
         for i, x in enumerate(embeddings):
             head = self.sets[i if self.refine else 0]

@@ -75,12 +75,16 @@ class PoseHeadModel(nn.Module):
             ``aux_outputs``) for the earlier decoder layers, first layer first.
         """
         if not isinstance(images, Tensor) or images.dim() != 4 or images.shape[1] != 3:
-            raise ValueError(f"images must have shape (B, 3, H, W), got {tuple(images.shape) if isinstance(images, Tensor) else type(images).__name__}")
+            raise ValueError(
+                f"images must have shape (B, 3, H, W), got {tuple(images.shape) if isinstance(images, Tensor) else type(images).__name__}"
+            )
         if not images.is_floating_point():
             raise ValueError(f"images must be floating point in [0, 1], got {images.dtype}")
         B, _, H, W = images.shape
         if not isinstance(K, Tensor) or tuple(K.shape) != (B, 3, 3):
-            raise ValueError(f"K must have shape (B, 3, 3) = ({B}, 3, 3), got {tuple(K.shape) if isinstance(K, Tensor) else type(K).__name__}")
+            raise ValueError(
+                f"K must have shape (B, 3, 3) = ({B}, 3, 3), got {tuple(K.shape) if isinstance(K, Tensor) else type(K).__name__}"
+            )
         x = (images - self.pixel_mean.to(images)) / self.pixel_std.to(images) if self.config.normalize_input else images
 
         levels, pad_masks = self.patch_embed(x)
@@ -114,8 +118,16 @@ def build_from_config(config: PoseHeadConfig) -> PoseHeadModel:
     d = c.d_model
     patch_embed, encoder = build_encoder(c)
     decoder = PoseDecoder(
-        d, c.n_heads, c.ffn_dim, c.decoder_layers, c.dropout, c.decoder_cross_attention, c.n_levels, c.n_points,
-        self_attn_impl=c.impl_for("global"), cross_attn_impl=c.impl_for(c.decoder_cross_attention),
+        d,
+        c.n_heads,
+        c.ffn_dim,
+        c.decoder_layers,
+        c.dropout,
+        c.decoder_cross_attention,
+        c.n_levels,
+        c.n_points,
+        self_attn_impl=c.impl_for("global"),
+        cross_attn_impl=c.impl_for(c.decoder_cross_attention),
     )
     aggregation = QueryAggregation(c.aggregation)
     anchored = c.decoder_cross_attention == "deformable"  # predictions relative to reference points
@@ -145,9 +157,11 @@ def build_model(preset: str = "baseline", pretrained: bool = False, **overrides:
         return build_from_config(get_config(preset, **overrides))
     changing = sorted(k for k in overrides if k not in ARCHITECTURE_FREE)
     if changing:
-        raise ValueError(f"pretrained=True builds {preset!r} at the benchmark configuration its weights were "
-                         f"trained at; overrides {changing} would change the architecture (allowed: "
-                         f"{', '.join(ARCHITECTURE_FREE)})")
+        raise ValueError(
+            f"pretrained=True builds {preset!r} at the benchmark configuration its weights were "
+            f"trained at; overrides {changing} would change the architecture (allowed: "
+            f"{', '.join(ARCHITECTURE_FREE)})"
+        )
     model = build_from_config(get_config(preset, **{**BENCHMARK, **overrides}))
     model.pretrained = load_pretrained(model, preset)
     return model

@@ -32,19 +32,36 @@ _PROPOSED = dict(aggregation=3, refine=True)
 #: preset name → the config fields it sets on top of :class:`PoseHeadConfig`'s defaults.
 PRESETS: dict[str, dict[str, Any]] = {
     "baseline": dict(encoder="global", decoder_cross_attention="global", strides=(16,)),
-    "model_a": dict(encoder="shifted_window", decoder_cross_attention="global", strides=(4,), window_size=7, **_PROPOSED),
-    "model_b": dict(encoder="deformable", decoder_cross_attention="deformable", strides=(8, 16, 32, 64), n_points=4,
-                    **_PROPOSED),
-    "model_c": dict(encoder="early_fusion", decoder_cross_attention="global", strides=(16,), window_size=None,
-                    decoder_layers=2, **_PROPOSED),
+    "model_a": dict(
+        encoder="shifted_window", decoder_cross_attention="global", strides=(4,), window_size=7, **_PROPOSED
+    ),
+    "model_b": dict(
+        encoder="deformable", decoder_cross_attention="deformable", strides=(8, 16, 32, 64), n_points=4, **_PROPOSED
+    ),
+    "model_c": dict(
+        encoder="early_fusion",
+        decoder_cross_attention="global",
+        strides=(16,),
+        window_size=None,
+        decoder_layers=2,
+        **_PROPOSED,
+    ),
 }
 
 #: The benchmark configuration shared by every preset on the embedded synthetic benchmark (8
 #: object classes, 96x128 images): small enough to train on one GPU in minutes and to run on a
 #: 2-core CPU, the same for all four so the comparison is fair.
 BENCHMARK: dict[str, Any] = dict(
-    num_classes=8, num_objects=10, d_model=64, n_heads=4, ffn_dim=128, encoder_layers=2, decoder_layers=2,
-    stem_channels=16, dropout=0.0, image_size=(96, 128),
+    num_classes=8,
+    num_objects=10,
+    d_model=64,
+    n_heads=4,
+    ffn_dim=128,
+    encoder_layers=2,
+    decoder_layers=2,
+    stem_channels=16,
+    dropout=0.0,
+    image_size=(96, 128),
 )
 
 

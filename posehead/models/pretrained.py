@@ -48,7 +48,9 @@ def list_pretrained(weights_dir: str | None = None) -> list[str]:
     root = weights_dir or WEIGHTS_DIR
     if not os.path.isdir(root):
         return []
-    return sorted(n[:-3] for n in os.listdir(root) if n.endswith(".pt") and os.path.isfile(os.path.join(root, n[:-3] + ".json")))
+    return sorted(
+        n[:-3] for n in os.listdir(root) if n.endswith(".pt") and os.path.isfile(os.path.join(root, n[:-3] + ".json"))
+    )
 
 
 def architecture(config: PoseHeadConfig) -> dict[str, Any]:
@@ -66,13 +68,17 @@ def pretrained_provenance(preset: str, weights_dir: str | None = None) -> dict[s
     pt, meta = _paths(preset, weights_dir)
     if not (os.path.isfile(pt) and os.path.isfile(meta)):
         have = ", ".join(list_pretrained(weights_dir)) or "none"
-        raise FileNotFoundError(f"no reference weights for preset {preset!r} in {os.path.dirname(pt)} "
-                                f"(weights there: {have}); train them with 'posehead report --export-weights DIR'")
+        raise FileNotFoundError(
+            f"no reference weights for preset {preset!r} in {os.path.dirname(pt)} "
+            f"(weights there: {have}); train them with 'posehead report --export-weights DIR'"
+        )
     with open(meta) as f:
         record = json.load(f)
     if record.get("format") != WEIGHTS_FORMAT or record.get("preset") != preset:
-        raise ValueError(f"{meta}: not the provenance of {preset!r} weights in format {WEIGHTS_FORMAT} "
-                         f"(format {record.get('format')!r}, preset {record.get('preset')!r})")
+        raise ValueError(
+            f"{meta}: not the provenance of {preset!r} weights in format {WEIGHTS_FORMAT} "
+            f"(format {record.get('format')!r}, preset {record.get('preset')!r})"
+        )
     return record
 
 
@@ -91,8 +97,10 @@ def load_pretrained(model: nn.Module, preset: str, weights_dir: str | None = Non
     diff = {k: (trained.get(k), v) for k, v in given.items() if trained.get(k) != v}
     if diff:
         text = ", ".join(f"{k}: weights {a!r}, model {b!r}" for k, (a, b) in sorted(diff.items()))
-        raise ValueError(f"the {preset} reference weights were trained at another configuration ({text}); "
-                         f"build the model with posehead.build_model({preset!r}, pretrained=True)")
+        raise ValueError(
+            f"the {preset} reference weights were trained at another configuration ({text}); "
+            f"build the model with posehead.build_model({preset!r}, pretrained=True)"
+        )
     state = torch.load(_paths(preset, weights_dir)[0], map_location="cpu", weights_only=True)
     reference = model.state_dict()
     state = {k: v.to(reference[k].dtype) if k in reference else v for k, v in state.items()}
@@ -100,8 +108,10 @@ def load_pretrained(model: nn.Module, preset: str, weights_dir: str | None = Non
         model.load_state_dict(state)
     except RuntimeError as e:
         first = str(e).splitlines()[0]
-        raise ValueError(f"the {preset} reference weights do not fit this model's code: {first} "
-                         "(the model code changed since they were trained; retrain them)") from None
+        raise ValueError(
+            f"the {preset} reference weights do not fit this model's code: {first} "
+            "(the model code changed since they were trained; retrain them)"
+        ) from None
     return record
 
 
@@ -111,10 +121,14 @@ def save_pretrained(model: nn.Module, preset: str, provenance: dict[str, Any], w
     renamed into place, so an interrupted export never leaves half a file. Returns both paths."""
     os.makedirs(weights_dir, exist_ok=True)
     pt, meta = _paths(preset, weights_dir)
-    state = {k: (v.half() if v.is_floating_point() else v).detach().cpu().contiguous()
-             for k, v in model.state_dict().items()}
+    state = {
+        k: (v.half() if v.is_floating_point() else v).detach().cpu().contiguous() for k, v in model.state_dict().items()
+    }
     record = {"format": WEIGHTS_FORMAT, "preset": preset, "config": architecture(model.config), **provenance}
-    for path, write in ((pt, lambda f: torch.save(state, f)), (meta, lambda f: f.write(json.dumps(record, indent=1).encode()))):
+    for path, write in (
+        (pt, lambda f: torch.save(state, f)),
+        (meta, lambda f: f.write(json.dumps(record, indent=1).encode())),
+    ):
         tmp = path + ".tmp"
         with open(tmp, "wb") as f:
             write(f)

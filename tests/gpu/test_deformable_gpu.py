@@ -108,9 +108,7 @@ def test_matches_fp64_reference_and_writes_every_element(case, dtype):
     assert rel_err(out, ref) <= REL_TOL[dtype], rel_err(out, ref)
     for deterministic in (False, True):
         grads = tuple(torch.full_like(t, math.nan) for t in (value, loc, attn))
-        k.ms_deform_attn_backward_triton(
-            grad_out, value, shapes_t, loc, attn, deterministic=deterministic, out=grads
-        )
+        k.ms_deform_attn_backward_triton(grad_out, value, shapes_t, loc, attn, deterministic=deterministic, out=grads)
         for name, got in zip(("value", "locations", "weights"), grads):
             assert not got.isnan().any(), name
         for name, err in zip(("value", "locations", "weights"), grad_errors(grads, ref_grads, loc, shapes)):
@@ -121,9 +119,10 @@ def test_public_function_and_autograd_on_cuda():
     """impl='auto' picks triton on CUDA; list and tensor shapes; autograd through the op."""
     c = CASES["ycbv_small"]
     value, loc, attn = encoder_inputs(**c, dtype=torch.float32)
-    assert attnops.select(
-        "deformable", "auto", dict(value=value, sampling_locations=loc, attention_weights=attn)
-    ).name == "triton"
+    assert (
+        attnops.select("deformable", "auto", dict(value=value, sampling_locations=loc, attention_weights=attn)).name
+        == "triton"
+    )
     grad_out = torch.randn(value.shape[0], loc.shape[1], c["M"] * c["D"], device="cuda")
     ref, ref_grads = reference_with_grads(value, c["shapes"], loc, attn, grad_out)
     for shapes in (c["shapes"], torch.tensor(c["shapes"], device="cuda")):
@@ -230,9 +229,7 @@ def test_value_with_more_than_2_31_elements():
     ref_gl = ref_grads[1].clone()
     ref_gl[..., 1] *= H / rows  # d sub_loc_y / d loc_y
     for deterministic in (True, False):
-        gv, gl, ga = k.ms_deform_attn_backward_triton(
-            grad_out, value, shapes, loc, attn, deterministic=deterministic
-        )
+        gv, gl, ga = k.ms_deform_attn_backward_triton(grad_out, value, shapes, loc, attn, deterministic=deterministic)
         assert rel_err(gv[:, first:], ref_grads[0]) <= 1e-2
         assert gv[:, :first].abs().amax().item() == 0.0
         assert rel_err(gl, ref_gl) <= 1e-4  # float32 gradients
