@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Mapping, Sequence
+from typing import cast
 
 import numpy as np
 import torch
@@ -201,7 +202,12 @@ def accuracy_within_diameter(
     ``diameters`` is one value or one per error (``(M,)``), in the unit of the errors.
     """
     e = _errors_numpy(errors)
-    d = np.broadcast_to(_errors_numpy(diameters) if not np.isscalar(diameters) else np.float64(diameters), e.shape)
+    d = np.broadcast_to(
+        _errors_numpy(cast("Tensor | np.ndarray | Sequence[float]", diameters))
+        if not np.isscalar(diameters)
+        else np.float64(cast(float, diameters)),
+        e.shape,
+    )
     if e.size == 0:
         return math.nan
     return float(np.mean(e < fraction * d))

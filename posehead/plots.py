@@ -10,6 +10,7 @@ import json
 import math
 import os
 from collections.abc import Callable, Sequence
+from typing import TypeGuard
 
 __all__ = ["plot_accuracy_vs_fps", "plot_cost", "plot_training_curves", "write_plots"]
 
@@ -23,7 +24,7 @@ def _figure(width: float, height: float):
     return fig
 
 
-def _finite(v) -> bool:
+def _finite(v: object) -> TypeGuard[int | float]:
     return v is not None and isinstance(v, (int, float)) and math.isfinite(v)
 
 

@@ -16,6 +16,7 @@ import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import IO
 
 __all__ = ["TrainJob", "run_train_jobs", "train_command"]
 
@@ -57,7 +58,9 @@ def run_train_jobs(
     env["PYTHONPATH"] = os.pathsep.join(  # the children import this checkout's posehead
         p for p in (os.path.dirname(os.path.dirname(os.path.abspath(__file__))), env.get("PYTHONPATH")) if p
     )
-    pending, running, results = list(jobs), {}, {}
+    pending = list(jobs)
+    running: dict[str, tuple[TrainJob, subprocess.Popen[bytes], IO[str], float]] = {}
+    results: dict[str, str | None] = {}
     try:
         while pending or running:
             while pending and len(running) < parallel:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -80,6 +81,7 @@ def _parse_header(path: str, f) -> tuple[str, list[_Element]]:
         elif words[0] == "property":
             if not elements:
                 raise PlyFormatError(f"{path}: property before any element")
+            prop: tuple[str, ...]
             try:
                 if words[1] == "list":
                     prop = (words[4], _PLY_TYPES[words[2]], _PLY_TYPES[words[3]])
@@ -113,7 +115,9 @@ def read_ply(path: str | os.PathLike) -> PlyMesh:
     tokens, pos = (body.split() if fmt == "ascii" else None), 0
     for el in elements:
         has_list = any(len(p) == 3 for p in el.properties)
+        cols: dict[str, Any]  # property name -> column array, or a list of values when the element has a list
         if fmt == "ascii":
+            assert tokens is not None  # split above for an ascii body
             if not has_list:
                 n = len(el.properties) * el.count
                 if pos + n > len(tokens):
@@ -141,6 +145,7 @@ def read_ply(path: str | os.PathLike) -> PlyMesh:
                     raise PlyFormatError(f"{path}: element {el.name!r} truncated")
                 arr = np.frombuffer(body, dt, el.count, pos)
                 pos += n
+                assert dt.names is not None  # a structured dtype always has field names
                 cols = {name: arr[name] for name in dt.names}
             else:
                 cols = {p[0]: [] for p in el.properties}

@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import struct
 import zlib
+from types import ModuleType
 
 import numpy as np
 
@@ -18,6 +19,7 @@ __all__ = ["ImageReadError", "read_image", "read_png", "write_png"]
 
 _SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
+_PILImage: ModuleType | None
 try:  # Pillow is optional: used for JPEG and exotic PNGs.
     from PIL import Image as _PILImage
 except ImportError:  # pragma: no cover - depends on the environment
@@ -113,13 +115,13 @@ def read_png(path: str | os.PathLike) -> np.ndarray:
             "(pip install pillow); the built-in reader handles 8-bit non-interlaced PNGs only"
         )
     try:
-        data = np.frombuffer(zlib.decompress(b"".join(idat)), np.uint8)
+        pixels = np.frombuffer(zlib.decompress(b"".join(idat)), np.uint8)
     except zlib.error as e:
         raise ImageReadError(f"{path}: PNG image data is corrupt ({e})") from None
     stride = w * channels
-    if data.size != h * (stride + 1):
-        raise ImageReadError(f"{path}: PNG image data has {data.size} bytes, expected {h * (stride + 1)}")
-    px = _unfilter(data, h, stride, channels, path).reshape(h, w, channels)
+    if pixels.size != h * (stride + 1):
+        raise ImageReadError(f"{path}: PNG image data has {pixels.size} bytes, expected {h * (stride + 1)}")
+    px = _unfilter(pixels, h, stride, channels, path).reshape(h, w, channels)
     if color == 3:
         if palette is None:
             raise ImageReadError(f"{path}: palette PNG without a PLTE chunk")

@@ -106,7 +106,7 @@ def render_scene(
     n = int(rng.integers(objects_per_image[0], objects_per_image[1] + 1))
     chosen = rng.choice(len(objects), size=min(n, len(objects)), replace=False)
     radii = [np.linalg.norm(objects[i].mesh[0], axis=1).max() / 1000.0 for i in chosen]
-    placed = []  # (obj index, R, t metres)
+    placed: list[tuple[int, np.ndarray, np.ndarray]] = []  # (obj index, R, t metres)
     for oi, r in zip(chosen, radii):
         for _ in range(30):  # rejection: objects must not interpenetrate much
             z = rng.uniform(0.7, 1.3)
