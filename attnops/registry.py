@@ -227,8 +227,10 @@ class Registry:
             self._plugins_loaded = True
             from importlib.metadata import entry_points
 
+            group = self._entry_point_group
+            assert group is not None  # a registry without a group starts with _plugins_loaded set
             try:
-                eps = list(entry_points(group=self._entry_point_group))
+                eps = list(entry_points(group=group))
             except Exception as exc:  # a broken metadata file must not break import
                 self._plugin_failed("<entry points>", exc)
                 return

@@ -232,6 +232,7 @@ def measure(
     synchronize(device)
     method = "perf_counter"
     if cuda_graph:
+        assert device is not None  # dev == "cuda" was checked above, and None means the CPU
         call = _cuda_graph(call, device)
         method = "cuda_graph"
     elif dev == "cuda":

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -89,6 +90,11 @@ class HungarianPoseLoss(nn.Module):
     The module holds ``model_points`` and ``symmetric`` as buffers, so ``.to(device)`` moves them.
     """
 
+    empty_weight: Tensor  # buffers, registered in __init__
+    model_points: Tensor
+    symmetric: Tensor
+    edge_index: Tensor
+
     def __init__(
         self,
         num_classes: int,
@@ -150,7 +156,7 @@ class HungarianPoseLoss(nn.Module):
         return {t: all_weights[t] for g in self.losses for t in LOSS_GROUPS[g][1]}
 
     # ------------------------------------------------------------------ forward
-    def forward(self, outputs: Mapping[str, object], targets: Sequence[Mapping[str, Tensor]]) -> dict[str, Tensor]:
+    def forward(self, outputs: Mapping[str, Any], targets: Sequence[Mapping[str, Tensor]]) -> dict[str, Tensor]:
         """Compute every loss term.
 
         Args:
@@ -165,17 +171,17 @@ class HungarianPoseLoss(nn.Module):
             ``{term: scalar}``: the unweighted terms (see the module docstring), aux terms
             with suffix ``_i``, and ``loss``, the weighted total to call ``backward()`` on.
         """
-        B, _, C1 = check_detection_outputs(outputs)  # type: ignore[arg-type]
+        B, _, C1 = check_detection_outputs(outputs)
         if C1 != self.num_classes + 1:
             raise ValueError(f"pred_logits must have num_classes + 1 = {self.num_classes + 1} channels, got {C1}")
         check_targets(targets, B, self.target_keys)
-        num_boxes = self._num_boxes(targets, outputs["pred_logits"].device)  # type: ignore[union-attr]
+        num_boxes = self._num_boxes(targets, outputs["pred_logits"].device)
 
         weights = self.weight_dict
         terms = self._layer_terms(outputs, targets, num_boxes)
         total = sum(weights[k] * v for k, v in terms.items())
         if self.aux_loss:
-            for i, aux in enumerate(outputs.get("aux_outputs", []) or []):  # type: ignore[union-attr]
+            for i, aux in enumerate(outputs.get("aux_outputs", []) or []):
                 for k, v in self._layer_terms(aux, targets, num_boxes).items():
                     terms[f"{k}_{i}"] = v
                     total = total + weights[k] * v

@@ -13,7 +13,7 @@ __all__ = ["ShiftedWindowInputs", "check_window_args"]
 
 def check_window_args(window_size: object, shift_size: object) -> None:
     """``window_size`` a positive int, ``shift_size`` an int in [0, window_size)."""
-    check_positive_int("window_size", window_size)
+    window_size = check_positive_int("window_size", window_size)
     if isinstance(shift_size, bool) or not isinstance(shift_size, int):
         raise ValueError(f"shift_size must be an int in [0, window_size), got {shift_size!r}")
     if not 0 <= shift_size < window_size:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -45,7 +46,7 @@ class EncoderMemory:
     padding_mask: Tensor | None = None
     shapes: tuple[tuple[int, int], ...] = ()
 
-    def replace(self, **changes: object) -> EncoderMemory:
+    def replace(self, **changes: Any) -> EncoderMemory:
         return dataclasses.replace(self, **changes)
 
 
@@ -168,7 +169,8 @@ class PatchEmbedding(nn.Module):
         Hp, Wp = math.ceil(H / s_max) * s_max, math.ceil(W / s_max) * s_max
         x = F.pad(images, (0, Wp - W, 0, Hp - H)) if (Hp, Wp) != (H, W) else images
         feats = self.stem(x)
-        levels, masks = [], []
+        levels: list[Tensor] = []
+        masks: list[Tensor | None] = []
         for s, proj, norm in zip(self.strides, self.proj, self.norms):
             levels.append(norm(proj(feats).permute(0, 2, 3, 1)))  # [B, Hp/s, Wp/s, d]
             if (Hp, Wp) == (H, W):

@@ -28,6 +28,7 @@ space for rotations.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import cast
 
 import torch
 from torch import Tensor, nn
@@ -50,7 +51,7 @@ class MLP(nn.Module):
 
     @property
     def last(self) -> nn.Linear:
-        return self.layers[-1]
+        return cast(nn.Linear, self.layers[-1])
 
     def forward(self, x: Tensor) -> Tensor:
         for i, layer in enumerate(self.layers):
@@ -185,7 +186,7 @@ class PoseHeads(nn.Module):
             )
         outputs, previous = [], None
         for i, x in enumerate(embeddings):
-            head = self.sets[i if self.refine else 0]
+            head = cast(PoseHeadSet, self.sets[i if self.refine else 0])
             with torch.autocast(device_type=x.device.type, enabled=False):
                 raw = head(x.to(torch.promote_types(x.dtype, head.class_embed.weight.dtype)))
             if self.refine and previous is not None:
