@@ -6,6 +6,9 @@ what that object says, and runs it with the validated fields.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any, cast
+
 import torch
 
 from ..registry import Operator, register_operator, select
@@ -47,7 +50,8 @@ def ms_deform_attn(
             implementation that cannot run them (the message lists why).
     """
     inputs = MSDeformInputs.validate(value, spatial_shapes, level_start_index, sampling_locations, attention_weights)
-    return select(OPERATOR, impl, inputs).fn(**inputs)
+    # Inputs reads as a mapping (keys, values, [name]) without subclassing Mapping
+    return select(OPERATOR, impl, cast(Mapping[str, Any], inputs)).fn(**inputs)
 
 
 register_operator(

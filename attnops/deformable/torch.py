@@ -42,6 +42,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import warnings
+from collections.abc import Sequence
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -100,7 +102,7 @@ def _geometry(
     rows = B * M * per_block
     index_dtype = torch.int32 if max(rows, entries) < _INT32_LIMIT else torch.int64
 
-    def per_point(values: list[float | int], dt: torch.dtype) -> torch.Tensor:
+    def per_point(values: Sequence[float], dt: torch.dtype) -> torch.Tensor:
         # one value per level, repeated for each of the P points of that level -> (L*P,)
         return torch.tensor(values, dtype=dt).repeat_interleave(P)
 
@@ -175,7 +177,8 @@ class _Corners:
 
     @classmethod
     def empty(cls, n: int, LP: int, geo: _Geometry, dtype: torch.dtype, device: torch.device):
-        ints, floats = dict(dtype=geo.index_dtype, device=device), dict(dtype=dtype, device=device)
+        ints: dict[str, Any] = dict(dtype=geo.index_dtype, device=device)
+        floats: dict[str, Any] = dict(dtype=dtype, device=device)
         return cls(
             torch.empty(n, LP, **ints),
             torch.empty(n, LP, 2, **floats),
@@ -290,6 +293,7 @@ def _transposed_product(grad_rows: torch.Tensor, idx00: torch.Tensor, cw: torch.
         for start, size, shift in zip(geo.level_starts, geo.level_sizes, geo.corner_shifts[c]):
             # a top-left row's corner stays inside its level, so nothing shifts out
             table_blocks[:, start + shift : start + size] += sums_blocks[:, start : start + size - shift]
+    assert grad_table is not None  # set by corner 0
     return grad_table
 
 
@@ -314,7 +318,9 @@ def _forward(value, shapes, sampling_locations, attention_weights, keep: bool):
     for bs, qs in _chunks(B, Q, M, LP):
         rows = (bs.stop - bs.start) * (qs.stop - qs.start) * M
         first = (bs.start * Q + qs.start) * M
-        piece = kept.rows(first, first + rows) if keep else _Corners.empty(rows, LP, geo, dtype, value.device)
+        piece = (
+            kept.rows(first, first + rows) if kept is not None else _Corners.empty(rows, LP, geo, dtype, value.device)
+        )
         _corners(locations[bs, qs], weights[bs, qs], geo.base[bs], geo, piece)
         out[bs, qs] = F.embedding_bag(
             piece.idx.view(rows, 4 * LP), table, per_sample_weights=piece.cw.view(rows, 4 * LP), mode="sum"

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any, cast
+
 import torch
 
 from ..registry import Operator, register_operator, select
@@ -36,7 +39,8 @@ def global_attention(
             implementation that cannot run them.
     """
     inputs = GlobalInputs.validate(q, k, v, key_padding_mask)
-    return select(OPERATOR, impl, inputs).fn(**inputs)
+    # Inputs reads as a mapping (keys, values, [name]) without subclassing Mapping
+    return select(OPERATOR, impl, cast(Mapping[str, Any], inputs)).fn(**inputs)
 
 
 register_operator(

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any, cast
+
 import torch
 
 from ..registry import Operator, register_operator, select
@@ -38,7 +41,8 @@ def shifted_window_attention(
             cannot run them.
     """
     inputs = ShiftedWindowInputs.validate(q, k, v, window_size, shift_size, rel_pos_bias)
-    return select(OPERATOR, impl, inputs).fn(**inputs)
+    # Inputs reads as a mapping (keys, values, [name]) without subclassing Mapping
+    return select(OPERATOR, impl, cast(Mapping[str, Any], inputs)).fn(**inputs)
 
 
 register_operator(
