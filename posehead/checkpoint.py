@@ -15,6 +15,7 @@ import inspect
 import os
 import random
 import warnings
+from typing import cast
 
 import numpy as np
 import torch
@@ -110,7 +111,8 @@ def atomic_save(obj: dict, path: str) -> None:
 
 def rng_state(device: torch.device) -> dict:
     """This process's RNG states (torch, CUDA, numpy, python) as tensors and primitives."""
-    np_state = np.random.get_state()
+    # the legacy (default) form is a tuple; numpy's stubs give the first overload, the dict form
+    np_state = cast("tuple[str, np.ndarray, int, int, float]", np.random.get_state())
     py_version, py_internal, py_gauss = random.getstate()
     state = {
         "torch": torch.get_rng_state(),

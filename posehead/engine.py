@@ -25,6 +25,7 @@ import signal
 import sys
 import time
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -138,7 +139,8 @@ def train(
             seed_everything(config.seed + 1_000_003 * dinfo.rank)  # but each rank its own dropout
         model.to(device)
         criterion = build_criterion(objects, config.loss_points, config.loss_weights, config.matcher_costs).to(device)
-        decay, no_decay = [], []
+        decay: list[nn.Parameter] = []
+        no_decay: list[nn.Parameter] = []
         for name, p in model.named_parameters():
             if p.requires_grad:
                 (no_decay if p.ndim <= 1 or name.endswith(".bias") else decay).append(p)
@@ -211,7 +213,7 @@ def train(
         def save(reason: str) -> str | None:
             rngs = [rng_state(device)]
             if dinfo.distributed:
-                gathered = [None] * dinfo.world
+                gathered: list[Any] = [None] * dinfo.world  # all_gather_object fills in each rank's dict
                 dist.all_gather_object(gathered, rngs[0])
                 rngs = [{k: (v.cpu() if isinstance(v, torch.Tensor) else v) for k, v in r.items()} for r in gathered]
             if not dinfo.main:

@@ -11,6 +11,7 @@ import dataclasses
 import math
 import os
 from collections.abc import Iterator
+from typing import Any
 
 import torch
 from torch import nn
@@ -114,7 +115,7 @@ def open_datasets(config: TrainConfig):
                 "train); name one with --train-split"
             )
         splits = found[0]
-    kw = dict(image_size=config.image_size, min_visib_fract=config.min_visib_fract)
+    kw: dict[str, Any] = dict(image_size=config.image_size, min_visib_fract=config.min_visib_fract)
     parts = [BOPDataset(root, s, skip_empty=True, **kw) for s in splits.split(",")]
     for p in parts[1:]:
         if p.objects.names != parts[0].objects.names:

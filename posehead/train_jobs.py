@@ -66,7 +66,7 @@ def run_train_jobs(
             while pending and len(running) < parallel:
                 job = pending.pop(0)
                 os.makedirs(job.out, exist_ok=True)
-                log = open(os.path.join(job.out, "train.out"), "w")
+                log: IO[str] = open(os.path.join(job.out, "train.out"), "w")
                 running[job.key] = (
                     job,
                     subprocess.Popen(train_command(job, common), stdout=log, stderr=subprocess.STDOUT, env=env),

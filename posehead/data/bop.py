@@ -120,12 +120,12 @@ class BOPDataset(Dataset):
         if keyframes is not None:
             keyframes = os.fspath(keyframes)
             wanted = read_keyframes(keyframes)
-            have = {(r.scene_id, r.im_id) for r in records}
-            missing = sorted(wanted - have)
-            if missing:
+            images = {(r.scene_id, r.im_id) for r in records}
+            absent = sorted(wanted - images)
+            if absent:
                 raise BOPFormatError(
-                    f"{keyframes}: {len(missing)} keyframes are not images of {split_dir}, "
-                    f"first {missing[0][0]}/{missing[0][1]}"
+                    f"{keyframes}: {len(absent)} keyframes are not images of {split_dir}, "
+                    f"first {absent[0][0]}/{absent[0][1]}"
                 )
             records = [r for r in records if (r.scene_id, r.im_id) in wanted]
         if skip_empty:
@@ -167,6 +167,7 @@ class BOPDataset(Dataset):
         labels = np.array([self.objects.label_of(i.obj_id) for i in inst], np.int64)
         R = np.stack([i.R for i in inst]) if n else np.zeros((0, 3, 3))
         t = np.stack([i.t for i in inst]) if n else np.zeros((0, 3))
+        assert rec.size is not None  # both callers read the file's size first
         fh, fw = rec.size
         # Boxes come in pixels of the file; scale to the output image, then normalise.
         boxes = np.stack([i.bbox_visib if self.box == "visib" else i.bbox_obj for i in inst]) if n else np.zeros((0, 4))
