@@ -39,7 +39,7 @@ import math
 import os
 import sys
 import time
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import nn
@@ -49,6 +49,7 @@ from attnops.timing import environment
 from .data import DEFAULT_CONFIG, BOPDataset, SynthConfig, collate, ensure_default_dataset
 from .evaluation import MeanPoseBaseline, evaluate_model
 from .measure import attention_label, auto_choices, count_model_flops, git_commit, measure_fps
+from .models import PoseHeadConfig
 from .recipe import TrainConfig, open_datasets
 from .report_format import pct_text, write_report
 from .report_settings import ReportSettings, jsonable
@@ -101,7 +102,7 @@ def _finite_or_none(v: Any) -> Any:
 
 
 def _measure_model(model: nn.Module, s: ReportSettings, test_set) -> dict[str, Any]:
-    config = model.config
+    config = cast(PoseHeadConfig, model.config)
     images1, K1 = _example_batch(test_set, 1)
     imagesB, KB = _example_batch(test_set, s.fps_batch)
     entry: dict[str, Any] = {

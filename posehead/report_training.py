@@ -223,6 +223,7 @@ def export_weights(model: nn.Module, spec: ModelSpec, entry: dict, report: dict,
             "floor": {k: report["floor"].get(k) for k in summary},
         },
     }
+    assert s.export_weights is not None  # the report exports only when a folder is set
     pt, meta = save_pretrained(model, spec.preset, provenance, s.export_weights)
     if s.progress:
         print(f"  exported {pt} and {meta}", flush=True)

@@ -10,6 +10,7 @@ import argparse
 import sys
 
 import torch
+from torch import nn
 
 from ..checkpoint import CheckpointError, build_model_from_checkpoint, load_checkpoint
 from ..data import BOPDataset, BOPFormatError, ensure_default_dataset
@@ -103,6 +104,7 @@ def run(args: argparse.Namespace) -> int:
         dataset = BOPDataset(
             data, args.split, image_size=image_size, min_visib_fract=args.min_visib_fract, keyframes=args.keyframes
         )
+        model: nn.Module  # a PoseHeadModel or the mean-pose baseline
         if args.pretrained:
             model = build_model(args.pretrained, pretrained=True)
             prov = model.pretrained

@@ -280,6 +280,7 @@ def build_shifted_window(c: PoseHeadConfig) -> tuple[PatchEmbedding, nn.Module]:
     head_dim = d // c.n_heads
     heads = tuple(max(1, dim // head_dim) for dim in dims)
     patch_embed = PatchEmbedding(c.strides, dims[0], c.stem_channels, pad_multiple=c.strides[0] * 2 ** (len(dims) - 1))
+    assert isinstance(c.window_size, int)  # PoseHeadConfig requires it for this encoder
     encoder = SwinEncoder(
         dims[0],
         dims,
@@ -288,7 +289,7 @@ def build_shifted_window(c: PoseHeadConfig) -> tuple[PatchEmbedding, nn.Module]:
         d,
         c.memory_stages,
         c.window_size,
-        c.impl_for("shifted_window"),  # type: ignore[arg-type]
+        c.impl_for("shifted_window"),
     )
     return patch_embed, encoder
 

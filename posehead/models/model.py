@@ -39,6 +39,10 @@ class PoseHeadModel(nn.Module):
         heads: :class:`posehead.models.heads.PoseHeads`.
     """
 
+    pixel_mean: Tensor  # buffers, registered in __init__
+    pixel_std: Tensor
+    pretrained: dict[str, Any]  # the provenance record, set by build_model(pretrained=True)
+
     def __init__(
         self,
         config: PoseHeadConfig,

@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import nn
@@ -93,7 +93,7 @@ def load_pretrained(model: nn.Module, preset: str, weights_dir: str | None = Non
     """
     record = pretrained_provenance(preset, weights_dir)
     trained = record["config"]
-    given = architecture(model.config)
+    given = architecture(cast(PoseHeadConfig, model.config))
     diff = {k: (trained.get(k), v) for k, v in given.items() if trained.get(k) != v}
     if diff:
         text = ", ".join(f"{k}: weights {a!r}, model {b!r}" for k, (a, b) in sorted(diff.items()))
@@ -124,7 +124,12 @@ def save_pretrained(model: nn.Module, preset: str, provenance: dict[str, Any], w
     state = {
         k: (v.half() if v.is_floating_point() else v).detach().cpu().contiguous() for k, v in model.state_dict().items()
     }
-    record = {"format": WEIGHTS_FORMAT, "preset": preset, "config": architecture(model.config), **provenance}
+    record = {
+        "format": WEIGHTS_FORMAT,
+        "preset": preset,
+        "config": architecture(cast(PoseHeadConfig, model.config)),
+        **provenance,
+    }
     for path, write in (
         (pt, lambda f: torch.save(state, f)),
         (meta, lambda f: f.write(json.dumps(record, indent=1).encode())),
