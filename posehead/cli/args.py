@@ -1,14 +1,33 @@
-"""The argument parsers every command uses: numbers, sizes and ``KEY=VALUE`` pairs.
+"""The arguments the commands share, each defined once, and the parsers behind them.
 
-Each is an argparse ``type`` whose error says what was expected and what was given.
+The ``add_*_argument(p, ...)`` functions add one flag that several commands take (``--out``,
+``--data``, ``--set``, ``--device``, ``--amp``, ``--image-size``, ``--batch-size``,
+``--workers``, ``--seed``, ``--quiet``) with its name, type and metavar fixed here; a command
+passes the help text (and default) that differ between commands.
+
+The parsers (``parse_size``, ``positive_int``, ...) are argparse ``type``s whose error says
+what was expected and what was given.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Callable
+from typing import Any
 
 __all__ = [
+    "AMP_MODES",
+    "add_amp_argument",
+    "add_batch_size_argument",
+    "add_data_argument",
+    "add_device_argument",
+    "add_image_size_argument",
+    "add_out_argument",
+    "add_quiet_argument",
+    "add_seed_argument",
+    "add_set_argument",
+    "add_workers_argument",
     "non_negative_int",
     "parse_checkpoint",
     "parse_override",
@@ -73,3 +92,61 @@ def parse_override(text: str) -> tuple[str, object]:
 def parse_checkpoint(text: str) -> tuple[str, str]:
     """``"MODEL=PATH"`` → (MODEL, PATH), for ``posehead report --checkpoint``."""
     return split_key_value(text, "--checkpoint takes MODEL=PATH (e.g. model_b=runs/b/last.pt)")
+
+
+#: ``--amp``'s choices (``posehead.recipe.TrainConfig.amp``)
+AMP_MODES = ("auto", "bf16", "fp16", "off")
+
+
+def add_out_argument(p: argparse.ArgumentParser, help: str, default: str | None = None) -> None:
+    """``--out``: the output folder; required unless the command has a ``default``."""
+    p.add_argument("--out", required=default is None, default=default, help=help)
+
+
+def add_data_argument(p: argparse.ArgumentParser, help: str) -> None:
+    """``--data``: a BOP dataset folder (default None: the command's own choice, said in ``help``)."""
+    p.add_argument("--data", default=None, help=help)
+
+
+def add_set_argument(p: argparse.ArgumentParser, help: str) -> None:
+    """``--set KEY=VALUE`` (repeatable): model overrides, collected as ``args.overrides``."""
+    p.add_argument(
+        "--set", dest="overrides", type=parse_override, action="append", default=[], metavar="KEY=VALUE", help=help
+    )
+
+
+def add_device_argument(p: argparse.ArgumentParser, help: str, default: str | None = "auto") -> None:
+    """``--device``: auto, cpu, cuda, cuda:N."""
+    p.add_argument("--device", default=default, help=help)
+
+
+def add_amp_argument(p: argparse.ArgumentParser, help: str, default: str | None = "auto") -> None:
+    """``--amp``: the autocast mode on GPU, one of ``AMP_MODES``."""
+    p.add_argument("--amp", choices=AMP_MODES, default=default, help=help)
+
+
+def add_image_size_argument(p: argparse.ArgumentParser, help: str = "resize images to HEIGHTxWIDTH") -> None:
+    """``--image-size HEIGHTxWIDTH`` (default None: the command's own size)."""
+    p.add_argument("--image-size", type=parse_size, default=None, help=help)
+
+
+def add_batch_size_argument(p: argparse.ArgumentParser, help: str, default: int | None = None) -> None:
+    """``--batch-size``: a positive number of images."""
+    p.add_argument("--batch-size", type=positive_int, default=default, help=help)
+
+
+def add_workers_argument(
+    p: argparse.ArgumentParser, help: str, default: int | None = 0, type: Callable[[str], Any] = int
+) -> None:
+    """``--workers``: data loader (or render) processes; ``type`` is the command's number check."""
+    p.add_argument("--workers", type=type, default=default, help=help)
+
+
+def add_seed_argument(p: argparse.ArgumentParser, help: str, default: int | None = 0) -> None:
+    """``--seed``: an integer seed."""
+    p.add_argument("--seed", type=int, default=default, help=help)
+
+
+def add_quiet_argument(p: argparse.ArgumentParser, help: str = "no progress bar") -> None:
+    """``--quiet``: no progress output."""
+    p.add_argument("--quiet", action="store_true", help=help)

@@ -17,7 +17,8 @@ from ..data import BOPDataset, BOPFormatError, ensure_default_dataset
 from ..evaluation import MeanPoseBaseline, evaluate_model, write_evaluation
 from ..models import build_model, list_presets
 from ..recipe import TrainConfig, open_datasets
-from .args import parse_size, positive_int
+from . import args as shared
+from .args import positive_int
 
 __all__ = ["add_subparser", "run"]
 
@@ -44,10 +45,8 @@ def add_subparser(subparsers) -> None:
         action="store_true",
         help="evaluate the mean-training-pose predictor (fitted on the training split's annotations)",
     )
-    p.add_argument(
-        "--data",
-        default=None,
-        help="BOP dataset folder; default: the checkpoint's training data (or the embedded synthetic dataset)",
+    shared.add_data_argument(
+        p, help="BOP dataset folder; default: the checkpoint's training data (or the embedded synthetic dataset)"
     )
     p.add_argument("--split", default="test", help="split folder to evaluate (default test)")
     p.add_argument(
@@ -60,21 +59,11 @@ def add_subparser(subparsers) -> None:
         default=None,
         help="only these images: a keyframe.txt ('0048/000001' lines) or a BOP test_targets json",
     )
-    p.add_argument("--out", required=True, help="output folder for predictions.csv, metrics.json, table.md")
-    p.add_argument("--batch-size", type=positive_int, default=8, help="images per forward pass (default 8)")
-    p.add_argument("--device", default="auto", help="auto (default), cpu, cuda, cuda:1")
-    p.add_argument(
-        "--amp",
-        choices=("auto", "bf16", "fp16", "off"),
-        default="auto",
-        help="autocast on GPU (auto = bf16); CPU runs float32",
-    )
-    p.add_argument(
-        "--image-size",
-        type=parse_size,
-        default=None,
-        help="resize images to HEIGHTxWIDTH (default: the checkpoint's training size)",
-    )
+    shared.add_out_argument(p, help="output folder for predictions.csv, metrics.json, table.md")
+    shared.add_batch_size_argument(p, default=8, help="images per forward pass (default 8)")
+    shared.add_device_argument(p, help="auto (default), cpu, cuda, cuda:1")
+    shared.add_amp_argument(p, help="autocast on GPU (auto = bf16); CPU runs float32")
+    shared.add_image_size_argument(p, help="resize images to HEIGHTxWIDTH (default: the checkpoint's training size)")
     p.add_argument("--max-images", type=positive_int, default=None, help="evaluate the first N images only")
     p.add_argument(
         "--min-visib-fract",
@@ -85,8 +74,8 @@ def add_subparser(subparsers) -> None:
     p.add_argument(
         "--points", type=positive_int, default=1000, help="model points per object for ADD/ADD-S (default 1000)"
     )
-    p.add_argument("--workers", type=int, default=0, help="data loader processes (default 0)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    shared.add_workers_argument(p, help="data loader processes (default 0)")
+    shared.add_quiet_argument(p)
     p.set_defaults(func=run)
 
 

@@ -22,7 +22,8 @@ from ..data import BOPFormatError
 from ..models import PRESET_ORDER, list_presets
 from ..report import model_specs, run_report
 from ..report_settings import QUICK, QUICK_TRAIN, ReportSettings
-from .args import non_negative_int, parse_checkpoint, parse_override, parse_size, positive_float, positive_int
+from . import args as shared
+from .args import non_negative_int, parse_checkpoint, positive_float, positive_int
 
 __all__ = ["add_subparser", "run", "settings_from_args"]
 
@@ -34,7 +35,7 @@ def add_subparser(subparsers) -> None:
         description="Train (or load) every preset and named operator, then measure parameters, FLOPs, fps and "
         "pose accuracy; writes OUT/report.md, OUT/report.json and PNG plots, updated after every model.",
     )
-    p.add_argument("--out", default="report", help="output folder (default ./report)")
+    shared.add_out_argument(p, default="report", help="output folder (default ./report)")
     p.add_argument(
         "--quick",
         action="store_true",
@@ -81,7 +82,7 @@ def add_subparser(subparsers) -> None:
         help="write every trained preset as reference weights (DIR/PRESET.pt, float16, and "
         "DIR/PRESET.json, its provenance); posehead/weights is where build_model(pretrained=True) reads",
     )
-    p.add_argument("--data", default=None, help="BOP dataset folder (default: the embedded synthetic benchmark)")
+    shared.add_data_argument(p, help="BOP dataset folder (default: the embedded synthetic benchmark)")
     p.add_argument(
         "--presets",
         default=",".join(PRESET_ORDER),
@@ -112,17 +113,9 @@ def add_subparser(subparsers) -> None:
         "--minutes-per-model", type=positive_float, default=None, help="training budget per model in wall-clock minutes"
     )
     p.add_argument("--steps-per-model", type=positive_int, default=None, help="training budget in optimiser steps")
-    p.add_argument("--image-size", type=parse_size, default=None, help="resize images to HEIGHTxWIDTH")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        type=parse_override,
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="model override for every model (JSON value; repeatable)",
-    )
-    p.add_argument("--batch-size", type=positive_int, default=None, help="training / evaluation batch (default 8)")
+    shared.add_image_size_argument(p)
+    shared.add_set_argument(p, help="model override for every model (JSON value; repeatable)")
+    shared.add_batch_size_argument(p, help="training / evaluation batch (default 8)")
     p.add_argument("--lr", type=positive_float, default=None, help="peak learning rate (default 1e-4; quick 1e-3)")
     p.add_argument("--warmup-steps", type=non_negative_int, default=None, help="linear warm-up steps")
     p.add_argument("--eval-images", type=positive_int, default=None, help="evaluate on the first N test images")
@@ -137,15 +130,15 @@ def add_subparser(subparsers) -> None:
         help="autocast dtype of the CUDA fps figures (float32 is always measured too)",
     )
     p.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads (quick: 1)")
-    p.add_argument("--device", default="auto", help="training / evaluation device: auto (default), cpu, cuda")
-    p.add_argument("--seed", type=int, default=0, help="seed of weights and data order (default 0)")
-    p.add_argument("--workers", type=non_negative_int, default=0, help="data loader processes (default 0)")
+    shared.add_device_argument(p, help="training / evaluation device: auto (default), cpu, cuda")
+    shared.add_seed_argument(p, help="seed of weights and data order (default 0)")
+    shared.add_workers_argument(p, type=non_negative_int, help="data loader processes (default 0)")
     p.add_argument(
         "--resume",
         action="store_true",
         help="reuse finished models of OUT/report.json (same settings) and resume an interrupted one",
     )
-    p.add_argument("--quiet", action="store_true", help="no progress output")
+    shared.add_quiet_argument(p, help="no progress output")
     p.set_defaults(func=run)
 
 

@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from ..data.synthetic import DEFAULT_CONFIG, SynthConfig, generate_dataset
+from . import args as shared
 from .args import non_negative_int, parse_size, positive_int
 
 __all__ = ["add_subparser", "run"]
@@ -18,8 +19,8 @@ def add_subparser(subparsers) -> None:
         description="Render random scenes of 8 multi-coloured objects with a numpy z-buffer and write them "
         "in the BOP layout (models/, train_synt/, test/), deterministically for a seed.",
     )
-    p.add_argument("--out", required=True, help="output folder (must be absent or empty)")
-    p.add_argument("--seed", type=int, default=0, help="random seed; same seed, same bytes (default 0)")
+    shared.add_out_argument(p, help="output folder (must be absent or empty)")
+    shared.add_seed_argument(p, help="random seed; same seed, same bytes (default 0)")
     p.add_argument(
         "--images",
         type=non_negative_int,
@@ -43,13 +44,13 @@ def add_subparser(subparsers) -> None:
         default=None,
         help="objects per image, drawn uniformly in [MIN, MAX] (default 3 6; at most 8)",
     )
-    p.add_argument(
-        "--workers",
+    shared.add_workers_argument(
+        p,
         type=positive_int,
         default=None,
         help="render processes (default: every CPU core); output does not depend on it",
     )
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    shared.add_quiet_argument(p)
     p.set_defaults(func=run)
 
 

@@ -9,7 +9,8 @@ from ..checkpoint import load_checkpoint
 from ..data import BOPFormatError
 from ..engine import train
 from ..recipe import TrainConfig
-from .args import parse_override, parse_size, positive_float, positive_int
+from . import args as shared
+from .args import parse_override, positive_float, positive_int
 
 __all__ = ["add_subparser", "config_from_args", "run"]
 
@@ -22,9 +23,8 @@ def add_subparser(subparsers) -> None:
         "autocast. Checkpoints OUT/last.pt every epoch and on Ctrl-C/SIGTERM; --resume continues exactly. "
         "Several processes: torchrun --nproc-per-node N -m posehead train ...",
     )
-    p.add_argument(
-        "--data",
-        default=None,
+    shared.add_data_argument(
+        p,
         help="BOP dataset folder (models/, train_*/, test/); default: the embedded synthetic "
         "dataset, generated on first use under $POSEHEAD_DATA or ~/.cache/posehead",
     )
@@ -33,13 +33,8 @@ def add_subparser(subparsers) -> None:
         default=None,
         help="model preset of posehead.build_model: baseline, model_a, model_b (default), model_c",
     )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        type=parse_override,
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
+    shared.add_set_argument(
+        p,
         help="model override passed to build_model, VALUE as JSON "
         "(repeatable: --set d_model=64 --set num_decoder_layers=2)",
     )
@@ -62,7 +57,7 @@ def add_subparser(subparsers) -> None:
         metavar="NAME=VALUE",
         help="Hungarian matching cost override: class (default 1), bbox (5), giou (2), e.g. --matcher-cost class=5",
     )
-    p.add_argument("--out", required=True, help="output folder: last.pt, train_log.jsonl, config.json")
+    shared.add_out_argument(p, help="output folder: last.pt, train_log.jsonl, config.json")
     budget = p.add_argument_group("budget (at least one; the run ends at the first reached)")
     budget.add_argument("--epochs", type=positive_int, default=None, help="number of passes over the training split")
     budget.add_argument(
@@ -79,21 +74,17 @@ def add_subparser(subparsers) -> None:
         help="continue the run of this checkpoint (its settings are reused; budget options given "
         "here replace its budget)",
     )
-    p.add_argument("--batch-size", type=positive_int, default=None, help="images per step per process (default 8)")
+    shared.add_batch_size_argument(p, help="images per step per process (default 8)")
     p.add_argument("--lr", type=positive_float, default=None, help="peak AdamW learning rate (default 1e-4)")
     p.add_argument("--weight-decay", type=float, default=None, help="AdamW weight decay (default 1e-4)")
     p.add_argument("--warmup-steps", type=int, default=None, help="linear warm-up steps (default 100)")
     p.add_argument("--clip-grad", type=float, default=None, help="gradient max-norm, 0 = off (default 0.1)")
-    p.add_argument(
-        "--amp",
-        choices=("auto", "bf16", "fp16", "off"),
-        default=None,
-        help="autocast on GPU: auto = bf16 (default); CPU always runs float32",
-    )
-    p.add_argument("--device", default=None, help="auto (default: cuda if available), cpu, cuda, cuda:1")
-    p.add_argument("--workers", type=int, default=None, help="data loader processes (default 0 = in-process)")
-    p.add_argument("--seed", type=int, default=None, help="seed of initial weights and data order (default 0)")
-    p.add_argument("--image-size", type=parse_size, default=None, help="resize images to HEIGHTxWIDTH")
+    # default None: unset, so --resume keeps the checkpoint's setting (TrainConfig holds the defaults)
+    shared.add_amp_argument(p, default=None, help="autocast on GPU: auto = bf16 (default); CPU always runs float32")
+    shared.add_device_argument(p, default=None, help="auto (default: cuda if available), cpu, cuda, cuda:1")
+    shared.add_workers_argument(p, default=None, help="data loader processes (default 0 = in-process)")
+    shared.add_seed_argument(p, default=None, help="seed of initial weights and data order (default 0)")
+    shared.add_image_size_argument(p)
     p.add_argument(
         "--train-split",
         default=None,
@@ -112,7 +103,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument(
         "--min-visib-fract", type=float, default=None, help="ignore instances less visible than this (default 0.1)"
     )
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    shared.add_quiet_argument(p, help="no progress bars")
     p.set_defaults(func=run)
 
 
