@@ -2,8 +2,10 @@
 
 The ``add_*_argument(p, ...)`` functions add one flag that several commands take (``--out``,
 ``--data``, ``--set``, ``--device``, ``--amp``, ``--image-size``, ``--batch-size``,
-``--workers``, ``--seed``, ``--quiet``) with its name, type and metavar fixed here; a command
-passes the help text (and default) that differ between commands.
+``--workers``, ``--seed``, ``--quiet``, and the training recipe's ``--lr``, ``--warmup-steps``,
+``--train-split``, ``--test-split``, ``--eval-images``, ``--min-visib-fract``) with its name and
+metavar fixed here; a command passes the help text (and default, or number check) that differ
+between commands.
 
 The parsers (``parse_size``, ``positive_int``, ...) are argparse ``type``s whose error says
 what was expected and what was given.
@@ -22,11 +24,17 @@ __all__ = [
     "add_batch_size_argument",
     "add_data_argument",
     "add_device_argument",
+    "add_eval_images_argument",
     "add_image_size_argument",
+    "add_lr_argument",
+    "add_min_visib_fract_argument",
     "add_out_argument",
     "add_quiet_argument",
     "add_seed_argument",
     "add_set_argument",
+    "add_test_split_argument",
+    "add_train_split_argument",
+    "add_warmup_steps_argument",
     "add_workers_argument",
     "non_negative_int",
     "parse_checkpoint",
@@ -150,3 +158,33 @@ def add_seed_argument(p: argparse.ArgumentParser, help: str, default: int | None
 def add_quiet_argument(p: argparse.ArgumentParser, help: str = "no progress bar") -> None:
     """``--quiet``: no progress output."""
     p.add_argument("--quiet", action="store_true", help=help)
+
+
+def add_lr_argument(p: argparse.ArgumentParser, help: str) -> None:
+    """``--lr``: the peak learning rate (default None: the recipe's)."""
+    p.add_argument("--lr", type=positive_float, default=None, help=help)
+
+
+def add_warmup_steps_argument(p: argparse.ArgumentParser, help: str, type: Callable[[str], Any] = int) -> None:
+    """``--warmup-steps``: linear warm-up steps (default None: the recipe's)."""
+    p.add_argument("--warmup-steps", type=type, default=None, help=help)
+
+
+def add_train_split_argument(p: argparse.ArgumentParser, help: str, default: str | None = None) -> None:
+    """``--train-split``: the training split folder(s), comma-separated."""
+    p.add_argument("--train-split", default=default, help=help)
+
+
+def add_test_split_argument(p: argparse.ArgumentParser, help: str, default: str | None = None) -> None:
+    """``--test-split``: the split evaluated."""
+    p.add_argument("--test-split", default=default, help=help)
+
+
+def add_eval_images_argument(p: argparse.ArgumentParser, help: str) -> None:
+    """``--eval-images``: evaluate on the first N test images (default None: all)."""
+    p.add_argument("--eval-images", type=positive_int, default=None, help=help)
+
+
+def add_min_visib_fract_argument(p: argparse.ArgumentParser, help: str, default: float | None = None) -> None:
+    """``--min-visib-fract``: instances less visible than this fraction are ignored."""
+    p.add_argument("--min-visib-fract", type=float, default=default, help=help)

@@ -49,9 +49,8 @@ def add_subparser(subparsers) -> None:
         p, help="BOP dataset folder; default: the checkpoint's training data (or the embedded synthetic dataset)"
     )
     p.add_argument("--split", default="test", help="split folder to evaluate (default test)")
-    p.add_argument(
-        "--train-split",
-        default=None,
+    shared.add_train_split_argument(
+        p,
         help="with --mean-pose-baseline: split(s) the mean is taken over (default: as posehead train)",
     )
     p.add_argument(
@@ -65,9 +64,8 @@ def add_subparser(subparsers) -> None:
     shared.add_amp_argument(p, help="autocast on GPU (auto = bf16); CPU runs float32")
     shared.add_image_size_argument(p, help="resize images to HEIGHTxWIDTH (default: the checkpoint's training size)")
     p.add_argument("--max-images", type=positive_int, default=None, help="evaluate the first N images only")
-    p.add_argument(
-        "--min-visib-fract",
-        type=float,
+    shared.add_min_visib_fract_argument(
+        p,
         default=0.1,
         help="ground-truth instances less visible than this are not scored (default 0.1)",
     )

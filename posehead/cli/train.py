@@ -75,9 +75,9 @@ def add_subparser(subparsers) -> None:
         "here replace its budget)",
     )
     shared.add_batch_size_argument(p, help="images per step per process (default 8)")
-    p.add_argument("--lr", type=positive_float, default=None, help="peak AdamW learning rate (default 1e-4)")
+    shared.add_lr_argument(p, help="peak AdamW learning rate (default 1e-4)")
     p.add_argument("--weight-decay", type=float, default=None, help="AdamW weight decay (default 1e-4)")
-    p.add_argument("--warmup-steps", type=int, default=None, help="linear warm-up steps (default 100)")
+    shared.add_warmup_steps_argument(p, help="linear warm-up steps (default 100)")
     p.add_argument("--clip-grad", type=float, default=None, help="gradient max-norm, 0 = off (default 0.1)")
     # default None: unset, so --resume keeps the checkpoint's setting (TrainConfig holds the defaults)
     shared.add_amp_argument(p, default=None, help="autocast on GPU: auto = bf16 (default); CPU always runs float32")
@@ -85,24 +85,19 @@ def add_subparser(subparsers) -> None:
     shared.add_workers_argument(p, default=None, help="data loader processes (default 0 = in-process)")
     shared.add_seed_argument(p, default=None, help="seed of initial weights and data order (default 0)")
     shared.add_image_size_argument(p)
-    p.add_argument(
-        "--train-split",
-        default=None,
+    shared.add_train_split_argument(
+        p,
         help="training split folder(s), comma-separated (default: the first of train_synt, "
         "train_pbr, train_real, train)",
     )
-    p.add_argument("--test-split", default=None, help="split evaluated during training (default test)")
+    shared.add_test_split_argument(p, help="split evaluated during training (default test)")
     p.add_argument("--eval-every", type=positive_int, default=None, help="evaluate every N epochs (default 1)")
-    p.add_argument(
-        "--eval-images",
-        type=positive_int,
-        default=None,
+    shared.add_eval_images_argument(
+        p,
         help="evaluate on the first N test images only (default all; under DDP rank 0 evaluates "
         "while the others wait, so keep it short for large test sets)",
     )
-    p.add_argument(
-        "--min-visib-fract", type=float, default=None, help="ignore instances less visible than this (default 0.1)"
-    )
+    shared.add_min_visib_fract_argument(p, help="ignore instances less visible than this (default 0.1)")
     shared.add_quiet_argument(p, help="no progress bars")
     p.set_defaults(func=run)
 
