@@ -1,10 +1,11 @@
 """Command line: ``posehead synth | train | evaluate | report`` (``python -m posehead`` too).
 
-Each subcommand is one module of this package exposing ``add_subparser(subparsers)``: it adds
-one parser to the argparse ``subparsers`` and sets ``func`` (``run``: called with the parsed
-args, returns an exit code) with ``parser.set_defaults(func=run)``. The argument parsers they
-share are in ``posehead.cli.args``. To add a command, write the module and list it in
-``COMMANDS`` below — nothing else changes.
+Each subcommand is one module of this package, named after the command, declaring ``HELP``
+(its line in ``posehead --help``), ``DESCRIPTION`` (the top of its own ``--help``),
+``add_arguments(parser)`` and ``run(args)`` (called with the parsed args, returns an exit
+code); ``build_parser`` makes their parsers. The arguments several commands share are defined
+once, in ``posehead.cli.args``. To add a command, write the module and list it in ``COMMANDS``
+below — nothing else changes.
 """
 
 from __future__ import annotations
@@ -28,7 +29,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for command in COMMANDS:
-        command.add_subparser(subparsers)
+        name = command.__name__.rpartition(".")[2]
+        p = subparsers.add_parser(name, help=command.HELP, description=command.DESCRIPTION)
+        command.add_arguments(p)
+        p.set_defaults(func=command.run)
     return parser
 
 

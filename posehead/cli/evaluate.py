@@ -20,17 +20,18 @@ from ..recipe import TrainConfig, open_datasets
 from . import args as shared
 from .args import positive_int
 
-__all__ = ["add_subparser", "run"]
+__all__ = ["DESCRIPTION", "HELP", "add_arguments", "run"]
 
 
-def add_subparser(subparsers) -> None:
-    p = subparsers.add_parser(
-        "evaluate",
-        help="score a checkpoint (or the mean-pose baseline) on a split: BOP CSV, metrics JSON, table",
-        description="Run a trained checkpoint on a BOP split and write OUT/predictions.csv (BOP results format), "
-        "OUT/metrics.json and OUT/table.md (per-class AUC of ADD-S, AUC of ADD(-S), ADD(-S) < 0.1 d). "
-        "--mean-pose-baseline scores the predictor that always answers the mean training pose instead.",
-    )
+HELP = "score a checkpoint (or the mean-pose baseline) on a split: BOP CSV, metrics JSON, table"
+DESCRIPTION = (
+    "Run a trained checkpoint on a BOP split and write OUT/predictions.csv (BOP results format), "
+    "OUT/metrics.json and OUT/table.md (per-class AUC of ADD-S, AUC of ADD(-S), ADD(-S) < 0.1 d). "
+    "--mean-pose-baseline scores the predictor that always answers the mean training pose instead."
+)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", metavar="CKPT", help="a last.pt written by posehead train")
     src.add_argument(
@@ -74,7 +75,6 @@ def add_subparser(subparsers) -> None:
     )
     shared.add_workers_argument(p, help="data loader processes (default 0)")
     shared.add_quiet_argument(p)
-    p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:

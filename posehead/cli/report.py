@@ -25,16 +25,17 @@ from ..report_settings import QUICK, QUICK_TRAIN, ReportSettings
 from . import args as shared
 from .args import non_negative_int, parse_checkpoint, positive_float, positive_int
 
-__all__ = ["add_subparser", "run", "settings_from_args"]
+__all__ = ["DESCRIPTION", "HELP", "add_arguments", "run", "settings_from_args"]
 
 
-def add_subparser(subparsers) -> None:
-    p = subparsers.add_parser(
-        "report",
-        help="per-operator report: params, FLOPs, fps and accuracy of every preset (report.md/json, plots)",
-        description="Train (or load) every preset and named operator, then measure parameters, FLOPs, fps and "
-        "pose accuracy; writes OUT/report.md, OUT/report.json and PNG plots, updated after every model.",
-    )
+HELP = "per-operator report: params, FLOPs, fps and accuracy of every preset (report.md/json, plots)"
+DESCRIPTION = (
+    "Train (or load) every preset and named operator, then measure parameters, FLOPs, fps and "
+    "pose accuracy; writes OUT/report.md, OUT/report.json and PNG plots, updated after every model."
+)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
     shared.add_out_argument(p, default="report", help="output folder (default ./report)")
     p.add_argument(
         "--quick",
@@ -139,7 +140,6 @@ def add_subparser(subparsers) -> None:
         help="reuse finished models of OUT/report.json (same settings) and resume an interrupted one",
     )
     shared.add_quiet_argument(p, help="no progress output")
-    p.set_defaults(func=run)
 
 
 def settings_from_args(args: argparse.Namespace) -> ReportSettings:

@@ -9,16 +9,17 @@ from ..data.synthetic import DEFAULT_CONFIG, SynthConfig, generate_dataset
 from . import args as shared
 from .args import non_negative_int, parse_size, positive_int
 
-__all__ = ["add_subparser", "run"]
+__all__ = ["DESCRIPTION", "HELP", "add_arguments", "run"]
 
 
-def add_subparser(subparsers) -> None:
-    p = subparsers.add_parser(
-        "synth",
-        help="write a synthetic BOP-format dataset (the embedded default benchmark)",
-        description="Render random scenes of 8 multi-coloured objects with a numpy z-buffer and write them "
-        "in the BOP layout (models/, train_synt/, test/), deterministically for a seed.",
-    )
+HELP = "write a synthetic BOP-format dataset (the embedded default benchmark)"
+DESCRIPTION = (
+    "Render random scenes of 8 multi-coloured objects with a numpy z-buffer and write them "
+    "in the BOP layout (models/, train_synt/, test/), deterministically for a seed."
+)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
     shared.add_out_argument(p, help="output folder (must be absent or empty)")
     shared.add_seed_argument(p, help="random seed; same seed, same bytes (default 0)")
     p.add_argument(
@@ -51,7 +52,6 @@ def add_subparser(subparsers) -> None:
         help="render processes (default: every CPU core); output does not depend on it",
     )
     shared.add_quiet_argument(p)
-    p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -12,17 +12,18 @@ from ..recipe import TrainConfig
 from . import args as shared
 from .args import parse_override, positive_float, positive_int
 
-__all__ = ["add_subparser", "config_from_args", "run"]
+__all__ = ["DESCRIPTION", "HELP", "add_arguments", "config_from_args", "run"]
 
 
-def add_subparser(subparsers) -> None:
-    p = subparsers.add_parser(
-        "train",
-        help="train a pose model on a BOP-format dataset (DDP via torchrun)",
-        description="Train with AdamW, linear warm-up + cosine decay, gradient clipping and (on GPU) bf16 "
-        "autocast. Checkpoints OUT/last.pt every epoch and on Ctrl-C/SIGTERM; --resume continues exactly. "
-        "Several processes: torchrun --nproc-per-node N -m posehead train ...",
-    )
+HELP = "train a pose model on a BOP-format dataset (DDP via torchrun)"
+DESCRIPTION = (
+    "Train with AdamW, linear warm-up + cosine decay, gradient clipping and (on GPU) bf16 "
+    "autocast. Checkpoints OUT/last.pt every epoch and on Ctrl-C/SIGTERM; --resume continues exactly. "
+    "Several processes: torchrun --nproc-per-node N -m posehead train ..."
+)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
     shared.add_data_argument(
         p,
         help="BOP dataset folder (models/, train_*/, test/); default: the embedded synthetic "
@@ -99,7 +100,6 @@ def add_subparser(subparsers) -> None:
     )
     shared.add_min_visib_fract_argument(p, help="ignore instances less visible than this (default 0.1)")
     shared.add_quiet_argument(p, help="no progress bars")
-    p.set_defaults(func=run)
 
 
 _CLI_FIELDS = (
