@@ -33,120 +33,42 @@ import os
 import platform
 import sys
 import time
-import traceback
 
-#: ``BENCH_DRY_RUN=1``: smoke-test this script on a CPU (Triton interpreter, tiny shapes,
-#: fp32 only, plain wall-clock timing). Numbers are meaningless; the code paths are not.
-DRY_RUN = os.environ.get("BENCH_DRY_RUN") == "1"
-if DRY_RUN:
-    os.environ["TRITON_INTERPRET"] = "1"
+# first: in a dry run (BENCH_DRY_RUN=1) it sets TRITON_INTERPRET, which Triton reads as the kernels are defined
+from .gpu_deformable_harness import (
+    BUDGET_S,
+    COCO,
+    DEVICE,
+    DRY_RUN,
+    DTYPES,
+    F64,
+    REL_TOL,
+    RESULTS,
+    SHAPES,
+    SWEEP,
+    T0,
+    TIMED_SHAPES,
+    YCBV,
+    bench_ms,
+    device_name,
+    do_bench,
+    empty_cache,
+    guarded,
+    input_bytes,
+    log,
+    make_inputs,
+)
 
-# the imports below come after TRITON_INTERPRET is set: Triton reads it as the kernels are defined
-import torch  # noqa: E402
-import triton  # noqa: E402
-from triton.testing import do_bench as _triton_do_bench  # noqa: E402
+# isort: split
+import torch
+import triton
 
-import attnops  # noqa: E402
-from attnops.deformable import triton_kernels as kernels  # noqa: E402
-from attnops.deformable.reference import ms_deform_attn_reference, near_bilinear_kink  # noqa: E402
+import attnops
+from attnops.deformable import triton_kernels as kernels
+from attnops.deformable.reference import ms_deform_attn_reference, near_bilinear_kink
 
-from .common import COCO_LEVELS, YCBV_LEVELS, pixel_centres, rel_err  # noqa: E402
-
-DEVICE = "cpu" if DRY_RUN else "cuda"
-T0 = time.time()
-BUDGET_S = float(os.environ.get("BENCH_BUDGET_S", 7 * 60))  # stop optional work past this
-F64 = torch.float64
-DTYPES = {"fp32": torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16}
-REL_TOL = {"fp32": 1e-5, "fp16": 2e-3, "bf16": 1e-2}
-YCBV, COCO = YCBV_LEVELS, COCO_LEVELS
-SHAPES = {
-    # name: (levels, batch, queries (None = one per pixel), heads, head dim, points, locations)
-    "ycbv-enc b8 P4": (YCBV, 8, None, 8, 32, 4, "encoder"),
-    "ycbv-enc b8 P16": (YCBV, 8, None, 8, 32, 16, "encoder"),
-    "coco-enc b2 P4": (COCO, 2, None, 8, 32, 4, "encoder"),
-    "ycbv-dec b8 Q60": (YCBV, 8, 60, 8, 32, 4, "decoder"),
-    "ycbv-enc b8 P4 uniform": (YCBV, 8, None, 8, 32, 4, "uniform"),
-}
-# the shapes this script times (BENCH_SHAPES: a comma-separated subset)
-TIMED_SHAPES = os.environ["BENCH_SHAPES"].split(",") if os.environ.get("BENCH_SHAPES") else list(SHAPES)
-_unknown = sorted(set(TIMED_SHAPES) - set(SHAPES))
-if _unknown:
-    raise ValueError(f"BENCH_SHAPES names shapes of {sorted(SHAPES)}, got unknown {_unknown}")
-SWEEP = os.environ.get("BENCH_SWEEP", "1") == "1"
-if DRY_RUN:
-    DTYPES = {"fp32": torch.float32}
-    YCBV, COCO = [(3, 4), (1, 2)], [(2, 5), (1, 3)]
-    SHAPES = {
-        name: (YCBV if "ycbv" in name else COCO, 1, spec[2] and 3, 2, 4, min(spec[5], 2), spec[6])
-        for name, spec in SHAPES.items()
-    }
-RESULTS: dict = {"correctness": [], "timings": [], "sweep": [], "errors": []}
-
-
-def do_bench(fn, warmup=25, rep=100, return_mode="median"):
-    if DRY_RUN:
-        start = time.perf_counter()
-        fn()
-        return (time.perf_counter() - start) * 1e3
-    return _triton_do_bench(fn, warmup=warmup, rep=rep, return_mode=return_mode)
-
-
-def empty_cache() -> None:
-    if torch.cuda.is_available():
-        torch.cuda.empty_cache()
-
-
-def device_name() -> str:
-    return "CPU (dry run)" if DRY_RUN else torch.cuda.get_device_name()
-
-
-def log(msg: str) -> None:
-    print(f"[{time.time() - T0:6.1f}s] {msg}", flush=True)
-
-
-def guarded(label: str, fn, *args, **kwargs):
-    try:
-        return fn(*args, **kwargs)
-    except Exception as exc:  # one variant failing must not stop the others
-        text = f"{type(exc).__name__}: {str(exc).splitlines()[0][:300] if str(exc) else ''}"
-        log(f"FAILED {label}: {text}")
-        RESULTS["errors"].append({"label": label, "error": text, "traceback": traceback.format_exc()[-3000:]})
-        empty_cache()
-        return None
-
-
-# ----------------------------------------------------------------------------- inputs
-def make_inputs(levels, B, Q, M, D, P, kind, dtype, seed=0):
-    gen = torch.Generator(device=DEVICE).manual_seed(seed)
-    L, S = len(levels), sum(h * w for h, w in levels)
-    size = torch.tensor([[w, h] for h, w in levels], device=DEVICE, dtype=torch.float32)
-    if kind in ("encoder", "uniform", "uniform-wide"):
-        ref = pixel_centres(levels, DEVICE)
-    else:  # decoder: learned reference points anywhere
-        ref = torch.rand(Q, 2, device=DEVICE, generator=gen)
-    Qn = ref.shape[0]
-    if kind == "uniform":
-        loc = torch.rand(B, Qn, M, L, P, 2, device=DEVICE, generator=gen)
-    elif kind == "uniform-wide":  # a fifth of the points outside [0, 1]
-        loc = torch.rand(B, Qn, M, L, P, 2, device=DEVICE, generator=gen) * 1.25 - 0.125
-    else:
-        # Deformable DETR's init: head h's points along direction h, point i at i+1 pixels,
-        # plus per-query jitter of a pixel (what training adds)
-        theta = torch.arange(M, device=DEVICE) * (2 * math.pi / M)
-        grid = torch.stack([theta.cos(), theta.sin()], -1)
-        grid = grid / grid.abs().max(-1, keepdim=True)[0]
-        ring = grid.view(M, 1, 1, 2) * torch.arange(1, P + 1, device=DEVICE).view(1, 1, P, 1)
-        jitter = torch.randn(B, Qn, M, L, P, 2, device=DEVICE, generator=gen)
-        offsets = ring.view(1, 1, M, 1, P, 2) + jitter
-        loc = ref.view(1, Qn, 1, 1, 1, 2) + offsets / size.view(1, 1, 1, L, 1, 2)
-    value = torch.randn(B, S, M, D, device=DEVICE, generator=gen)
-    attn = torch.randn(B, Qn, M, L * P, device=DEVICE, generator=gen).softmax(-1).view(B, Qn, M, L, P)
-    return value.to(dtype), loc.to(dtype), attn.to(dtype)
-
-
-def input_bytes(value, loc, attn):
-    out = value.shape[0] * loc.shape[1] * value.shape[2] * value.shape[3] * value.element_size()
-    return sum(t.numel() * t.element_size() for t in (value, loc, attn)) + out
+from .common import rel_err
+from .gpu_deformable_sweep import sweep, sweep_lines
 
 
 # ----------------------------------------------------------------------------- variants
@@ -290,12 +212,7 @@ def determinism_check():
     log(f"grad_value bitwise reproducible over 3 runs: {res}")
 
 
-# ----------------------------------------------------------------------------- 3. timings
-def bench_ms(fn, heavy=False):
-    rep = 60 if heavy else 100
-    return do_bench(fn, warmup=10 if heavy else 25, rep=rep, return_mode="median")
-
-
+# ----------------------------------------------------------------------------- 3. timings (4. the sweep: benchmarks.gpu_deformable_sweep)
 def time_variant(shape_name, dtype_name, impl, copy_bw):
     levels, B, Q, M, D, P, kind = SHAPES[shape_name]
     dtype = DTYPES[dtype_name]
@@ -340,83 +257,6 @@ def time_variant(shape_name, dtype_name, impl, copy_bw):
     empty_cache()
 
 
-# ----------------------------------------------------------------------------- 4. sweep
-# (queries per program, points per chunk, warps)
-FWD_CONFIGS = [
-    (16, 4, 4),
-    (32, 2, 4),
-    (16, 2, 2),
-    (32, 4, 4),
-    (8, 4, 2),
-    (16, 2, 4),
-    (32, 1, 4),
-    (64, 1, 4),
-    (64, 2, 8),
-    (8, 8, 4),
-    (128, 1, 4),
-]
-BWD_CONFIGS = [(8, 4, 4), (4, 4, 4), (16, 4, 4), (8, 2, 4), (4, 4, 2)]
-
-
-def sweep(shape_name, dtype_name, with_backward):
-    levels, B, Q, M, D, P, kind = SHAPES[shape_name]
-    dtype = DTYPES[dtype_name]
-    value, loc, attn = make_inputs(levels, B, Q, M, D, P, kind, dtype)
-    grad_out = torch.randn(B, loc.shape[1], M * D, device=DEVICE).to(dtype)
-    shapes_t = torch.tensor(levels, device=DEVICE)
-    ref_out = kernels.ms_deform_attn_forward_triton(value, shapes_t, loc, attn)
-    default_f = kernels.forward_config(loc.shape[1], P, D, dtype)
-    default_b = kernels.backward_config(loc.shape[1], P, D)
-    for bq, bp, nw in FWD_CONFIGS:
-        if time.time() - T0 > BUDGET_S:
-            return
-        cfg = kernels.KernelConfig(bq, bp, nw)
-
-        def one():
-            out = kernels.ms_deform_attn_forward_triton(value, shapes_t, loc, attn, config=cfg)
-            ok = rel_err(out, ref_out) < 1e-2
-            ms = bench_ms(lambda: kernels.ms_deform_attn_forward_triton(value, shapes_t, loc, attn, config=cfg))
-            RESULTS["sweep"].append(
-                dict(
-                    shape=shape_name,
-                    dtype=dtype_name,
-                    kernel="fwd",
-                    config=[bq, bp, nw],
-                    ms=ms,
-                    ok=ok,
-                    default=cfg == default_f,
-                )
-            )
-
-        guarded(f"sweep fwd {shape_name} {dtype_name} {cfg}", one)
-    for det in ((False, True) if dtype_name == "fp32" else (False,)) if with_backward else ():
-        for bq, bp, nw in BWD_CONFIGS:
-            if time.time() - T0 > BUDGET_S:
-                return
-            cfg = kernels.KernelConfig(bq, bp, nw)
-
-            def one():
-                ms = bench_ms(
-                    lambda: kernels.ms_deform_attn_backward_triton(
-                        grad_out, value, shapes_t, loc, attn, deterministic=det, config=cfg
-                    )
-                )
-                RESULTS["sweep"].append(
-                    dict(
-                        shape=shape_name,
-                        dtype=dtype_name,
-                        kernel="bwd-det" if det else "bwd-atomic",
-                        config=[bq, bp, nw],
-                        ms=ms,
-                        ok=True,
-                        default=cfg == default_b,
-                    )
-                )
-
-            guarded(f"sweep bwd det={det} {shape_name} {dtype_name} {cfg}", one)
-    log(f"sweep {shape_name} {dtype_name} done")
-
-
 # ----------------------------------------------------------------------------- report
 def tables(copy_bw):
     lines = [
@@ -456,17 +296,7 @@ def tables(copy_bw):
             f"| {r['shape']} | {r['dtype']} | {r['impl']} | {r['fwd_ms']:.3f} | {r['fwd_bwd_ms']:.3f} | "
             f"{sf} | {sb} | {r['x_floor']:.2f} | {kf} | {kb} |"
         )
-    if RESULTS["sweep"]:
-        lines.append("\nblocking sweep (ms; config = queries/program, points/chunk, warps; * = default)")
-        groups = {}
-        for r in RESULTS["sweep"]:
-            groups.setdefault((r["shape"], r["dtype"], r["kernel"]), []).append(r)
-        for (shape, dtype, kern), rows in groups.items():
-            rows = sorted(rows, key=lambda r: r["ms"])
-            cells = " ".join(
-                f"{tuple(r['config'])}{'*' if r['default'] else ''}={r['ms']:.3f}{'' if r['ok'] else '!'}" for r in rows
-            )
-            lines.append(f"- {shape} {dtype} {kern}: {cells}")
+    lines.extend(sweep_lines())
     if RESULTS["errors"]:
         lines.append(f"\n{len(RESULTS['errors'])} variant(s) FAILED:")
         for e in RESULTS["errors"]:
@@ -485,9 +315,6 @@ def main():
     )
     log(f"{RESULTS['env']}")
     copy_bw = guarded("copy bandwidth", copy_bandwidth) or 3.0e12
-    if DRY_RUN:
-        global FWD_CONFIGS, BWD_CONFIGS
-        FWD_CONFIGS, BWD_CONFIGS = FWD_CONFIGS[:2], BWD_CONFIGS[:2]
     RESULTS["copy_bandwidth_Bps"] = copy_bw
     log(f"copy bandwidth {copy_bw / 1e9:.0f} GB/s")
 
