@@ -1,101 +1,20 @@
-"""Multi-scale deformable attention: implementations against the reference, gradients,
-input validation, and the ``MSDeformAttn`` module."""
+"""Multi-scale deformable attention: implementations against the reference, gradients and
+input validation (the ``MSDeformAttn`` module: ``test_deformable_module.py``)."""
 
 from __future__ import annotations
 
-import math
-
 import pytest
 import torch
-import torch.nn.functional as F
+from deformable_cases import forward_and_grads, make_inputs, problems, supported, tolerances
 from hypothesis import given, settings
-from hypothesis import strategies as st
-from registry_cases import implementations, optimised, require, tolerance
+from registry_cases import implementations
 from torch.utils._python_dispatch import TorchDispatchMode
 
 import attnops
 from attnops.deformable import MSDeformAttn, ms_deform_attn, ms_deform_attn_reference
-from attnops.deformable.inputs import check_ms_deform_inputs, level_start_index_from_shapes
+from attnops.deformable.inputs import check_ms_deform_inputs
 
 IMPLS = implementations("deformable")  # every registered implementation, plugins included
-
-
-def tolerances(impl: str, dtype: torch.dtype) -> dict:
-    return tolerance("deformable", impl, dtype)
-
-
-def supported(impl, value, shapes, starts, locations, weights, grad=True):
-    """Skip unless ``impl`` runs these inputs (with its own reasons)."""
-    inputs = dict(
-        value=value,
-        spatial_shapes=shapes,
-        level_start_index=starts,
-        sampling_locations=locations,
-        attention_weights=weights,
-    )
-    with torch.set_grad_enabled(grad):
-        if grad:
-            inputs = {
-                k: v.detach().requires_grad_() if isinstance(v, torch.Tensor) and v.is_floating_point() else v
-                for k, v in inputs.items()
-            }
-        require("deformable", impl, inputs)
-
-
-# --------------------------------------------------------------------------- inputs
-@st.composite
-def problems(draw, max_side: int = 7):
-    """Sizes of a small random problem: odd sides, 1 head, several levels, D not 2**k."""
-    levels = draw(st.integers(1, 3))
-    shapes = [(draw(st.integers(1, max_side)), draw(st.integers(1, max_side))) for _ in range(levels)]
-    return {
-        "shapes": shapes,
-        "B": draw(st.integers(1, 2)),
-        "Q": draw(st.integers(1, 6)),
-        "M": draw(st.integers(1, 3)),
-        "D": draw(st.integers(1, 6)),
-        "P": draw(st.integers(1, 3)),
-        "seed": draw(st.integers(0, 2**31 - 1)),
-    }
-
-
-def make_inputs(shapes, B, Q, M, D, P, seed, dtype=torch.float64, device="cpu", grid_aligned=False):
-    """Random value, locations in [-0.2, 1.2] (some outside the image) and positive weights.
-
-    ``grid_aligned`` keeps every location's fractional pixel position in [0.1, 0.9], away
-    from the pixel boundaries where bilinear sampling is not differentiable (gradcheck).
-    """
-    g = torch.Generator().manual_seed(seed)
-    L, S = len(shapes), sum(h * w for h, w in shapes)
-    value = torch.randn(B, S, M, D, generator=g, dtype=dtype)
-    if grid_aligned:
-        size = torch.tensor([[w, h] for h, w in shapes], dtype=dtype).view(L, 1, 2)
-        low, high = -0.2 * size - 0.5, 1.2 * size - 0.5  # pixel coordinates of [-0.2, 1.2]
-        cell = torch.floor(low + torch.rand(B, Q, M, L, P, 2, generator=g, dtype=dtype) * (high - low))
-        pixel = cell + 0.1 + 0.8 * torch.rand(B, Q, M, L, P, 2, generator=g, dtype=dtype)
-        locations = (pixel + 0.5) / size
-    else:
-        locations = torch.rand(B, Q, M, L, P, 2, generator=g, dtype=dtype) * 1.4 - 0.2
-    weights = torch.rand(B, Q, M, L, P, generator=g, dtype=dtype) + 0.05  # never zero
-    starts = level_start_index_from_shapes(shapes, torch.device("cpu"))
-    to = dict(device=device)
-    return (
-        value.to(**to),
-        torch.tensor(shapes, **to),
-        starts.to(**to),
-        locations.to(**to),
-        weights.to(**to),
-    )
-
-
-def forward_and_grads(impl, value, shapes, starts, locations, weights, seed=0):
-    """Output and d(<out, G>)/d(value, locations, weights) for a fixed random G."""
-    inputs = [t.detach().clone().requires_grad_() for t in (value, locations, weights)]
-    out = ms_deform_attn(inputs[0], shapes, starts, inputs[1], inputs[2], impl=impl)
-    # drawn in float64 whatever out's dtype, so every dtype sees the same G
-    g = torch.randn(out.shape, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
-    grads = torch.autograd.grad(out, inputs, g.to(out.device, out.dtype))
-    return out.detach(), grads
 
 
 # --------------------------------------------------------------------------- correctness
@@ -339,122 +258,6 @@ def test_bad_inputs_raise_value_error_naming_the_argument(case, impl):
     assert "got" in str(err.value)  # says what was given
     with pytest.raises(ValueError):
         ms_deform_attn(*args, impl=impl)
-
-
-# --------------------------------------------------------------------------- module
-def test_module_init_matches_deformable_detr():
-    m = MSDeformAttn(d_model=32, n_levels=3, n_heads=8, n_points=4)
-    M, L, P = 8, 3, 4
-    assert torch.count_nonzero(m.sampling_offsets.weight) == 0
-    bias = m.sampling_offsets.bias.view(M, L, P, 2)
-    for h in range(M):
-        theta = 2 * math.pi * h / M
-        direction = torch.tensor([math.cos(theta), math.sin(theta)])
-        direction = direction / direction.abs().max()  # on the unit square
-        for i in range(P):
-            for lvl in range(L):
-                torch.testing.assert_close(bias[h, lvl, i], direction * (i + 1))
-    # uniform attention at the start, for any query
-    q = torch.randn(2, 5, 32)
-    attn = F.softmax(m.attention_weights(q).view(2, 5, M, L * P), -1)
-    torch.testing.assert_close(attn, torch.full_like(attn, 1 / (L * P)))
-    for proj in (m.value_proj, m.output_proj):
-        assert torch.count_nonzero(proj.bias) == 0 and proj.weight.std() > 0
-
-
-def _module_inputs(ref_dim, seed=9, dtype=torch.float64):
-    g = torch.Generator().manual_seed(seed)
-    shapes = [(5, 6), (3, 3)]
-    S = sum(h * w for h, w in shapes)
-    N, Lq, C = 2, 7, 12
-    ref = torch.rand(N, Lq, len(shapes), 2, generator=g, dtype=dtype)
-    if ref_dim == 4:
-        ref = torch.cat([ref, 0.1 + 0.5 * torch.rand(N, Lq, len(shapes), 2, generator=g, dtype=dtype)], -1)
-    return (
-        torch.randn(N, Lq, C, generator=g, dtype=dtype),
-        ref,
-        torch.randn(N, S, C, generator=g, dtype=dtype),
-        torch.tensor(shapes),
-        level_start_index_from_shapes(shapes, torch.device("cpu")),
-    )
-
-
-def _randomise(m, seed=10):
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for p in m.parameters():
-            p.copy_(torch.randn(p.shape, generator=g, dtype=p.dtype) * 0.3)
-    return m
-
-
-@pytest.mark.parametrize("ref_dim", [2, 4])
-def test_module_matches_deformable_detr_formula(ref_dim):
-    query, ref, x, shapes, starts = _module_inputs(ref_dim)
-    m = _randomise(MSDeformAttn(d_model=12, n_levels=2, n_heads=3, n_points=2).double())
-    mask = torch.rand(x.shape[:2], generator=torch.Generator().manual_seed(1)) < 0.2
-    out = m(query, ref, x, shapes, starts, mask)
-    assert out.shape == query.shape
-    # Deformable DETR's MSDeformAttn.forward, written out
-    N, Lq, _ = query.shape
-    value = m.value_proj(x).masked_fill(mask[..., None], 0).view(N, -1, 3, 4)
-    offsets = m.sampling_offsets(query).view(N, Lq, 3, 2, 2, 2)
-    attn = F.softmax(m.attention_weights(query).view(N, Lq, 3, 4), -1).view(N, Lq, 3, 2, 2)
-    if ref_dim == 2:
-        wh = shapes.flip(-1).double()
-        loc = ref[:, :, None, :, None, :] + offsets / wh[None, None, None, :, None, :]
-    else:
-        loc = ref[:, :, None, :, None, :2] + offsets / 2 * ref[:, :, None, :, None, 2:] * 0.5
-    want = m.output_proj(ms_deform_attn_reference(value, shapes, starts, loc, attn))
-    torch.testing.assert_close(out, want)
-
-
-@pytest.mark.parametrize("impl", optimised("deformable"))
-@pytest.mark.parametrize("ref_dim", [2, 4])
-def test_module_impl_swap_gives_same_output_and_grads(ref_dim, impl):
-    inputs = _module_inputs(ref_dim)
-    probe = make_inputs([(5, 6), (3, 3)], 2, 7, 3, 4, 2, seed=9)
-    supported(impl, *probe)
-    results = []
-    for impl_name in ("reference", impl):
-        m = MSDeformAttn(d_model=12, n_levels=2, n_heads=3, n_points=2, impl=impl_name).double()
-        _randomise(m)
-        out = m(*inputs)
-        grads = torch.autograd.grad(out.square().sum(), list(m.parameters()))
-        results.append((out, grads))
-    (out_a, grads_a), (out_b, grads_b) = results
-    torch.testing.assert_close(out_a, out_b, **tolerances(impl, torch.float64))
-    for a, b in zip(grads_a, grads_b):
-        torch.testing.assert_close(a, b, **tolerances(impl, torch.float64))
-
-
-def test_module_accepts_list_shapes_and_no_start_index():
-    query, ref, x, shapes, starts = _module_inputs(2)
-    m = MSDeformAttn(d_model=12, n_levels=2, n_heads=3, n_points=2).double()
-    torch.testing.assert_close(m(query, ref, x, [(5, 6), (3, 3)], None), m(query, ref, x, shapes, starts))
-
-
-def test_module_errors():
-    with pytest.raises(ValueError, match="divisible by n_heads"):
-        MSDeformAttn(d_model=10, n_heads=3)
-    with pytest.raises(ValueError, match="unknown implementation 'nope'"):
-        MSDeformAttn(impl="nope")
-    with pytest.raises(ValueError, match="n_points"):
-        MSDeformAttn(n_points=0)
-    query, ref, x, shapes, starts = _module_inputs(2)
-    m = MSDeformAttn(d_model=12, n_levels=2, n_heads=3, n_points=2).double()
-    with pytest.raises(ValueError, match="reference_points"):
-        m(query, torch.cat([ref, ref[..., :1]], -1), x, shapes, starts)
-    with pytest.raises(ValueError, match="n_levels=2"):
-        m(query, ref, x, shapes[:1], starts[:1])
-    with pytest.raises(ValueError, match="input_padding_mask"):
-        m(query, ref, x, shapes, starts, torch.zeros(2, 3, dtype=torch.bool))
-    with pytest.raises(ValueError, match="d_model"):
-        m(query[..., :6], ref, x, shapes, starts)
-
-
-def test_module_impl_is_read_once():
-    m = MSDeformAttn(d_model=12, n_levels=2, n_heads=3, n_points=2, impl="reference")
-    assert m.impl == "reference" and "impl='reference'" in repr(m)
 
 
 # --------------------------------------------------------------------------- CUDA
