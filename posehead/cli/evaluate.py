@@ -17,19 +17,21 @@ from ..data import BOPDataset, BOPFormatError, ensure_default_dataset
 from ..evaluation import MeanPoseBaseline, evaluate_model, write_evaluation
 from ..models import build_model, list_presets
 from ..recipe import TrainConfig, open_datasets
-from .args import parse_size, positive_int
+from . import args as shared
+from .args import positive_int
 
-__all__ = ["add_subparser", "run"]
+__all__ = ["DESCRIPTION", "HELP", "add_arguments", "run"]
 
 
-def add_subparser(subparsers) -> None:
-    p = subparsers.add_parser(
-        "evaluate",
-        help="score a checkpoint (or the mean-pose baseline) on a split: BOP CSV, metrics JSON, table",
-        description="Run a trained checkpoint on a BOP split and write OUT/predictions.csv (BOP results format), "
-        "OUT/metrics.json and OUT/table.md (per-class AUC of ADD-S, AUC of ADD(-S), ADD(-S) < 0.1 d). "
-        "--mean-pose-baseline scores the predictor that always answers the mean training pose instead.",
-    )
+HELP = "score a checkpoint (or the mean-pose baseline) on a split: BOP CSV, metrics JSON, table"
+DESCRIPTION = (
+    "Run a trained checkpoint on a BOP split and write OUT/predictions.csv (BOP results format), "
+    "OUT/metrics.json and OUT/table.md (per-class AUC of ADD-S, AUC of ADD(-S), ADD(-S) < 0.1 d). "
+    "--mean-pose-baseline scores the predictor that always answers the mean training pose instead."
+)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", metavar="CKPT", help="a last.pt written by posehead train")
     src.add_argument(
@@ -44,15 +46,12 @@ def add_subparser(subparsers) -> None:
         action="store_true",
         help="evaluate the mean-training-pose predictor (fitted on the training split's annotations)",
     )
-    p.add_argument(
-        "--data",
-        default=None,
-        help="BOP dataset folder; default: the checkpoint's training data (or the embedded synthetic dataset)",
+    shared.add_data_argument(
+        p, help="BOP dataset folder; default: the checkpoint's training data (or the embedded synthetic dataset)"
     )
     p.add_argument("--split", default="test", help="split folder to evaluate (default test)")
-    p.add_argument(
-        "--train-split",
-        default=None,
+    shared.add_train_split_argument(
+        p,
         help="with --mean-pose-baseline: split(s) the mean is taken over (default: as posehead train)",
     )
     p.add_argument(
@@ -60,34 +59,22 @@ def add_subparser(subparsers) -> None:
         default=None,
         help="only these images: a keyframe.txt ('0048/000001' lines) or a BOP test_targets json",
     )
-    p.add_argument("--out", required=True, help="output folder for predictions.csv, metrics.json, table.md")
-    p.add_argument("--batch-size", type=positive_int, default=8, help="images per forward pass (default 8)")
-    p.add_argument("--device", default="auto", help="auto (default), cpu, cuda, cuda:1")
-    p.add_argument(
-        "--amp",
-        choices=("auto", "bf16", "fp16", "off"),
-        default="auto",
-        help="autocast on GPU (auto = bf16); CPU runs float32",
-    )
-    p.add_argument(
-        "--image-size",
-        type=parse_size,
-        default=None,
-        help="resize images to HEIGHTxWIDTH (default: the checkpoint's training size)",
-    )
+    shared.add_out_argument(p, help="output folder for predictions.csv, metrics.json, table.md")
+    shared.add_batch_size_argument(p, default=8, help="images per forward pass (default 8)")
+    shared.add_device_argument(p, help="auto (default), cpu, cuda, cuda:1")
+    shared.add_amp_argument(p, help="autocast on GPU (auto = bf16); CPU runs float32")
+    shared.add_image_size_argument(p, help="resize images to HEIGHTxWIDTH (default: the checkpoint's training size)")
     p.add_argument("--max-images", type=positive_int, default=None, help="evaluate the first N images only")
-    p.add_argument(
-        "--min-visib-fract",
-        type=float,
+    shared.add_min_visib_fract_argument(
+        p,
         default=0.1,
         help="ground-truth instances less visible than this are not scored (default 0.1)",
     )
     p.add_argument(
         "--points", type=positive_int, default=1000, help="model points per object for ADD/ADD-S (default 1000)"
     )
-    p.add_argument("--workers", type=int, default=0, help="data loader processes (default 0)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=run)
+    shared.add_workers_argument(p, help="data loader processes (default 0)")
+    shared.add_quiet_argument(p)
 
 
 def run(args: argparse.Namespace) -> int:

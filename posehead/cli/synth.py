@@ -6,20 +6,22 @@ import argparse
 import sys
 
 from ..data.synthetic import DEFAULT_CONFIG, SynthConfig, generate_dataset
+from . import args as shared
 from .args import non_negative_int, parse_size, positive_int
 
-__all__ = ["add_subparser", "run"]
+__all__ = ["DESCRIPTION", "HELP", "add_arguments", "run"]
 
 
-def add_subparser(subparsers) -> None:
-    p = subparsers.add_parser(
-        "synth",
-        help="write a synthetic BOP-format dataset (the embedded default benchmark)",
-        description="Render random scenes of 8 multi-coloured objects with a numpy z-buffer and write them "
-        "in the BOP layout (models/, train_synt/, test/), deterministically for a seed.",
-    )
-    p.add_argument("--out", required=True, help="output folder (must be absent or empty)")
-    p.add_argument("--seed", type=int, default=0, help="random seed; same seed, same bytes (default 0)")
+HELP = "write a synthetic BOP-format dataset (the embedded default benchmark)"
+DESCRIPTION = (
+    "Render random scenes of 8 multi-coloured objects with a numpy z-buffer and write them "
+    "in the BOP layout (models/, train_synt/, test/), deterministically for a seed."
+)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    shared.add_out_argument(p, help="output folder (must be absent or empty)")
+    shared.add_seed_argument(p, help="random seed; same seed, same bytes (default 0)")
     p.add_argument(
         "--images",
         type=non_negative_int,
@@ -43,14 +45,13 @@ def add_subparser(subparsers) -> None:
         default=None,
         help="objects per image, drawn uniformly in [MIN, MAX] (default 3 6; at most 8)",
     )
-    p.add_argument(
-        "--workers",
+    shared.add_workers_argument(
+        p,
         type=positive_int,
         default=None,
         help="render processes (default: every CPU core); output does not depend on it",
     )
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=run)
+    shared.add_quiet_argument(p)
 
 
 def run(args: argparse.Namespace) -> int:
