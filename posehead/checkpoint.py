@@ -10,12 +10,14 @@ code that would run the weights changed.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import inspect
 import os
 import random
 import warnings
-from typing import cast
+from collections.abc import Callable
+from typing import BinaryIO, cast
 
 import numpy as np
 import torch
@@ -29,8 +31,10 @@ __all__ = [
     "CHECKPOINT_FORMAT",
     "CheckpointError",
     "atomic_save",
+    "atomic_write",
     "build_model_from_checkpoint",
     "load_checkpoint",
+    "load_weights",
     "model_code_fingerprint",
     "rng_state",
     "set_rng_state",
@@ -89,21 +93,81 @@ def warn_if_code_changed(ckpt: dict, model: nn.Module, what: str) -> None:
         )
 
 
-def build_model_from_checkpoint(ckpt: dict) -> nn.Module:
+def build_model_from_checkpoint(ckpt: dict, what: str = "checkpoint") -> nn.Module:
     """The model of a checkpoint, weights loaded, in eval mode, on the CPU. Warns when the model
-    code differs from the code that wrote the checkpoint."""
+    code differs from the code that wrote the checkpoint; ``what`` (its path) begins errors."""
     mc = ckpt["model_config"]
     model = build_model(mc["preset"], num_classes=mc["num_classes"], **dict(mc["overrides"]))
-    model.load_state_dict(ckpt["model"])
-    warn_if_code_changed(ckpt, model, "checkpoint")
+    load_weights(
+        model,
+        ckpt["model"],
+        f"{what} (model_config: preset {mc['preset']!r}, overrides {dict(mc['overrides'])})",
+        "its model_config is not the one the weights were trained with: restore the training run's "
+        "preset and overrides (its config.json), or train a model with these settings",
+    )
+    warn_if_code_changed(ckpt, model, what)
     return model.eval()
 
 
+def load_weights(model: nn.Module, state: dict, what: str, fix: str) -> None:
+    """``model.load_state_dict(state)``, but weights that do not fit the model are a short
+    ``CheckpointError`` naming the first few missing, unexpected and misshapen keys (instead of
+    ``load_state_dict``'s line per key): ``what`` says where weights and settings came from,
+    ``fix`` what to do."""
+    own = model.state_dict()
+    missing = [k for k in own if k not in state]
+    unexpected = [k for k in state if k not in own]
+    misshapen = [
+        f"{k} {list(state[k].shape)} vs {list(v.shape)}"
+        for k, v in own.items()
+        if k in state and isinstance(state[k], torch.Tensor) and state[k].shape != v.shape
+    ]
+    if not (missing or unexpected or misshapen):
+        model.load_state_dict(state)
+        return
+    parts = [
+        f"{name}: {', '.join(keys[:3])}{f' (+{len(keys) - 3} more)' if len(keys) > 3 else ''}"
+        for name, keys in (("missing", missing), ("unexpected", unexpected), ("shape saved vs model", misshapen))
+        if keys
+    ]
+    raise CheckpointError(f"{what}: the weights do not fit the model these settings build ({'; '.join(parts)}); {fix}")
+
+
 def atomic_save(obj: dict, path: str) -> None:
-    """``torch.save`` to a temporary file renamed over ``path``: a reader never sees half a file."""
+    """``torch.save`` to a temporary file renamed over ``path``: a reader never sees half a file,
+    and a crash or power cut after the rename leaves the new file (see :func:`atomic_write`)."""
+    atomic_write(path, lambda f: torch.save(obj, f))
+
+
+def atomic_write(path: str, write: Callable[[BinaryIO], object]) -> None:
+    """``write(f)`` into a temporary file beside ``path``, flushed and fsynced, then renamed over
+    ``path`` and the folder fsynced (where the OS allows it), so the rename itself is durable.
+    On any failure the temporary file is removed and ``path`` keeps its old content."""
     tmp = f"{path}.tmp-{os.getpid()}"
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:  # KeyboardInterrupt mid-save too: never leave the temp file behind
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    _fsync_folder(os.path.dirname(os.path.abspath(path)))
+
+
+def _fsync_folder(folder: str) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:  # Windows cannot open a folder
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # some file systems refuse to fsync a folder; the file itself is on disk
+        pass
+    finally:
+        os.close(fd)
 
 
 # ----------------------------------------------------------------------------- RNG state as tensors

@@ -38,6 +38,7 @@ from .checkpoint import (
     CHECKPOINT_FORMAT,
     atomic_save,
     load_checkpoint,
+    load_weights,
     model_code_fingerprint,
     rng_state,
     set_rng_state,
@@ -168,7 +169,7 @@ def train(
         code_fingerprint = model_code_fingerprint(model)
         if ckpt is not None:
             warn_if_code_changed(ckpt, model, str(resume))
-            model.load_state_dict(ckpt["model"])
+            load_weights(model, ckpt["model"], f"{resume}", "resume without --set options that change the model")
             optimizer.load_state_dict(ckpt["optimizer"])
             if scaler is not None and "scaler" in ckpt:
                 scaler.load_state_dict(ckpt["scaler"])

@@ -39,7 +39,7 @@ def _checkpoint_record(path: str, source: str = "checkpoint") -> tuple[nn.Module
         "trained_on": ckpt.get("dataset", {}).get("names"),
         "final_loss": _last_loss(os.path.join(os.path.dirname(path), "train_log.jsonl")),
     }
-    return build_model_from_checkpoint(ckpt), record
+    return build_model_from_checkpoint(ckpt, path), record
 
 
 def _pretrained_model(spec: ModelSpec, objects) -> tuple[nn.Module, dict]:

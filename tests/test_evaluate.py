@@ -200,3 +200,30 @@ def test_cli_evaluates_a_checkpoint_and_the_baseline(data, tmp_path):
         timeout=120,
     )
     assert bad.returncode == 2 and "nope.pt: checkpoint file missing" in bad.stderr
+
+
+def test_a_checkpoint_whose_settings_do_not_fit_its_weights_is_a_clear_error(data, tmp_path, capsys):
+    from posehead.checkpoint import build_model_from_checkpoint, load_checkpoint
+    from posehead.cli import main as posehead_main
+
+    cfg = TrainConfig(
+        out=str(tmp_path / "run"),
+        data=data,
+        preset="baseline",
+        model_overrides=TINY_MODEL,
+        max_steps=1,
+        batch_size=2,
+        progress=False,
+    )
+    train(cfg)
+    ckpt = load_checkpoint(tmp_path / "run" / "last.pt")
+    ckpt["model_config"]["overrides"] = {**TINY_MODEL, "d_model": 48, "decoder_layers": 3}  # edited by hand
+    torch.save(ckpt, tmp_path / "edited.pt")
+    with pytest.raises(ValueError, match="do not fit") as info:
+        build_model_from_checkpoint(ckpt, "edited.pt")
+    message = str(info.value)
+    assert "edited.pt" in message and "d_model" in message and "decoder.layers.2" in message
+    assert "shape" in message and "missing" in message and message.count("\n") < 8
+    assert posehead_main(["evaluate", "--checkpoint", str(tmp_path / "edited.pt"), "--out", str(tmp_path / "e")]) == 2
+    err = capsys.readouterr().err
+    assert "do not fit" in err and "Traceback" not in err and len(err.splitlines()) < 8

@@ -113,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
                     f"{args.checkpoint} was trained on objects {ckpt['dataset']['names']}, "
                     f"but {data} has {dataset.objects.names}"
                 )
-            model = build_model_from_checkpoint(ckpt)
+            model = build_model_from_checkpoint(ckpt, args.checkpoint)
             extra = {
                 "title": f"{ckpt['config']['preset']} on {args.split}",
                 "checkpoint": args.checkpoint,
