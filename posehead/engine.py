@@ -5,8 +5,9 @@ One process (``posehead train ...``) or several through torchrun
 (``torchrun --nproc-per-node 2 -m posehead train ...``: NCCL on GPUs, gloo on CPU;
 ``posehead.distributed``). Rank 0 alone logs, evaluates and writes checkpoints.
 
-Checkpoints (``OUT/last.pt``, written every epoch, at the end, and on Ctrl-C/SIGTERM — the step
-in flight finishes first; a second Ctrl-C stops at once, unsaved) are described in
+Checkpoints (``OUT/last.pt``, written every epoch, at the end, on Ctrl-C/SIGTERM — the step in
+flight finishes first; a second Ctrl-C stops at once, unsaved — and before failing on a bad data
+file, one process only) are described in
 ``posehead.checkpoint``. Data order is a pure function of (seed, epoch), so ``--resume``
 continues exactly where the interrupted run stopped: same batches, same dropout, same
 parameters, bit for bit on CPU.
@@ -44,11 +45,12 @@ from .checkpoint import (
     set_rng_state,
     warn_if_code_changed,
 )
-from .data import collate, ensure_default_dataset
+from .data import BOPFormatError, collate, ensure_default_dataset
 from .distributed import init_distributed, synced_seconds
 from .evaluation import evaluate_model
 from .models import build_model
-from .recipe import EpochSampler, TrainConfig, build_criterion, learning_rate_factor, open_datasets
+from .recipe import EpochSampler, TrainConfig, batches, build_criterion, learning_rate_factor, open_datasets
+from .run_folder import start_run_folder
 
 __all__ = ["TrainResult", "train"]
 
@@ -197,6 +199,7 @@ def train(
         log_path = os.path.join(config.out, "train_log.jsonl")
         ckpt_path = os.path.join(config.out, "last.pt")
         if dinfo.main:
+            start_run_folder(config.out, ckpt["step"] if ckpt is not None else None)  # no steps logged twice
             with open(os.path.join(config.out, "config.json"), "w") as f:
                 json.dump(config.to_dict(), f, indent=1)
 
@@ -257,6 +260,15 @@ def train(
                 with open(log_path, "a") as f:
                     f.write(json.dumps(record) + "\n")
 
+        def on_data_error(e: BOPFormatError) -> BOPFormatError:
+            if dinfo.distributed:  # the other ranks wait in a collective: saving would hang
+                return e
+            save("data error")
+            return BOPFormatError(
+                f"{e}; saved {ckpt_path} at step {step} (epoch {epoch}, {step_in_epoch}/{steps_per_epoch}): "
+                f"fix or replace the file, then continue with --resume {ckpt_path}"
+            )
+
         last_eval_step = [-1]  # shared by all ranks, so they agree on when to evaluate
 
         def evaluate_now() -> dict:
@@ -313,7 +325,7 @@ def train(
                     leave=False,
                 )
                 t_mark = time.perf_counter()  # data loading counts towards --minutes, evaluation does not
-                for images, K, targets in loader:
+                for images, K, targets in batches(loader, on_data_error):
                     for group in optimizer.param_groups:
                         group["lr"] = config.lr * learning_rate_factor(
                             step, progress_fraction(), config.warmup_steps, config.min_lr_ratio

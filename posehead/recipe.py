@@ -1,5 +1,6 @@
 """What a training run is made of: its settings (``TrainConfig``) and what is built from them —
-the datasets, the Hungarian criterion, the data order (``EpochSampler``) and the LR schedule.
+the datasets, the Hungarian criterion, the data order (``EpochSampler``, ``batches``) and the LR
+schedule.
 
 ``posehead.engine.train`` runs a recipe; ``posehead.checkpoint`` stores it with the run.
 Data order is a pure function of (seed, epoch), so a resumed run sees the same batches.
@@ -10,14 +11,14 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import torch
 from torch import nn
-from torch.utils.data import ConcatDataset, Sampler
+from torch.utils.data import ConcatDataset, DataLoader, Sampler
 
-from .data import BOPDataset, ensure_default_dataset
+from .data import BOPDataset, BOPFormatError, ensure_default_dataset
 from .losses import HungarianPoseLoss
 from .matcher import HungarianMatcher
 
@@ -25,6 +26,7 @@ __all__ = [
     "MATCHER_COSTS",
     "EpochSampler",
     "TrainConfig",
+    "batches",
     "build_criterion",
     "learning_rate_factor",
     "open_datasets",
@@ -152,6 +154,20 @@ class EpochSampler(Sampler[int]):
 
     def __len__(self) -> int:
         return self.per_rank - self.start
+
+
+def batches(loader: DataLoader, on_data_error: Callable[[BOPFormatError], BOPFormatError]):
+    """``loader``'s batches; a bad file (BOPFormatError) raises what ``on_data_error`` returns
+    (``train`` saves the checkpoint there), so a run that meets one can be resumed once it is fixed."""
+    batches = iter(loader)
+    while True:
+        try:
+            batch = next(batches)
+        except StopIteration:
+            return
+        except BOPFormatError as e:
+            raise on_data_error(e) from e
+        yield batch
 
 
 # ----------------------------------------------------------------------------- loss and schedule

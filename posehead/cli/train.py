@@ -9,6 +9,7 @@ from ..checkpoint import load_checkpoint
 from ..data import BOPFormatError
 from ..engine import train
 from ..recipe import TrainConfig
+from ..run_folder import refuse_earlier_run
 from . import args as shared
 from .args import parse_override, positive_float, positive_int
 
@@ -19,6 +20,7 @@ HELP = "train a pose model on a BOP-format dataset (DDP via torchrun)"
 DESCRIPTION = (
     "Train with AdamW, linear warm-up + cosine decay, gradient clipping and (on GPU) bf16 "
     "autocast. Checkpoints OUT/last.pt every epoch and on Ctrl-C/SIGTERM; --resume continues exactly. "
+    "An --out folder holding a run is refused unless --resume or --overwrite. "
     "Several processes: torchrun --nproc-per-node N -m posehead train ..."
 )
 
@@ -74,6 +76,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="CKPT",
         help="continue the run of this checkpoint (its settings are reused; budget options given "
         "here replace its budget)",
+    )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="start a new run in an --out folder that holds one, replacing its last.pt, config.json "
+        "and train_log.jsonl (without it, or --resume, such a folder is refused)",
     )
     shared.add_batch_size_argument(p, help="images per step per process (default 8)")
     shared.add_lr_argument(p, help="peak AdamW learning rate (default 1e-4)")
@@ -154,6 +162,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 def run(args: argparse.Namespace) -> int:
     try:
+        refuse_earlier_run(args.out, "train", resume=bool(args.resume), overwrite=args.overwrite)
         config = config_from_args(args)
         result = train(config, resume=args.resume)
     except (ValueError, FileNotFoundError, BOPFormatError) as e:
