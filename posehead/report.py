@@ -55,6 +55,7 @@ from .report_format import pct_text, write_report
 from .report_settings import ReportSettings, jsonable
 from .report_specs import ModelSpec, model_specs, plugin_implementations
 from .report_training import build_or_train, checkpoint_dir, export_weights, train_side_by_side
+from .run_folder import refuse_earlier_run
 
 __all__ = ["REPORT_FORMAT", "ModelSpec", "model_specs", "plugin_implementations", "run_report"]
 
@@ -167,6 +168,7 @@ def run_report(s: ReportSettings) -> dict[str, Any]:
     started = time.perf_counter()
     if s.threads is not None:
         torch.set_num_threads(s.threads)
+    refuse_earlier_run(s.out, "report", resume=s.resume, overwrite=s.overwrite)
     os.makedirs(s.out, exist_ok=True)
     json_path = os.path.join(s.out, "report.json")
     previous = _load_previous(json_path) if s.resume else None

@@ -73,6 +73,7 @@ class ReportSettings:
     workers: int = 0
     progress: bool = True
     resume: bool = False
+    overwrite: bool = False  # replace an earlier report in ``out`` (and its per-model checkpoints)
     pretrained: bool = False
     train_images: int | None = None
     train_jobs: int = 1

@@ -188,7 +188,10 @@ def train_side_by_side(specs: Sequence[ModelSpec], s: ReportSettings, root: str,
             and prev_models.get(sp.key, {}).get("status") == "interrupted"
             and os.path.isfile(os.path.join(out, "last.pt"))
         )
-        jobs.append(TrainJob(sp.key, sp.preset, out, {**s.model_overrides, **sp.overrides}, resume))
+        # a report run again (--overwrite, or --resume of a model it cannot resume) trains that
+        # model afresh in its own folder, which the earlier report left a run in
+        overwrite = (s.overwrite or s.resume) and not resume
+        jobs.append(TrainJob(sp.key, sp.preset, out, {**s.model_overrides, **sp.overrides}, resume, overwrite))
     if s.progress:
         print(f"training {len(jobs)} model(s), {s.train_jobs} at a time", flush=True)
     return run_train_jobs(jobs, common, s.train_jobs, threads=s.threads, progress=s.progress)

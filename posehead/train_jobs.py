@@ -23,13 +23,16 @@ __all__ = ["TrainJob", "run_train_jobs", "train_command"]
 
 @dataclass(frozen=True)
 class TrainJob:
-    """One model to train: ``posehead train --preset PRESET --out OUT`` plus ``args``."""
+    """One model to train: ``posehead train --preset PRESET --out OUT`` plus ``args``; ``resume``
+    continues ``OUT/last.pt``, ``overwrite`` replaces a run in ``OUT`` (``posehead train`` refuses
+    a folder holding one otherwise)."""
 
     key: str
     preset: str
     out: str
     overrides: dict
     resume: bool = False
+    overwrite: bool = False
 
 
 def train_command(job: TrainJob, common: Sequence[str]) -> list[str]:
@@ -40,6 +43,8 @@ def train_command(job: TrainJob, common: Sequence[str]) -> list[str]:
         cmd += ["--set", f"{key}={json.dumps(value)}"]
     if job.resume:
         cmd += ["--resume", os.path.join(job.out, "last.pt")]
+    elif job.overwrite:
+        cmd += ["--overwrite"]
     return cmd
 
 

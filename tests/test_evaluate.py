@@ -193,13 +193,32 @@ def test_cli_evaluates_a_checkpoint_and_the_baseline(data, tmp_path):
     b = json.load(open(base / "metrics.json"))
     assert b["predictor"] == "mean_pose_baseline" and b["detected_fraction"] == 1.0 and not math.isnan(b["auc_add_s"])
     bad = subprocess.run(
-        [sys.executable, "-m", "posehead", "evaluate", "--checkpoint", str(tmp_path / "nope.pt"), "--out", str(base)],
+        # --out reuses the baseline's folder (evaluated above), so --overwrite: the missing file is the error
+        [sys.executable, "-m", "posehead", "evaluate", "--checkpoint", str(tmp_path / "nope.pt")]
+        + ["--out", str(base), "--overwrite"],
         capture_output=True,
         text=True,
         env=env,
         timeout=120,
     )
     assert bad.returncode == 2 and "nope.pt: checkpoint file missing" in bad.stderr
+
+
+def test_cli_evaluate_refuses_earlier_outputs_unless_overwrite(data, tmp_path, capsys):
+    from posehead.cli import main as posehead_main
+
+    out = tmp_path / "eval"
+    args = ["evaluate", "--mean-pose-baseline", "--data", data, "--out", str(out), "--quiet"]
+    assert posehead_main(args) == 0
+    first = (out / "metrics.json").read_text()
+    os.utime(out / "metrics.json", (0, 0))
+    capsys.readouterr()
+    assert posehead_main([*args, "--max-images", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "already holds" in err and "metrics.json" in err and "--overwrite" in err
+    assert (out / "metrics.json").read_text() == first and os.path.getmtime(out / "metrics.json") == 0
+    assert posehead_main([*args, "--max-images", "1", "--overwrite"]) == 0
+    assert json.loads((out / "metrics.json").read_text())["images"] == 1
 
 
 def test_a_checkpoint_whose_settings_do_not_fit_its_weights_is_a_clear_error(data, tmp_path, capsys):

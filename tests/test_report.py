@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import shutil
 
 import pytest
 import torch
@@ -149,6 +151,28 @@ def test_checkpoint_and_resume(tiny_data, tiny_report, tmp_path):
     assert posehead_main(_report_args(tiny_data, out, "--checkpoint", f"baseline={ckpt}", "--resume")) == 0
     (again,) = json.loads((out / "report.json").read_text())["models"]
     assert again["seconds"] == m["seconds"]  # the same record, not a new measurement
+
+
+def test_an_earlier_report_is_refused_unless_resume_or_overwrite(tiny_data, tiny_report, tmp_path, capsys):
+    """A second report into the same folder stops before measuring anything; --overwrite starts
+    again, and its side-by-side training jobs replace the earlier per-model checkpoints."""
+    out = tmp_path / "again"
+    shutil.copytree(tiny_report, out)
+    before = (out / "report.json").read_text()
+    capsys.readouterr()
+    assert posehead_main(_report_args(tiny_data, out)) == 2
+    err = capsys.readouterr().err
+    assert "already holds" in err and "report.json" in err and "--resume" in err and "--overwrite" in err
+    assert (out / "report.json").read_text() == before
+    assert posehead_main(_report_args(tiny_data, out, "--resume", "--overwrite")) == 2
+    assert "exclude each other" in capsys.readouterr().err
+    ckpt = out / "checkpoints" / "baseline" / "last.pt"
+    os.utime(ckpt, (0, 0))
+    assert posehead_main(_report_args(tiny_data, out, "--overwrite", "--train-jobs", "2")) == 0
+    (m,) = json.loads((out / "report.json").read_text())["models"]
+    assert m["status"] == "done" and m["training"]["steps"] == 3
+    assert os.path.getmtime(ckpt) > 0 and load_checkpoint(ckpt)["step"] == 3  # trained again, by the job
+    assert m["training"]["checkpoint"] == str(ckpt)
 
 
 def test_operator_variants_and_errors(capsys):

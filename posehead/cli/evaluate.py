@@ -17,6 +17,7 @@ from ..data import BOPDataset, BOPFormatError, ensure_default_dataset
 from ..evaluation import MeanPoseBaseline, evaluate_model, write_evaluation
 from ..models import build_model, list_presets
 from ..recipe import TrainConfig, open_datasets
+from ..run_folder import refuse_earlier_run
 from . import args as shared
 from .args import positive_int
 
@@ -60,6 +61,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="only these images: a keyframe.txt ('0048/000001' lines) or a BOP test_targets json",
     )
     shared.add_out_argument(p, help="output folder for predictions.csv, metrics.json, table.md")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the outputs of an earlier evaluation in --out (without it such a folder is refused)",
+    )
     shared.add_batch_size_argument(p, default=8, help="images per forward pass (default 8)")
     shared.add_device_argument(p, help="auto (default), cpu, cuda, cuda:1")
     shared.add_amp_argument(p, help="autocast on GPU (auto = bf16); CPU runs float32")
@@ -79,6 +85,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     try:
+        refuse_earlier_run(args.out, "evaluate", resume=False, overwrite=args.overwrite)
         device = (
             torch.device("cuda" if torch.cuda.is_available() else "cpu")
             if args.device == "auto"

@@ -139,6 +139,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="reuse finished models of OUT/report.json (same settings) and resume an interrupted one",
     )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="start again in an OUT holding a report, replacing it and its trained models "
+        "(without it, or --resume, such a folder is refused)",
+    )
     shared.add_quiet_argument(p, help="no progress output")
 
 
@@ -189,6 +195,7 @@ def settings_from_args(args: argparse.Namespace) -> ReportSettings:
         workers=args.workers,
         progress=not args.quiet,
         resume=args.resume,
+        overwrite=args.overwrite,
         pretrained=args.pretrained or q.get("pretrained", False),
         train_images=pick("train_images", None),
         train_jobs=pick("train_jobs", 1),
