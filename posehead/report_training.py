@@ -39,7 +39,7 @@ def _checkpoint_record(path: str, source: str = "checkpoint") -> tuple[nn.Module
         "trained_on": ckpt.get("dataset", {}).get("names"),
         "final_loss": _last_loss(os.path.join(os.path.dirname(path), "train_log.jsonl")),
     }
-    return build_model_from_checkpoint(ckpt), record
+    return build_model_from_checkpoint(ckpt, path), record
 
 
 def _pretrained_model(spec: ModelSpec, objects) -> tuple[nn.Module, dict]:
@@ -188,7 +188,10 @@ def train_side_by_side(specs: Sequence[ModelSpec], s: ReportSettings, root: str,
             and prev_models.get(sp.key, {}).get("status") == "interrupted"
             and os.path.isfile(os.path.join(out, "last.pt"))
         )
-        jobs.append(TrainJob(sp.key, sp.preset, out, {**s.model_overrides, **sp.overrides}, resume))
+        # a report run again (--overwrite, or --resume of a model it cannot resume) trains that
+        # model afresh in its own folder, which the earlier report left a run in
+        overwrite = (s.overwrite or s.resume) and not resume
+        jobs.append(TrainJob(sp.key, sp.preset, out, {**s.model_overrides, **sp.overrides}, resume, overwrite))
     if s.progress:
         print(f"training {len(jobs)} model(s), {s.train_jobs} at a time", flush=True)
     return run_train_jobs(jobs, common, s.train_jobs, threads=s.threads, progress=s.progress)
