@@ -24,8 +24,11 @@ It is called with the family's validated inputs as keyword arguments (``fn(**inp
 Third-party packages add operators or implementations through the entry-point group
 ``attnops.operators``: each entry point is a ``register(registry)`` callable; it declares its
 functions with ``implementation(..., registry=registry)``. Plugins are
-loaded lazily, once, on the first lookup; one that fails is reported (``attnops list``, a
-warning and :attr:`Registry.plugin_errors`), never fatal. Nothing can replace a built-in.
+loaded once, before the first lookup of any kind (``get``, ``select``, ``implementation``,
+``list_*``; afterwards a boolean test), so ``impl="auto"``, a named implementation and
+``attnops list`` see the same implementations whatever is called first. One that fails is
+reported (``attnops list``, a warning and :attr:`Registry.plugin_errors`), never fatal.
+Nothing can replace a built-in.
 """
 
 from __future__ import annotations
@@ -267,10 +270,9 @@ class Registry:
     # ----------------------------------------------------------------- lookup
     def get(self, name: str) -> Operator:
         """The family called ``name``; unknown names raise :class:`UnknownOperatorError`."""
-        op = self._operators.get(name)
-        if op is None:
+        if not self._plugins_loaded:  # every lookup goes through here: plugins first
             self.load_plugins()
-            op = self._operators.get(name)
+        op = self._operators.get(name)
         if op is None:
             raise UnknownOperatorError(
                 f"unknown operator {name!r}; known operators: {', '.join(self.list_operators())}"
@@ -398,7 +400,8 @@ def operator_module(operator: str, registry: Registry | None = None) -> Callable
     """
 
     def attach(cls: type) -> type:
-        (_BUILTIN if registry is None else registry).get(operator).module = cls
+        # runs while attnops is imported: no lookup, which would load the plugins too early
+        (_BUILTIN if registry is None else registry)._operators[operator].module = cls
         return cls
 
     return attach
