@@ -13,13 +13,26 @@ import torch.nn.functional as F
 from ..registry import implementation
 from .inputs import SpatialShapes, shapes_as_list
 
-__all__ = ["ms_deform_attn_reference", "near_bilinear_kink"]
+__all__ = ["TOLERANCES", "ms_deform_attn_reference", "near_bilinear_kink"]
+
+
+#: (atol, rtol) against the float64 reference per value dtype. float16/bfloat16 are computed in
+#: that dtype (grid_sample and the weighted sum round every step), so the error is a few units
+#: in the last place of the output's magnitude (|out| up to ~4 for unit-variance values): about
+#: 1e-2 in float16 and 8e-2 in bfloat16 at the tests' 16x16 map, 8 heads of 32, 2 points.
+TOLERANCES = {
+    torch.float64: (1e-10, 1e-8),
+    torch.float32: (1e-5, 1e-4),
+    torch.float16: (2e-2, 2e-2),
+    torch.bfloat16: (1.2e-1, 5e-2),
+}
 
 
 @implementation(
     "deformable",
     "reference",
     priority={"cpu": 0, "cuda": 0},
+    tolerances=TOLERANCES,
     description="grid_sample per level (Deformable DETR's ms_deform_attn_core_pytorch); the ground truth",
 )
 def ms_deform_attn_reference(
@@ -49,11 +62,15 @@ def ms_deform_attn_reference(
     compute = torch.promote_types(torch.promote_types(value.dtype, sampling_locations.dtype), attention_weights.dtype)
 
     value_per_level = value.to(compute).split([h * w for h, w in shapes], dim=1)
-    grids = 2 * sampling_locations.to(compute) - 1  # grid_sample wants [-1, 1]
+    # grid_sample wants [-1, 1]; clamped into [-3, 3], still outside the map, so that a ±inf
+    # location samples zero padding (grid_sample would give NaN); NaN stays NaN
+    grids = (2 * sampling_locations.to(compute) - 1).clamp(-3, 3)
     samples = []
     for level, (h, w) in enumerate(shapes):
-        # (B, H*W, M, D) -> (B, H*W, M*D) -> (B, M*D, H*W) -> (B*M, D, H, W)
-        v = value_per_level[level].flatten(2).transpose(1, 2).reshape(B * M, D, h, w)
+        # (B, H*W, M, D) -> (B, H*W, M*D) -> (B, M*D, H*W) -> (B*M, D, H, W); contiguous:
+        # at B = 1 reshape returns a strided view, on which the CPU grid_sample reads garbage in
+        # float16/bfloat16 (PyTorch 2.13)
+        v = value_per_level[level].flatten(2).transpose(1, 2).reshape(B * M, D, h, w).contiguous()
         # (B, Q, M, P, 2) -> (B, M, Q, P, 2) -> (B*M, Q, P, 2)
         g = grids[:, :, :, level].transpose(1, 2).flatten(0, 1)
         # (B*M, D, Q, P)
