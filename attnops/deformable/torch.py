@@ -16,8 +16,8 @@ rows), and the backward is
 The value table is zero-padded by two pixels around every level and a sampling location is
 clamped into the padded grid, so every corner index is valid without bounds masks: a corner
 outside the image reads a zero row, as ``grid_sample``'s zero padding does, and a point
-entirely outside reads only zero rows, so its gradients are zero too. A NaN location gives
-NaN, as with ``grid_sample``.
+entirely outside (a ±inf location included) reads only zero rows, so its gradients are zero
+too. A NaN location gives NaN (the rule of :func:`~.functional.ms_deform_attn`).
 
 Nothing of size ``B*Q*M*L*P*4*D`` is ever held: the largest tensors are the
 ``B*Q*M*L*P*4`` corner indices and weights (kept for the backward only when it will run)
@@ -50,6 +50,7 @@ import torch.nn.functional as F
 
 from ..registry import implementation
 from .inputs import SpatialShapes, shapes_as_list, to_device_without_sync
+from .reference import ms_deform_attn_reference
 
 __all__ = ["ms_deform_attn_torch", "TOLERANCES"]
 
@@ -414,6 +415,10 @@ def ms_deform_attn_torch(
     Returns:
         ``(B, Q, M * D)`` in ``value``'s dtype.
     """
+    if value.numel() == 0 or sampling_locations.numel() == 0:
+        # B, M or D is 0, no queries or no points: nothing to sample. The reference's result
+        # (zeros or empty, with their zero gradients) costs nothing here; the padded table would.
+        return ms_deform_attn_reference(value, spatial_shapes, level_start_index, sampling_locations, attention_weights)
     shapes = shapes_as_list(spatial_shapes)
     inputs = (value, sampling_locations, attention_weights)
     if torch.is_grad_enabled() and any(t.requires_grad for t in inputs):
