@@ -175,6 +175,7 @@ def ms_deform_attn_backward_cpu(
     for lo in range(0, n, step):
         hi = min(n, lo + step)
         pix = loc[lo:hi] * size - 0.5  # (c, LP, 2) pixel coordinates, align_corners=False
+        pix = pix.clamp(min=-2.0).minimum(size + 1)  # ±inf: outside, finite weights; NaN stays
         corner0 = torch.floor(pix)
         frac = pix - corner0
         fx, fy = frac[..., 0], frac[..., 1]

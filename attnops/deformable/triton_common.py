@@ -15,8 +15,8 @@ Semantics are the reference's (``grid_sample``, bilinear, zero padding,
 ``align_corners=False``): pixel coordinates are ``x * W - 0.5`` and ``y * H - 0.5``; each
 of the four bilinear corners is read only where it lies inside its level (bounds tested in
 floating point, so huge coordinates can't overflow an index), so points outside [0, 1] read
-zeros and get zero gradients from the missing corners. A NaN or infinite location gives NaN,
-as in the reference.
+zeros and get zero gradients from the missing corners; a ±inf location is outside the map
+(zero), a NaN one gives NaN, as in the reference.
 
 Blocking. One program per (query block, head, batch): a 1-D grid of
 ``cdiv(Q, BLOCK_Q) * M * B`` programs (folded into axis 0 so no grid dimension limit applies).
@@ -108,7 +108,7 @@ def _chunk_samples(
     weights (compute dtype), the fractional position (fx, fy), the row in S of the top-left
     corner, one in-bounds mask per corner (y0x0, y0x1, y1x0, y1x1) and-ed with the sample
     mask, and the four bilinear weights. A corner outside its level is never read (its masked
-    load gives 0); its weight is left as is, so a NaN or infinite location gives NaN, as in
+    load gives 0); a ±inf location is outside every level (zero), a NaN one gives NaN, as in
     the reference.
     """
     p = p0 + tl.arange(0, BLOCK_P)
@@ -125,6 +125,10 @@ def _chunk_samples(
     hf = h.to(cdt)
     px = x * wf - 0.5  # align_corners=False: pixel centres at integer coordinates
     py = y * hf - 0.5
+    # ±inf is outside the map: clamped to a finite coordinate whose corners are all masked
+    # (weights finite, not inf - inf = NaN); NaN fails both tests and stays NaN
+    px = tl.where(px < -2.0, -2.0, tl.where(px > wf + 1.0, wf + 1.0, px))
+    py = tl.where(py < -2.0, -2.0, tl.where(py > hf + 1.0, hf + 1.0, py))
     x0f = tl.floor(px)
     y0f = tl.floor(py)
     fx = px - x0f
