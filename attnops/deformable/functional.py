@@ -6,7 +6,7 @@ what that object says, and runs it with the validated fields.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any, cast
 
 import torch
@@ -22,7 +22,7 @@ OPERATOR = "deformable"
 def ms_deform_attn(
     value: torch.Tensor,
     spatial_shapes: SpatialShapes,
-    level_start_index: torch.Tensor | None,
+    level_start_index: torch.Tensor | Sequence[int] | None,
     sampling_locations: torch.Tensor,
     attention_weights: torch.Tensor,
     impl: str = "auto",
@@ -33,10 +33,18 @@ def ms_deform_attn(
         value: ``(B, S, M, D)``: S tokens of all levels, M heads of D channels.
         spatial_shapes: ``(L, 2)`` integer tensor of (H, W) per level, or a list of
             (H, W) pairs (reads nothing back from the device).
-        level_start_index: ``(L,)`` integer tensor of each level's first token, or None
-            (computed from ``spatial_shapes``).
+        level_start_index: ``(L,)`` integer tensor (or list) of each level's first token,
+            or None (computed from ``spatial_shapes``). Every implementation derives the
+            offsets from ``spatial_shapes``; a given index is checked against them where that
+            reads nothing back from a device (a list, or a CPU tensor, with list or CPU-tensor
+            shapes). A CUDA tensor is not read back: only its shape, dtype and device are
+            checked, and its values are ignored.
         sampling_locations: ``(B, Q, M, L, P, 2)``, (x, y) in [0, 1] per query, head,
-            level and point; outside [0, 1] samples zero padding.
+            level and point. One rule in every implementation: outside [0, 1], ±inf included,
+            samples zero padding (a point entirely outside contributes zero and gets zero
+            gradients, as in Deformable DETR's CUDA kernel); a NaN location makes its
+            ``(b, q, head)`` output row NaN (a NaN upstream stays visible, as with
+            ``grid_sample``).
         attention_weights: ``(B, Q, M, L, P)``, usually softmax-normalised over (L, P).
         impl: ``"auto"`` (the fastest implementation that supports the inputs) or a name
             from ``attnops.list_implementations("deformable")``.
@@ -46,8 +54,9 @@ def ms_deform_attn(
         zero padding) weighted by ``attention_weights`` and summed over levels and points.
 
     Raises:
-        ValueError: inputs that don't fit together (the message names the argument), or an
-            implementation that cannot run them (the message lists why).
+        ValueError: inputs that don't fit together (the message names the argument; an
+            inconsistent ``level_start_index`` where it is checked), or an implementation
+            that cannot run them (the message lists why).
     """
     inputs = MSDeformInputs.validate(value, spatial_shapes, level_start_index, sampling_locations, attention_weights)
     # Inputs reads as a mapping (keys, values, [name]) without subclassing Mapping

@@ -16,9 +16,10 @@ implementation avoid reading a device tensor back to the host.
 Every check here reads metadata only, never tensor values on an accelerator: there is no
 ``.item()`` and no GPU→CPU sync. The one value check, ``sum(H * W) == S``, runs only where it
 is free: for a list, or for a CPU tensor. For ``spatial_shapes`` on CUDA it is skipped.
-``level_start_index`` values are never read: every implementation in this package derives
-the level offsets from ``spatial_shapes`` (as ``ms_deform_attn_core_pytorch`` does), so the
-index is only checked for shape, dtype and device.
+Every implementation in this package derives the level offsets from ``spatial_shapes`` (as
+``ms_deform_attn_core_pytorch`` does); a given ``level_start_index`` is checked for shape,
+dtype and device, and its values against the shapes where both are free to read (a list or
+a CPU tensor each). A CUDA ``level_start_index`` is not read back; its values are ignored.
 
 :meth:`MSDeformInputs.validate` runs the checks once per public call and keeps the
 normalised form (a tuple of int pairs or the tensor; a computed ``level_start_index``); the
@@ -136,10 +137,50 @@ def _starts_of_pairs(pairs: tuple[tuple[int, int], ...], device: torch.device) -
     return to_device_without_sync(torch.tensor(starts, dtype=torch.int64), device)
 
 
+def _check_level_start_index(
+    level_start_index: torch.Tensor | Sequence[int],
+    shapes: torch.Tensor | tuple[tuple[int, int], ...],
+    L: int,
+    device: torch.device,
+) -> None:
+    """Shape, dtype and device of ``level_start_index``; its values where that costs no sync."""
+    if isinstance(level_start_index, torch.Tensor):
+        check_ndim("level_start_index", level_start_index, 1, "(L,)")
+        _check_integer_tensor("level_start_index", level_start_index)
+        check_shape("level_start_index", level_start_index, (L,), "(L,) with L = len(spatial_shapes)")
+        if level_start_index.device != device:
+            raise ValueError(
+                f"level_start_index must be on value's device ({device}), got it on {level_start_index.device}"
+            )
+        if level_start_index.device.type != "cpu":
+            return  # reading a device tensor back would be a sync: its values are not checked
+        given = [int(v) for v in level_start_index.tolist()]
+    elif isinstance(level_start_index, Sequence) and all(type(v) is int for v in level_start_index):
+        given = list(level_start_index)
+        if len(given) != L:
+            raise ValueError(f"level_start_index must have L={L} entries (one per level), got {given}")
+    else:
+        raise ValueError(
+            f"level_start_index must be an (L,) integer tensor, a list of ints or None, got {level_start_index!r}"
+        )
+    if isinstance(shapes, torch.Tensor) and shapes.device.type != "cpu":
+        return
+    pairs = shapes.tolist() if isinstance(shapes, torch.Tensor) else shapes
+    expected, offset = [], 0
+    for h, w in pairs:
+        expected.append(offset)
+        offset += h * w
+    if given != expected:
+        raise ValueError(
+            f"level_start_index must be each level's first token, {expected} for spatial_shapes "
+            f"{[tuple(p) for p in pairs]}, got {given}; pass None to have it computed"
+        )
+
+
 def check_ms_deform_inputs(
     value: torch.Tensor,
     spatial_shapes: SpatialShapes,
-    level_start_index: torch.Tensor | None,
+    level_start_index: torch.Tensor | Sequence[int] | None,
     sampling_locations: torch.Tensor,
     attention_weights: torch.Tensor,
 ) -> torch.Tensor | tuple[tuple[int, int], ...]:
@@ -198,13 +239,7 @@ def check_ms_deform_inputs(
         )
 
     if level_start_index is not None:
-        check_ndim("level_start_index", level_start_index, 1, "(L,)")
-        _check_integer_tensor("level_start_index", level_start_index)
-        check_shape("level_start_index", level_start_index, (L,), "(L,) with L = len(spatial_shapes)")
-        if level_start_index.device != value.device:
-            raise ValueError(
-                f"level_start_index must be on value's device ({value.device}), got it on {level_start_index.device}"
-            )
+        _check_level_start_index(level_start_index, shapes, L, value.device)
 
     Q, P = sampling_locations.shape[1], sampling_locations.shape[4]
     check_shape(
@@ -242,13 +277,15 @@ class MSDeformInputs(Inputs):
         cls,
         value: torch.Tensor,
         spatial_shapes: SpatialShapes,
-        level_start_index: torch.Tensor | None,
+        level_start_index: torch.Tensor | Sequence[int] | None,
         sampling_locations: torch.Tensor,
         attention_weights: torch.Tensor,
     ) -> MSDeformInputs:
         """Check the arguments (``ValueError`` naming the argument, see
         :func:`check_ms_deform_inputs`) and normalise them, once."""
         shapes = check_ms_deform_inputs(value, spatial_shapes, level_start_index, sampling_locations, attention_weights)
+        if level_start_index is not None and not isinstance(level_start_index, torch.Tensor):
+            level_start_index = to_device_without_sync(torch.tensor(level_start_index, dtype=torch.int64), value.device)
         if level_start_index is None:
             if isinstance(shapes, torch.Tensor):
                 level_start_index = _starts_of_tensor(shapes, value.device)
