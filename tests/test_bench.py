@@ -195,3 +195,32 @@ def test_cuda_events_and_graphs():
     assert t.method == "cuda_events" and t.peak_memory_bytes >= 256 * 256 * 4
     g = timing.measure(lambda: x @ x, "cuda", warmup=2, min_runs=3, max_seconds=0.05, cuda_graph=True)
     assert g.method == "cuda_graph" and g.runs >= 3
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--batch", "-2"], "--batch must be a positive integer"),
+        (["--batch", "0"], "--batch must be a positive integer"),
+        (["--impl", "nope"], "unknown --impl 'nope'"),
+        (["--family", "global", "--impl", "torch"], "unknown --impl 'torch' for global"),
+        (["--dtype", "int8"], "unknown dtype 'int8'"),
+        (["--max-seconds", "0"], "--max-seconds must be positive"),
+        (["--json", "/missing/dir/x.json"], "does not exist"),
+        pytest.param(
+            ["--cuda-graph"],
+            "needs --device cuda",
+            marks=pytest.mark.skipif(torch.cuda.is_available(), reason="on a GPU --cuda-graph is valid"),
+        ),
+    ],
+)
+def test_bench_rejects_bad_arguments_before_running(capsys, monkeypatch, argv, message):
+    from attnops.bench import cli
+
+    def must_not_run(*args, **kwargs):
+        raise AssertionError("the benchmark ran before the arguments were checked")
+
+    monkeypatch.setattr(cli, "run_bench", must_not_run)
+    assert attnops_main(["bench", "--shape", "small", *argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("attnops bench: error: ") and message in err, err

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import os
 import sys
 
 import torch
@@ -56,6 +57,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--list-shapes", action="store_true", help="print the named shapes and exit")
 
 
+def _check_arguments(args: argparse.Namespace) -> None:
+    """Every argument that would otherwise fail late, or be silently ignored, checked before
+    anything runs: ``ValueError`` saying what was expected and what was given."""
+    if args.batch is not None and args.batch < 1:
+        raise ValueError(f"--batch must be a positive integer (or left out for the shape's batch), got {args.batch}")
+    if not args.max_seconds > 0:
+        raise ValueError(f"--max-seconds must be positive, got {args.max_seconds:g}")
+    if args.cuda_graph and args.device != "cuda":
+        raise ValueError(f"--cuda-graph times CUDA-graph replays and needs --device cuda, got --device {args.device}")
+    if args.impl:
+        families = args.family or registry.list_operators()
+        known = sorted({name for f in families for name in registry.list_implementations(f)})
+        unknown = [name for name in args.impl if name not in known]
+        if unknown:
+            raise ValueError(
+                f"unknown --impl {', '.join(map(repr, unknown))} for {', '.join(families)}; known: {', '.join(known)}"
+            )
+    if args.json:
+        folder = os.path.dirname(os.path.abspath(args.json))
+        if os.path.isdir(args.json):
+            raise ValueError(f"--json must be a file path, got the folder {args.json!r}")
+        if not os.path.isdir(folder):
+            raise ValueError(f"--json {args.json!r}: folder {folder!r} does not exist; create it first")
+        if not os.access(folder, os.W_OK) or (os.path.exists(args.json) and not os.access(args.json, os.W_OK)):
+            raise ValueError(f"--json {args.json!r} is not writable")
+
+
 def main(args: argparse.Namespace) -> int:
     if args.list_shapes:
         print(describe_shapes())
@@ -83,6 +111,7 @@ def main(args: argparse.Namespace) -> int:
         if args.family:
             for f in args.family:
                 registry.get(f)
+        _check_arguments(args)
     except (ValueError, KeyError) as e:
         print(f"attnops bench: error: {e}", file=sys.stderr)
         return 2

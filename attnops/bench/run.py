@@ -51,7 +51,7 @@ class BenchRow:
 
 def parse_dtype(name: str) -> torch.dtype:
     dt = getattr(torch, name, None)
-    if not isinstance(dt, torch.dtype):
+    if dt not in (torch.float32, torch.float16, torch.bfloat16, torch.float64):
         raise ValueError(f"unknown dtype {name!r}; use float32, float16, bfloat16 or float64")
     return dt
 
