@@ -13,39 +13,26 @@ import sys
 import textwrap
 
 import pytest
+from train_cases import tiny_config, tiny_dataset
 
 from posehead.checkpoint import load_checkpoint
 from posehead.cli import main as posehead_main
-from posehead.data import BOPDataset, BOPFormatError, SynthConfig, generate_dataset
+from posehead.data import BOPDataset, BOPFormatError
 from posehead.engine import train
 from posehead.recipe import EpochSampler, TrainConfig
 
+# the training tests' tiny model without dropout
 TINY_MODEL = dict(d_model=32, n_heads=2, ffn_dim=64, encoder_layers=1, decoder_layers=2, num_objects=6, stem_channels=8)
 TINY_SETS = [a for k, v in TINY_MODEL.items() for a in ("--set", f"{k}={json.dumps(v)}")]
 
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory) -> str:
-    cfg = SynthConfig(train_images=8, test_images=2, size=(48, 64), seed=5, objects_per_image=(2, 4))
-    return generate_dataset(tmp_path_factory.mktemp("run_folder") / "ds", cfg, workers=1, progress=False)
+    return tiny_dataset(tmp_path_factory.mktemp("run_folder"))
 
 
 def _config(data, out, **kw) -> TrainConfig:
-    base = dict(
-        out=str(out),
-        data=data,
-        preset="baseline",
-        model_overrides=dict(TINY_MODEL),
-        batch_size=2,
-        lr=1e-3,
-        warmup_steps=2,
-        progress=False,
-        eval_every=100,
-        log_every=1,
-        device="cpu",
-    )
-    base.update(kw)
-    return TrainConfig(**base)
+    return tiny_config(data, out, TINY_MODEL, **kw)
 
 
 def _train_args(data, out, *extra) -> list[str]:

@@ -12,40 +12,21 @@ import sys
 import pytest
 import torch
 import torch.multiprocessing as mp
+from train_cases import TINY_MODEL, tiny_config, tiny_dataset
 
 from posehead.checkpoint import CheckpointError, load_checkpoint
 from posehead.data import SynthConfig, generate_dataset
 from posehead.engine import train
 from posehead.recipe import EpochSampler, TrainConfig, learning_rate_factor
 
-# A model small enough for a few CPU steps a second; dropout on, to test the RNG restore.
-TINY_MODEL = dict(
-    d_model=32, n_heads=2, ffn_dim=64, encoder_layers=1, decoder_layers=2, num_objects=6, stem_channels=8, dropout=0.1
-)
-
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory) -> str:
-    cfg = SynthConfig(train_images=8, test_images=2, size=(48, 64), seed=5, objects_per_image=(2, 4))
-    return generate_dataset(tmp_path_factory.mktemp("train") / "ds", cfg, workers=1, progress=False)
+    return tiny_dataset(tmp_path_factory.mktemp("train"))
 
 
 def _config(data, out, **kw) -> TrainConfig:
-    base = dict(
-        out=str(out),
-        data=data,
-        preset="baseline",
-        model_overrides=dict(TINY_MODEL),
-        batch_size=2,
-        lr=1e-3,
-        warmup_steps=2,
-        progress=False,
-        eval_every=100,
-        log_every=1,
-        device="cpu",
-    )
-    base.update(kw)
-    return TrainConfig(**base)
+    return tiny_config(data, out, TINY_MODEL, **kw)
 
 
 def _assert_same_state(a: dict, b: dict) -> None:
