@@ -54,7 +54,7 @@ from .recipe import TrainConfig, open_datasets
 from .report_format import pct_text, write_report
 from .report_settings import ReportSettings, jsonable
 from .report_specs import ModelSpec, model_specs, plugin_implementations
-from .report_training import build_or_train, checkpoint_dir, export_weights, train_side_by_side
+from .report_training import build_or_train, export_weights, train_side_by_side, trained_side_by_side
 from .run_folder import refuse_earlier_run
 
 __all__ = ["REPORT_FORMAT", "ModelSpec", "model_specs", "plugin_implementations", "run_report"]
@@ -299,11 +299,8 @@ def run_report(s: ReportSettings) -> dict[str, Any]:
                     error = trained_elsewhere[spec.key]
                     if error:
                         raise RuntimeError(error)
-                    path = os.path.join(checkpoint_dir(s, spec.key), "last.pt")
-                    model, training, interrupted = build_or_train(
-                        dataclasses.replace(spec, checkpoint=path), s, root, prev, objects
-                    )
-                    training["budget"] = {"minutes": s.minutes_per_model, "max_steps": s.steps_per_model}
+                    model, training = trained_side_by_side(s, spec.key)
+                    interrupted = False
                 else:
                     model, training, interrupted = build_or_train(spec, s, root, prev, objects)
                 entry["training"] = training

@@ -8,6 +8,7 @@ preset as reference weights with its provenance.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -23,7 +24,7 @@ from .report_settings import ReportSettings
 from .report_specs import ModelSpec
 from .train_jobs import TrainJob, run_train_jobs
 
-__all__ = ["build_or_train", "checkpoint_dir", "export_weights", "train_side_by_side"]
+__all__ = ["build_or_train", "checkpoint_dir", "export_weights", "train_side_by_side", "trained_side_by_side"]
 
 
 def _checkpoint_record(path: str, source: str = "checkpoint") -> tuple[nn.Module, dict]:
@@ -75,16 +76,10 @@ def checkpoint_dir(s: ReportSettings, key: str) -> str:
     return out
 
 
-def build_or_train(spec: ModelSpec, s: ReportSettings, root: str, previous: dict | None, objects):
-    """(model on CPU, training record, interrupted?)."""
-    if spec.pretrained:
-        return (*_pretrained_model(spec, objects), False)
-    if spec.checkpoint:
-        trained_here = spec.checkpoint.startswith(os.path.join(s.out, "checkpoints", ""))
-        return (*_checkpoint_record(spec.checkpoint, "trained" if trained_here else "checkpoint"), False)
-    out = checkpoint_dir(s, spec.key)
-    config = TrainConfig(
-        out=out,
+def _train_config(spec: ModelSpec, s: ReportSettings, root: str) -> TrainConfig:
+    """The training run of one report row, in this process or as a ``posehead train`` job."""
+    return TrainConfig(
+        out=checkpoint_dir(s, spec.key),
         data=root,
         preset=spec.preset,
         model_overrides={**s.model_overrides, **spec.overrides},
@@ -102,6 +97,16 @@ def build_or_train(spec: ModelSpec, s: ReportSettings, root: str, previous: dict
         progress=s.progress,
         log_every=10,
     )
+
+
+def build_or_train(spec: ModelSpec, s: ReportSettings, root: str, previous: dict | None, objects):
+    """(model on CPU, training record, interrupted?)."""
+    if spec.pretrained:
+        return (*_pretrained_model(spec, objects), False)
+    if spec.checkpoint:
+        return (*_checkpoint_record(spec.checkpoint), False)
+    config = _train_config(spec, s, root)
+    out = config.out
     resume = None
     ckpt_path = os.path.join(out, "last.pt")
     if s.resume and previous is not None and previous.get("status") == "interrupted" and os.path.isfile(ckpt_path):
@@ -124,6 +129,13 @@ def build_or_train(spec: ModelSpec, s: ReportSettings, root: str, previous: dict
         "final_loss_terms": {k: v for k, v in last.items() if k.startswith("loss")},
     }
     return result.model.cpu(), record, result.interrupted
+
+
+def trained_side_by_side(s: ReportSettings, key: str) -> tuple[nn.Module, dict]:
+    """(model on CPU, training record) of a row :func:`train_side_by_side` trained."""
+    model, record = _checkpoint_record(os.path.join(checkpoint_dir(s, key), "last.pt"), source="trained")
+    record["budget"] = {"minutes": s.minutes_per_model, "max_steps": s.steps_per_model}
+    return model, record
 
 
 def _last_loss(log_path: str) -> float | None:
@@ -153,36 +165,10 @@ def train_side_by_side(specs: Sequence[ModelSpec], s: ReportSettings, root: str,
     ]
     if not todo:
         return {}
-    common = [
-        "--data",
-        root,
-        "--train-split",
-        s.train_split,
-        "--test-split",
-        "",
-        "--batch-size",
-        str(s.batch_size),
-        "--lr",
-        str(s.lr),
-        "--warmup-steps",
-        str(s.warmup_steps),
-        "--device",
-        s.device,
-        "--seed",
-        str(s.seed),
-        "--workers",
-        str(s.workers),
-        "--quiet",
-    ]
-    if s.minutes_per_model:
-        common += ["--minutes", str(s.minutes_per_model)]
-    if s.steps_per_model:
-        common += ["--max-steps", str(s.steps_per_model)]
-    if s.image_size:
-        common += ["--image-size", f"{s.image_size[0]}x{s.image_size[1]}"]
     jobs = []
     for sp in todo:
-        out = checkpoint_dir(s, sp.key)
+        config = dataclasses.replace(_train_config(sp, s, root), progress=False)  # each job logs to its train.out
+        out = config.out
         resume = (
             s.resume
             and prev_models.get(sp.key, {}).get("status") == "interrupted"
@@ -191,10 +177,10 @@ def train_side_by_side(specs: Sequence[ModelSpec], s: ReportSettings, root: str,
         # a report run again (--overwrite, or --resume of a model it cannot resume) trains that
         # model afresh in its own folder, which the earlier report left a run in
         overwrite = (s.overwrite or s.resume) and not resume
-        jobs.append(TrainJob(sp.key, sp.preset, out, {**s.model_overrides, **sp.overrides}, resume, overwrite))
+        jobs.append(TrainJob(sp.key, config, resume, overwrite))
     if s.progress:
         print(f"training {len(jobs)} model(s), {s.train_jobs} at a time", flush=True)
-    return run_train_jobs(jobs, common, s.train_jobs, threads=s.threads, progress=s.progress)
+    return run_train_jobs(jobs, s.train_jobs, threads=s.threads, progress=s.progress)
 
 
 def export_weights(model: nn.Module, spec: ModelSpec, entry: dict, report: dict, s: ReportSettings) -> dict:

@@ -18,38 +18,54 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import IO
 
+from .recipe import TrainConfig
+
 __all__ = ["TrainJob", "run_train_jobs", "train_command"]
 
 
 @dataclass(frozen=True)
 class TrainJob:
-    """One model to train: ``posehead train --preset PRESET --out OUT`` plus ``args``; ``resume``
-    continues ``OUT/last.pt``, ``overwrite`` replaces a run in ``OUT`` (``posehead train`` refuses
-    a folder holding one otherwise)."""
+    """One model to train: ``posehead train`` run with ``config``; ``resume`` continues
+    ``config.out/last.pt``, ``overwrite`` replaces a run in ``config.out`` (``posehead train``
+    refuses a folder holding one otherwise)."""
 
     key: str
-    preset: str
-    out: str
-    overrides: dict
+    config: TrainConfig
     resume: bool = False
     overwrite: bool = False
 
 
-def train_command(job: TrainJob, common: Sequence[str]) -> list[str]:
-    """The ``python -m posehead train`` command line of ``job``; ``common`` holds the flags every
-    job shares (data, budget, batch, lr, device, ...)."""
-    cmd = [sys.executable, "-m", "posehead", "train", "--preset", job.preset, "--out", job.out, *common]
-    for key, value in job.overrides.items():
+#: ``TrainConfig`` field → its ``posehead train`` flag, for the fields a job passes on.
+_FLAGS = {
+    "data": "--data", "preset": "--preset", "out": "--out", "train_split": "--train-split",
+    "test_split": "--test-split", "minutes": "--minutes", "max_steps": "--max-steps", "batch_size": "--batch-size",
+    "lr": "--lr", "warmup_steps": "--warmup-steps", "device": "--device", "seed": "--seed", "workers": "--workers",
+}  # fmt: skip
+
+
+def train_command(job: TrainJob) -> list[str]:
+    """The ``python -m posehead train`` command line that trains ``job.config``."""
+    c = job.config
+    cmd = [sys.executable, "-m", "posehead", "train"]
+    for field, flag in _FLAGS.items():
+        value = getattr(c, field)
+        if value is not None:
+            cmd += [flag, str(value)]
+    if c.image_size:
+        cmd += ["--image-size", f"{c.image_size[0]}x{c.image_size[1]}"]
+    for key, value in c.model_overrides.items():
         cmd += ["--set", f"{key}={json.dumps(value)}"]
+    if not c.progress:
+        cmd += ["--quiet"]
     if job.resume:
-        cmd += ["--resume", os.path.join(job.out, "last.pt")]
+        cmd += ["--resume", os.path.join(c.out, "last.pt")]
     elif job.overwrite:
         cmd += ["--overwrite"]
     return cmd
 
 
 def run_train_jobs(
-    jobs: Sequence[TrainJob], common: Sequence[str], parallel: int, threads: int | None = None, progress: bool = True
+    jobs: Sequence[TrainJob], parallel: int, threads: int | None = None, progress: bool = True
 ) -> dict[str, str | None]:
     """Run ``jobs``, at most ``parallel`` at a time; returns key → error text (None = finished).
 
@@ -70,11 +86,11 @@ def run_train_jobs(
         while pending or running:
             while pending and len(running) < parallel:
                 job = pending.pop(0)
-                os.makedirs(job.out, exist_ok=True)
-                log: IO[str] = open(os.path.join(job.out, "train.out"), "w")
+                os.makedirs(job.config.out, exist_ok=True)
+                log: IO[str] = open(os.path.join(job.config.out, "train.out"), "w")
                 running[job.key] = (
                     job,
-                    subprocess.Popen(train_command(job, common), stdout=log, stderr=subprocess.STDOUT, env=env),
+                    subprocess.Popen(train_command(job), stdout=log, stderr=subprocess.STDOUT, env=env),
                     log,
                     time.perf_counter(),
                 )
@@ -105,7 +121,7 @@ def run_train_jobs(
 
 def _failure(job: TrainJob, code: int) -> str:
     try:
-        with open(os.path.join(job.out, "train.out")) as f:
+        with open(os.path.join(job.config.out, "train.out")) as f:
             tail = [line.strip() for line in f.read().splitlines() if line.strip()][-3:]
     except OSError:
         tail = []
