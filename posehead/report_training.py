@@ -18,7 +18,7 @@ from torch import nn
 
 from .checkpoint import build_model_from_checkpoint, load_checkpoint
 from .engine import train
-from .models import build_model, save_pretrained
+from .models import build_model, check_classes, save_pretrained, weights_path
 from .recipe import TrainConfig
 from .report_settings import ReportSettings
 from .report_specs import ModelSpec
@@ -46,15 +46,10 @@ def _checkpoint_record(path: str, source: str = "checkpoint") -> tuple[nn.Module
 def _pretrained_model(spec: ModelSpec, objects) -> tuple[nn.Module, dict]:
     model = build_model(spec.preset, pretrained=True, **spec.overrides)
     prov = model.pretrained
-    if list(prov.get("dataset", {}).get("classes", [])) != list(objects.names):
-        raise ValueError(
-            f"the {spec.preset} reference weights were trained on the classes "
-            f"{prov.get('dataset', {}).get('classes')}, this dataset has {list(objects.names)}; "
-            "evaluate them on the embedded synthetic benchmark, or train (--train)"
-        )
+    check_classes(prov, objects.names, "the report's dataset")
     record = {
         "source": "pretrained",
-        "weights": f"posehead/weights/{spec.preset}.pt",
+        "weights": weights_path(spec.preset),
         "steps": prov["training"]["steps"],
         "epochs": prov["training"].get("epochs"),
         "minutes": prov["training"]["minutes"],

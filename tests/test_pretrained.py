@@ -173,3 +173,10 @@ def test_side_by_side_training_export_and_pretrained_rows(tiny_data, tmp_path, m
         == 2
     )
     assert posehead_main(["report", "--out", str(tmp_path / "y"), "--train", *common]) == 2
+
+
+def test_weights_of_other_classes_are_a_clear_error():
+    record = {"preset": "model_b", "dataset": {"classes": ["mug", "can"]}}
+    pretrained_mod.check_classes(record, ["mug", "can"], "here")  # same classes, same order: fine
+    with pytest.raises(ValueError, match=r"trained on the classes \['mug', 'can'\], but here has \['can', 'mug'\]"):
+        pretrained_mod.check_classes(record, ["can", "mug"], "here")

@@ -15,7 +15,7 @@ from torch import nn
 from ..checkpoint import CheckpointError, build_model_from_checkpoint, load_checkpoint
 from ..data import BOPDataset, BOPFormatError, ensure_default_dataset
 from ..evaluation import MeanPoseBaseline, evaluate_model, write_evaluation
-from ..models import build_model, list_presets
+from ..models import build_model, check_classes, list_presets, weights_path
 from ..recipe import TrainConfig, open_datasets
 from ..run_folder import refuse_earlier_run
 from . import args as shared
@@ -102,15 +102,11 @@ def run(args: argparse.Namespace) -> int:
         if args.pretrained:
             model = build_model(args.pretrained, pretrained=True)
             prov = model.pretrained
-            if dataset.objects.names != list(prov["dataset"]["classes"]):
-                raise ValueError(
-                    f"the {args.pretrained} reference weights were trained on objects "
-                    f"{prov['dataset']['classes']}, but {data} has {dataset.objects.names}"
-                )
+            check_classes(prov, dataset.objects.names, data)
             extra = {
                 "title": f"{args.pretrained} reference weights on {args.split}",
                 "preset": args.pretrained,
-                "weights": f"posehead/weights/{args.pretrained}.pt",
+                "weights": weights_path(args.pretrained),
                 "train_step": prov["training"]["steps"],
                 "train_minutes": prov["training"]["minutes"],
             }

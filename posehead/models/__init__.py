@@ -14,7 +14,14 @@ from .encoders import build_encoder, list_encoders, register_encoder
 from .heads import PoseHeads, PoseHeadSet, decode_predictions
 from .model import PoseHeadModel, build_from_config, build_model
 from .presets import BENCHMARK, FAMILY_PRESET, PRESET_ORDER, PRESETS, get_config, list_presets
-from .pretrained import list_pretrained, load_pretrained, pretrained_provenance, save_pretrained
+from .pretrained import (
+    check_classes,
+    list_pretrained,
+    load_pretrained,
+    pretrained_provenance,
+    save_pretrained,
+    weights_path,
+)
 
 __all__ = [
     "BENCHMARK",
@@ -34,6 +41,7 @@ __all__ = [
     "build_encoder",
     "build_from_config",
     "build_model",
+    "check_classes",
     "decode_predictions",
     "get_config",
     "list_encoders",
@@ -42,5 +50,6 @@ __all__ = [
     "load_pretrained",
     "pretrained_provenance",
     "save_pretrained",
+    "weights_path",
     "register_encoder",
 ]

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+from collections.abc import Sequence
 from typing import Any, cast
 
 import torch
@@ -24,10 +25,12 @@ __all__ = [
     "ARCHITECTURE_FREE",
     "WEIGHTS_DIR",
     "WEIGHTS_FORMAT",
+    "check_classes",
     "list_pretrained",
     "load_pretrained",
     "pretrained_provenance",
     "save_pretrained",
+    "weights_path",
 ]
 
 #: Where the reference weights ship: the ``posehead/weights`` package folder.
@@ -41,6 +44,22 @@ ARCHITECTURE_FREE = ("impl",)
 def _paths(preset: str, weights_dir: str | None = None) -> tuple[str, str]:
     root = weights_dir or WEIGHTS_DIR
     return os.path.join(root, f"{preset}.pt"), os.path.join(root, f"{preset}.json")
+
+
+def weights_path(preset: str, weights_dir: str | None = None) -> str:
+    """The ``.pt`` file that holds (or would hold) ``preset``'s reference weights."""
+    return _paths(preset, weights_dir)[0]
+
+
+def check_classes(record: dict[str, Any], names: Sequence[str], where: str) -> None:
+    """Raise ``ValueError`` unless the weights of provenance ``record`` were trained on the object
+    classes ``names`` (of the dataset ``where``), in that order: class ``i`` means the same object."""
+    trained = list(record.get("dataset", {}).get("classes", []))
+    if trained != list(names):
+        raise ValueError(
+            f"the {record.get('preset')} reference weights were trained on the classes {trained}, but {where} has "
+            f"{list(names)}; evaluate them on the embedded synthetic benchmark (the default data), or train a model"
+        )
 
 
 def list_pretrained(weights_dir: str | None = None) -> list[str]:
@@ -101,7 +120,7 @@ def load_pretrained(model: nn.Module, preset: str, weights_dir: str | None = Non
             f"the {preset} reference weights were trained at another configuration ({text}); "
             f"build the model with posehead.build_model({preset!r}, pretrained=True)"
         )
-    state = torch.load(_paths(preset, weights_dir)[0], map_location="cpu", weights_only=True)
+    state = torch.load(weights_path(preset, weights_dir), map_location="cpu", weights_only=True)
     reference = model.state_dict()
     state = {k: v.to(reference[k].dtype) if k in reference else v for k, v in state.items()}
     try:
