@@ -13,7 +13,7 @@ import sys
 import textwrap
 
 import pytest
-from train_cases import tiny_config, tiny_dataset
+from train_cases import tiny_config, tiny_dataset, train_args
 
 from posehead.checkpoint import load_checkpoint
 from posehead.cli import main as posehead_main
@@ -23,7 +23,6 @@ from posehead.recipe import EpochSampler, TrainConfig
 
 # the training tests' tiny model without dropout
 TINY_MODEL = dict(d_model=32, n_heads=2, ffn_dim=64, encoder_layers=1, decoder_layers=2, num_objects=6, stem_channels=8)
-TINY_SETS = [a for k, v in TINY_MODEL.items() for a in ("--set", f"{k}={json.dumps(v)}")]
 
 
 @pytest.fixture(scope="module")
@@ -36,10 +35,7 @@ def _config(data, out, **kw) -> TrainConfig:
 
 
 def _train_args(data, out, *extra) -> list[str]:
-    return ["train", "--data", data, "--preset", "baseline", "--out", str(out), "--batch-size", "2", "--quiet"] + [
-        *TINY_SETS,
-        *extra,
-    ]
+    return train_args(data, out, TINY_MODEL, *extra)
 
 
 def _logged_steps(out) -> list[int]:

@@ -12,7 +12,7 @@ import sys
 import pytest
 import torch
 import torch.multiprocessing as mp
-from train_cases import TINY_MODEL, tiny_config, tiny_dataset
+from train_cases import TINY_MODEL, tiny_config, tiny_dataset, train_args
 
 from posehead.checkpoint import CheckpointError, load_checkpoint
 from posehead.data import SynthConfig, generate_dataset
@@ -205,27 +205,7 @@ def test_one_process_under_torchrun_uses_the_process_group(data, tmp_path):
         MASTER_PORT=str(_free_port()),
         PYTHONPATH=os.getcwd(),
     )
-    sets = sum((["--set", f"{k}={json.dumps(v)}"] for k, v in TINY_MODEL.items()), [])
-    cmd = [
-        sys.executable,
-        "-m",
-        "posehead",
-        "train",
-        "--data",
-        data,
-        "--preset",
-        "baseline",
-        "--out",
-        str(out),
-        "--max-steps",
-        "2",
-        "--batch-size",
-        "2",
-        "--device",
-        "cpu",
-        "--quiet",
-        *sets,
-    ]
+    cmd = [sys.executable, "-m", "posehead", *train_args(data, out, TINY_MODEL, "--max-steps", "2", "--device", "cpu")]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "distributed: gloo backend, 1 process(es)" in proc.stderr
@@ -240,25 +220,7 @@ def test_one_process_under_torchrun_uses_the_process_group(data, tmp_path):
 
 def test_cli_train_then_resume_with_a_longer_budget(data, tmp_path):
     out = tmp_path / "cli"
-    sets = sum((["--set", f"{k}={json.dumps(v)}"] for k, v in TINY_MODEL.items()), [])
-    cmd = [
-        sys.executable,
-        "-m",
-        "posehead",
-        "train",
-        "--data",
-        data,
-        "--preset",
-        "baseline",
-        "--out",
-        str(out),
-        "--max-steps",
-        "2",
-        "--batch-size",
-        "2",
-        "--quiet",
-        *sets,
-    ]
+    cmd = [sys.executable, "-m", "posehead", *train_args(data, out, TINY_MODEL, "--max-steps", "2")]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120)
     assert done.returncode == 0, done.stderr

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 from posehead.data import SynthConfig, generate_dataset
 from posehead.recipe import TrainConfig
 
@@ -34,3 +36,10 @@ def tiny_config(data, out, model=TINY_MODEL, **kw) -> TrainConfig:
     )
     base.update(kw)
     return TrainConfig(**base)
+
+
+def train_args(data, out, model=TINY_MODEL, *extra: str) -> list[str]:
+    """``posehead train`` arguments of a quiet baseline run at ``model`` size, batch 2, plus ``extra``."""
+    sets = [a for k, v in model.items() for a in ("--set", f"{k}={json.dumps(v)}")]
+    return ["train", "--data", str(data), "--preset", "baseline", "--out", str(out), "--batch-size", "2", "--quiet",
+            *sets, *extra]  # fmt: skip
