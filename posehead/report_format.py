@@ -46,6 +46,11 @@ def pct_text(v: float | None) -> str:
     return "-" if v is None or not math.isfinite(v) else f"{100 * v:.1f}"
 
 
+def _add_s_pair(acc: dict | None) -> str:
+    """``"AUC ADD-S / AUC ADD(-S)"`` of an accuracy record, or ``"-"``."""
+    return f"{pct_text(acc['auc_add_s'])} / {pct_text(acc['auc_add_or_add_s'])}" if acc else "-"
+
+
 def _flops_text(v: float | None) -> str:
     if v is None:
         return "-"
@@ -161,7 +166,7 @@ def format_markdown(report: dict) -> str:
             f"| {m['key']} | {m['attention']} | {pct_text(acc['auc_add_s'])}{mark} | "
             f"{pct_text(acc['auc_add_or_add_s'])} | {pct_text(acc.get('accuracy_add_or_add_s_01d'))} | "
             f"{'-' if ratio is None else f'{ratio:.1f}×'} | "
-            f"{pct_text(holdout['auc_add_s']) + ' / ' + pct_text(holdout['auc_add_or_add_s']) if holdout else '-'} | "
+            f"{_add_s_pair(holdout)} | "
             f"{_params_text(m['params'])} | {_flops_text(m['flops']['total'])} | {fps_text} |"
         )
     if report.get("floor"):
@@ -170,7 +175,7 @@ def format_markdown(report: dict) -> str:
         lines.append(
             f"| *mean training pose* | *none (the floor a model must clear)* | {pct_text(fl['auc_add_s'])} | "
             f"{pct_text(fl['auc_add_or_add_s'])} | {pct_text(fl.get('accuracy_add_or_add_s_01d'))} | 1.0× | "
-            f"{pct_text(ho['auc_add_s']) + ' / ' + pct_text(ho['auc_add_or_add_s']) if ho else '-'} | - | - | - |"
+            f"{_add_s_pair(ho)} | - | - | - |"
         )
     lines += ["", "× floor: AUC of ADD-S over the mean-pose floor's. " + holdout_note, ""]
     lines += ranking_lines(done, report.get("floor"), fps_dev)
