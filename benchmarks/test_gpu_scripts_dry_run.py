@@ -31,3 +31,10 @@ def test_gpu_deformable_dry_run_checks_every_variant():
     assert found, out[-2000:]
     assert found.group(1) == found.group(2) and int(found.group(2)) >= 20
     assert "FAILED" not in out
+
+
+def test_gpu_models_dry_run_measures_every_preset():
+    out = dry_run("benchmarks.gpu_models")
+    rows = re.findall(r"^\| tiny \| (\w+) \| eager \| ([\d.]+) \| ([\d.]+) \|$", out, re.M)
+    assert sorted(r[0] for r in rows) == ["baseline", "model_a", "model_b", "model_c"], out[-2000:]
+    assert all(float(r[1]) > 0 and float(r[2]) > 0 for r in rows)
