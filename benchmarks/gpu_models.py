@@ -39,10 +39,10 @@ PRESETS = ("baseline", "model_a", "model_b", "model_c")
 def _configs(dry_run: bool) -> list[tuple[str, str, dict]]:
     """(configuration name, preset, build_model overrides)."""
     if dry_run:
-        tiny = dict(d_model=32, n_heads=2, ffn_dim=32, encoder_layers=1, decoder_layers=1, num_objects=4)
+        tiny: dict = dict(d_model=32, n_heads=2, ffn_dim=32, encoder_layers=1, decoder_layers=1, num_objects=4)
         tiny["image_size"] = (64, 96)
         return [("tiny", p, dict(tiny)) for p in PRESETS]
-    paper = [("paper", p, {}) for p in PRESETS]
+    paper: list[tuple[str, str, dict]] = [("paper", p, {}) for p in PRESETS]
     paper.insert(3, ("paper P16", "model_b", {"n_points": 16}))
     bench = [("benchmark", p, dict(BENCHMARK)) for p in PRESETS]
     return paper + bench
