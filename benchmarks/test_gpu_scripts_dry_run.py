@@ -38,3 +38,10 @@ def test_gpu_models_dry_run_measures_every_preset():
     rows = re.findall(r"^\| tiny \| (\w+) \| eager \| ([\d.]+) \| ([\d.]+) \|$", out, re.M)
     assert sorted(r[0] for r in rows) == ["baseline", "model_a", "model_b", "model_c"], out[-2000:]
     assert all(float(r[1]) > 0 and float(r[2]) > 0 for r in rows)
+
+
+def test_gpu_deformable_host_dry_run_times_every_variant():
+    out = dry_run("benchmarks.gpu_deformable_host")
+    rows = re.findall(r"^\| (ycbv-\w+ b8 \w+) \| ([\w ]+) \| [\d.]+ \| [\d.]+ \| [\d.]+ \| [\d.]+ \|$", out, re.M)
+    assert len(rows) == 8, out[-2000:]
+    assert "FAILED" not in out and "attnops::ms_deform_attn_backward" in out

@@ -1,0 +1,183 @@
+"""Host time of deformable attention at the decoder shape: where a small call's time goes.
+
+Run on the GPU machine, from the repository root: ``python -m benchmarks.gpu_deformable_host``
+(under a minute). At ``ycbv-dec b8 Q60`` (60 queries, the four YCB-V levels, 8 heads x 32, 4
+points; fp32 unless ``BENCH_DTYPE``) and, for contrast, ``ycbv-enc b8 P4``:
+
+1. **wall per call**: 500 back-to-back calls, one synchronisation at the end, divided by 500
+   — what a decoder layer loop pays — for the forward and for forward + ``autograd.grad``;
+2. **kernel time**: CUDA-event median of the same call (``triton.testing.do_bench``), so wall
+   minus kernel is the host's share where the host is the bound;
+3. **profile**: ``torch.profiler`` self CPU time of the top entries over 100 forward+backward
+   calls of the public call, per call;
+4. **CUDA graph**: forward + backward captured once with ``torch.cuda.graph`` and replayed on
+   new inputs copied into the captured buffers; the replay must equal an eager call.
+
+Variants: the public call ``attnops.ms_deform_attn(impl="triton")`` with spatial shapes as a
+list and as a device tensor, the ``attnops::ms_deform_attn`` op called directly, and the
+``reference`` (``grid_sample``) as PyTorch's own anchor. ``BENCH_DRY_RUN=1`` runs tiny shapes
+on the CPU under the Triton interpreter (numbers meaningless, code paths not). The markdown
+table comes last; ``$OUT/gpu_deformable_host.json`` gets every figure when ``OUT`` is set.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+# first: in a dry run it sets TRITON_INTERPRET before Triton is imported
+from .gpu_deformable_harness import DEVICE, DRY_RUN, SHAPES, device_name, do_bench, guarded, log, make_inputs
+
+# isort: split
+import torch
+
+from attnops import ms_deform_attn
+from attnops.deformable import shapes_as_tensor
+
+CALLS = 3 if DRY_RUN else 500
+DTYPE = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}[os.environ.get("BENCH_DTYPE", "fp32")]
+RESULTS: dict = {"device": None, "rows": [], "profile": {}, "graph": {}}
+
+
+def sync() -> None:
+    if DEVICE == "cuda":
+        torch.cuda.synchronize()
+
+
+def variants(levels):
+    """name → f(value, loc, attn) -> out, for the public call and the op."""
+    shapes_t = shapes_as_tensor(levels, torch.device(DEVICE))
+    cpu_kernel = "triton"  # CPU tensors (dry run) run the kernels under the interpreter
+    return {
+        "attnops list shapes": lambda v, loc, a: ms_deform_attn(v, levels, None, loc, a, impl="triton"),
+        "attnops tensor shapes": lambda v, loc, a: ms_deform_attn(v, shapes_t, None, loc, a, impl="triton"),
+        "op direct": lambda v, loc, a: torch.ops.attnops.ms_deform_attn(v, shapes_t, loc, a, cpu_kernel, True),
+        "reference": lambda v, loc, a: ms_deform_attn(v, levels, None, loc, a, impl="reference"),
+    }
+
+
+def wall_us(fn, calls: int = CALLS) -> float:
+    fn()
+    fn()
+    sync()
+    start = time.perf_counter()
+    for _ in range(calls):
+        fn()
+    sync()
+    return (time.perf_counter() - start) / calls * 1e6
+
+
+def measure_shape(name: str) -> None:
+    levels, B, Q, M, D, P, kind = SHAPES[name]
+    value, loc, attn = make_inputs(levels, B, Q, M, D, P, kind, DTYPE)
+    value, loc, attn = (t.requires_grad_() for t in (value, loc, attn))
+    grad = torch.randn(value.shape[0], loc.shape[1], M * D, device=DEVICE, dtype=DTYPE)
+    for vname, f in variants(levels).items():
+
+        def fwd(f=f):
+            with torch.no_grad():
+                return f(value, loc, attn)
+
+        def fwd_bwd(f=f):
+            return torch.autograd.grad(f(value, loc, attn), (value, loc, attn), grad)
+
+        calls = CALLS if vname != "reference" or DEVICE == "cuda" else 3
+        row = dict(
+            shape=name,
+            variant=vname,
+            fwd_wall_us=wall_us(fwd, calls),
+            fb_wall_us=wall_us(fwd_bwd, calls),
+            fwd_kernel_us=1e3 * do_bench(fwd),
+            fb_kernel_us=1e3 * do_bench(fwd_bwd),
+        )
+        RESULTS["rows"].append(row)
+        log(
+            f"{name} {vname}: fwd {row['fwd_wall_us']:.0f} us wall / {row['fwd_kernel_us']:.0f} us events, "
+            f"fwd+bwd {row['fb_wall_us']:.0f} / {row['fb_kernel_us']:.0f}"
+        )
+
+
+def profile_decoder() -> None:
+    levels, B, Q, M, D, P, kind = SHAPES["ycbv-dec b8 Q60"]
+    value, loc, attn = (t.requires_grad_() for t in make_inputs(levels, B, Q, M, D, P, kind, DTYPE))
+    grad = torch.randn(B, loc.shape[1], M * D, device=DEVICE, dtype=DTYPE)
+
+    def step():
+        out = ms_deform_attn(value, levels, None, loc, attn, impl="triton")
+        return torch.autograd.grad(out, (value, loc, attn), grad)
+
+    for _ in range(5):
+        step()
+    sync()
+    n = 10 if DRY_RUN else 100
+    acts = [torch.profiler.ProfilerActivity.CPU] + ([torch.profiler.ProfilerActivity.CUDA] if DEVICE == "cuda" else [])
+    with torch.profiler.profile(activities=acts) as prof:
+        for _ in range(n):
+            step()
+        sync()
+    events = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)[:12]
+    RESULTS["profile"] = {e.key: round(e.self_cpu_time_total / n, 1) for e in events}
+    log("profile, self CPU us per forward+backward call:")
+    for key, us in RESULTS["profile"].items():
+        log(f"  {us:8.1f}  {key}")
+
+
+def cuda_graph() -> None:
+    """Capture forward + backward once; replay on new inputs; compare with eager."""
+    if DEVICE != "cuda":
+        RESULTS["graph"] = {"skipped": "no CUDA device"}
+        log("cuda graph: skipped (no CUDA device)")
+        return
+    levels, B, Q, M, D, P, kind = SHAPES["ycbv-dec b8 Q60"]
+    value, loc, attn = (t.requires_grad_() for t in make_inputs(levels, B, Q, M, D, P, kind, DTYPE))
+    grad = torch.randn(B, loc.shape[1], M * D, device=DEVICE, dtype=DTYPE)
+
+    def step():
+        out = ms_deform_attn(value, levels, None, loc, attn, impl="triton")
+        return (out, *torch.autograd.grad(out, (value, loc, attn), grad))
+
+    side = torch.cuda.Stream()
+    side.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(side):
+        for _ in range(3):
+            step()
+    torch.cuda.current_stream().wait_stream(side)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        captured = step()
+    new = make_inputs(levels, B, Q, M, D, P, kind, DTYPE, seed=1)
+    with torch.no_grad():
+        for t, n in zip((value, loc, attn), new):
+            t.copy_(n)
+    graph.replay()
+    eager = step()
+    err = max(((c - e).abs().max() / e.abs().max().clamp_min(1e-30)).item() for c, e in zip(captured, eager))
+    replay_us = wall_us(graph.replay)
+    RESULTS["graph"] = {"max_rel_err": err, "replay_wall_us": replay_us}
+    log(f"cuda graph: forward+backward replay {replay_us:.1f} us per call, max rel err vs eager {err:.2e}")
+
+
+def main() -> int:
+    RESULTS["device"] = device_name()
+    log(f"deformable host time · {RESULTS['device']} · torch {torch.__version__} · {DTYPE}")
+    for name in ("ycbv-dec b8 Q60", "ycbv-enc b8 P4"):
+        guarded(f"timing {name}", measure_shape, name)
+    guarded("profile", profile_decoder)
+    guarded("cuda graph", cuda_graph)
+    if os.environ.get("OUT"):
+        with open(os.path.join(os.environ["OUT"], "gpu_deformable_host.json"), "w") as f:
+            json.dump(RESULTS, f, indent=1)
+    print("\n| shape | variant | fwd wall µs | fwd events µs | fwd+bwd wall µs | fwd+bwd events µs |")
+    print("|---|---|---:|---:|---:|---:|")
+    for r in RESULTS["rows"]:
+        print(
+            f"| {r['shape']} | {r['variant']} | {r['fwd_wall_us']:.1f} | {r['fwd_kernel_us']:.1f} | "
+            f"{r['fb_wall_us']:.1f} | {r['fb_kernel_us']:.1f} |"
+        )
+    ok = len(RESULTS["rows"]) == 8 and "max_rel_err" in RESULTS["graph"] or DEVICE != "cuda"
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
