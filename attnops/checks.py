@@ -26,6 +26,7 @@ __all__ = [
     "check_same_device",
     "check_shape",
     "check_positive_int",
+    "is_tracing",
 ]
 
 
@@ -65,6 +66,14 @@ class Inputs:
 
     def __len__(self) -> int:
         return len(self.keys())
+
+
+def is_tracing() -> bool:
+    """True while ``torch.jit.trace``, ``torch.export`` (and so the ONNX exporters) or
+    ``torch.compile`` record the call: tensor values are then symbolic (or baked into the graph
+    as the example's), so a check that reads them on the host cannot run, or would check the
+    example instead of every future input. Shape checks still run: they read metadata only."""
+    return torch.jit.is_tracing() or torch.compiler.is_compiling()
 
 
 def check_ndim(name: str, t: object, ndim: int, layout: str) -> torch.Tensor:

@@ -128,3 +128,22 @@ def test_module_errors():
 def test_module_impl_is_read_once():
     m = MSDeformAttn(d_model=12, n_levels=2, n_heads=3, n_points=2, impl="reference")
     assert m.impl == "reference" and "impl='reference'" in repr(m)
+
+
+def test_module_exports_with_a_cpu_level_start_index():
+    """torch.export (and so the ONNX exporter) traces the module as the pose model calls it: list
+    shapes and a CPU level_start_index. A trace cannot read that tensor's values (they are
+    symbolic), so the eager-only value check is skipped while tracing; the offsets come from the
+    shapes either way, and eager calls still check the values."""
+    shapes = [(5, 6), (3, 3)]
+    m = _randomise(MSDeformAttn(d_model=12, n_levels=2, n_heads=3, n_points=2, impl="reference"))
+
+    class Call(torch.nn.Module):
+        def forward(self, query, ref, x, starts):
+            return m(query, ref, x, shapes, starts)
+
+    query, ref, x, _, starts = _module_inputs(2, dtype=torch.float32)
+    program = torch.export.export(Call(), (query, ref, x, starts))
+    torch.testing.assert_close(program.module()(query, ref, x, starts), m(query, ref, x, shapes, starts))
+    with pytest.raises(ValueError, match="level_start_index must be each level's first token"):
+        m(query, ref, x, shapes, starts + 1)

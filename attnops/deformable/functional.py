@@ -37,8 +37,9 @@ def ms_deform_attn(
             or None (computed from ``spatial_shapes``). Every implementation derives the
             offsets from ``spatial_shapes``; a given index is checked against them where that
             reads nothing back from a device (a list, or a CPU tensor, with list or CPU-tensor
-            shapes). A CUDA tensor is not read back: only its shape, dtype and device are
-            checked, and its values are ignored.
+            shapes; a CPU tensor only in eager mode, not while traced or exported). A CUDA
+            tensor is not read back: only its shape, dtype and device are checked, and its
+            values are ignored.
         sampling_locations: ``(B, Q, M, L, P, 2)``, (x, y) in [0, 1] per query, head,
             level and point. One rule in every implementation: outside [0, 1], ±inf included,
             samples zero padding (a point entirely outside contributes zero and gets zero

@@ -19,7 +19,9 @@ is free: for a list, or for a CPU tensor. For ``spatial_shapes`` on CUDA it is s
 Every implementation in this package derives the level offsets from ``spatial_shapes`` (as
 ``ms_deform_attn_core_pytorch`` does); a given ``level_start_index`` is checked for shape,
 dtype and device, and its values against the shapes where both are free to read (a list or
-a CPU tensor each). A CUDA ``level_start_index`` is not read back; its values are ignored.
+a CPU tensor each, in eager mode). A CUDA ``level_start_index`` is not read back, nor a CPU one
+while the call is traced or exported (``attnops.checks.is_tracing``: its values are symbolic
+then); their values are ignored.
 
 :meth:`MSDeformInputs.validate` runs the checks once per public call and keeps the
 normalised form (a tuple of int pairs or the tensor; a computed ``level_start_index``); the
@@ -34,7 +36,7 @@ from collections.abc import Sequence
 
 import torch
 
-from ..checks import Inputs, check_floating, check_ndim, check_same_device, check_shape
+from ..checks import Inputs, check_floating, check_ndim, check_same_device, check_shape, is_tracing
 
 __all__ = [
     "MSDeformInputs",
@@ -154,6 +156,11 @@ def _check_level_start_index(
             )
         if level_start_index.device.type != "cpu":
             return  # reading a device tensor back would be a sync: its values are not checked
+        if is_tracing():
+            # symbolic under torch.export / torch.compile (reading them fails, or guards on the
+            # example): not checked, and ignored as on CUDA, since every implementation derives
+            # the offsets from spatial_shapes
+            return
         given = [int(v) for v in level_start_index.tolist()]
     elif isinstance(level_start_index, Sequence) and all(type(v) is int for v in level_start_index):
         given = list(level_start_index)
