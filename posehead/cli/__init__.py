@@ -1,4 +1,4 @@
-"""Command line: ``posehead synth | train | evaluate | report`` (``python -m posehead`` too).
+"""Command line: ``posehead synth | train | evaluate | report | export`` (``python -m posehead`` too).
 
 Each subcommand is one module of this package, named after the command, declaring ``HELP``
 (its line in ``posehead --help``), ``DESCRIPTION`` (the top of its own ``--help``),
@@ -14,12 +14,12 @@ import argparse
 import shlex
 import sys
 
-from . import evaluate, report, synth, train
+from . import evaluate, export, report, synth, train
 
 __all__ = ["COMMANDS", "build_parser", "main"]
 
 #: The subcommand modules, in --help order.
-COMMANDS = (synth, train, evaluate, report)
+COMMANDS = (synth, train, evaluate, report, export)
 
 
 def build_parser() -> argparse.ArgumentParser:
