@@ -7,6 +7,10 @@
   :mod:`attnops.flops`, so every implementation of a model reports the same count;
 * **fps**: images per second of ``model(images, K)`` under ``no_grad``, median of many
   synchronised runs after warm-up (:mod:`attnops.timing`);
+* **ONNX Runtime fps**: the same, timed the same way, of the model exported to ONNX
+  (:mod:`posehead.export`, checked against PyTorch first) in an ONNX Runtime CPU session with
+  as many intra-op threads as torch uses; a record of why not when onnxruntime is missing or
+  the export fails;
 * which attnops implementation ``impl="auto"`` picks per family, and the git commit measured.
 """
 
@@ -14,7 +18,9 @@ from __future__ import annotations
 
 import os
 import subprocess
-from typing import Any
+import time
+from collections.abc import Sequence
+from typing import Any, cast
 
 import torch
 from torch import nn
@@ -24,7 +30,17 @@ from attnops.bench import SHAPES, flop_counter, make_case
 from attnops.flops import ms_deform_attn_flops
 from attnops.timing import measure
 
-__all__ = ["attention_label", "auto_choices", "count_model_flops", "families_in_config", "git_commit", "measure_fps"]
+from .models import PoseHeadModel
+
+__all__ = [
+    "attention_label",
+    "auto_choices",
+    "count_model_flops",
+    "families_in_config",
+    "git_commit",
+    "measure_fps",
+    "measure_onnxruntime_fps",
+]
 
 
 def attention_label(config) -> str:
@@ -152,6 +168,91 @@ def measure_fps(
         "threads": torch.get_num_threads(),
         "image_size": list(images.shape[-2:]),
         **t.to_dict(),
+    }
+
+
+def measure_onnxruntime_fps(
+    model: nn.Module,
+    batches: Sequence[tuple[torch.Tensor, torch.Tensor]],
+    max_seconds: float = 1.5,
+) -> dict[str, Any]:
+    """Images per second of ``model`` exported to ONNX, in ONNX Runtime on the CPU, for each
+    ``(images, K)`` of ``batches`` (one image size).
+
+    The model is exported once in memory at that size (:func:`posehead.export.to_onnx`, batch
+    dynamic) and checked against PyTorch (:func:`posehead.export.check_onnxruntime`); each batch
+    is then timed as :func:`measure_fps` times PyTorch (2 warm-up runs, the median of >= 5 runs
+    and as many as fit in ``max_seconds``) in a session with ``torch.get_num_threads()`` intra-op
+    threads. ``model`` is left in eval mode on the CPU.
+
+    Returns:
+        ``status "done"`` with ``fps`` (one record per batch, as :func:`measure_fps`'s plus
+        ``runtime``, ``provider``), ``version``, ``threads`` and ``export`` (seconds, nodes,
+        opset, the check's max abs difference); or ``status "unavailable"`` (onnxruntime is not
+        installed) / ``"failed"`` (the export or the check failed) with the ``reason``: a
+        record, never an exception, so a model that does not export still gets its PyTorch row.
+    """
+    from .export import (
+        OPSET,
+        OnnxCheckError,
+        OnnxUnavailableError,
+        check_onnxruntime,
+        error_summary,
+        onnxruntime_session,
+        onnxruntime_version,
+        to_onnx,
+    )
+
+    pose = cast(PoseHeadModel, model.cpu().eval())
+    size = tuple(int(v) for v in batches[0][0].shape[-2:])
+    threads = torch.get_num_threads()
+    try:
+        started = time.perf_counter()
+        proto, names = to_onnx(pose, (size[0], size[1]))
+        seconds = time.perf_counter() - started
+        session = onnxruntime_session(proto.SerializeToString(), threads)
+        check = check_onnxruntime(session, pose, names, (size[0], size[1]))
+        if not check.passed:
+            raise OnnxCheckError(check.summary(), check)
+    except OnnxUnavailableError as e:
+        return {"status": "unavailable", "reason": str(e)}
+    except Exception as e:  # noqa: BLE001 - a record for the report, not a failure of the model
+        return {"status": "failed", "reason": f"ONNX export or check failed: {error_summary(e)}"}
+    fps = []
+    for images, K in batches:
+        feed = {"images": images.float().numpy(), "K": K.float().numpy()}
+
+        def run(feed: dict[str, Any] = feed) -> Any:
+            return session.run(None, feed)
+
+        t = measure(run, "cpu", warmup=2, min_runs=5, max_seconds=max_seconds, memory=True)
+        B = int(images.shape[0])
+        fps.append(
+            {
+                "fps": B / t.median_s,
+                "batch": B,
+                "device": "cpu",
+                "dtype": "float32",
+                "runtime": "onnxruntime",
+                "provider": "CPUExecutionProvider",
+                "threads": threads,
+                "image_size": list(size),
+                **t.to_dict(),
+            }
+        )
+    return {
+        "status": "done",
+        "version": onnxruntime_version(),
+        "threads": threads,
+        "export": {
+            "seconds": seconds,
+            "nodes": len(proto.graph.node),
+            "opset": OPSET,
+            "max_abs_diff": check.max_abs_diff,
+            "worst_output": check.worst_output,
+            "check_batches": list(check.batches),
+        },
+        "fps": fps,
     }
 
 

@@ -7,7 +7,8 @@ of a built-in family found in the ``attnops.operators`` plugin group — the rep
 * **parameters**: ``sum(p.numel() for p in model.parameters())``;
 * **FLOPs** of one forward pass of one image at the input size (``posehead.measure``);
 * **fps** at batch 1 and at a larger batch (``posehead.measure``), on the CPU (threads
-  recorded) and, when present, on CUDA (bf16 autocast by default);
+  recorded) and, when present, on CUDA (bf16 autocast by default); and on the CPU in ONNX
+  Runtime, of the model exported to ONNX (``posehead.export``), when onnxruntime is installed;
 * **accuracy** after training with a stated budget (``posehead.engine.train``) or from a given
   checkpoint: AUC of ADD-S, AUC of ADD(-S) (0–10 cm) and ADD(-S) < 0.1·diameter
   (``posehead.evaluation.evaluate_model``), on the embedded synthetic benchmark or a BOP dataset
@@ -48,10 +49,18 @@ from attnops.timing import environment
 
 from .data import DEFAULT_CONFIG, BOPDataset, SynthConfig, collate, ensure_default_dataset
 from .evaluation import MeanPoseBaseline, evaluate_model
-from .measure import attention_label, auto_choices, count_model_flops, git_commit, measure_fps
+from .export import onnxruntime_version
+from .measure import (
+    attention_label,
+    auto_choices,
+    count_model_flops,
+    git_commit,
+    measure_fps,
+    measure_onnxruntime_fps,
+)
 from .models import PoseHeadConfig
 from .recipe import TrainConfig, open_datasets
-from .report_format import pct_text, write_report
+from .report_format import ort_fps_text, pct_text, write_report
 from .report_settings import ReportSettings, jsonable
 from .report_specs import ModelSpec, model_specs, plugin_implementations
 from .report_training import build_or_train, export_weights, train_side_by_side, trained_side_by_side
@@ -119,6 +128,11 @@ def _measure_model(model: nn.Module, s: ReportSettings, test_set) -> dict[str, A
         measure_fps(model, images1, K1, "cpu", "float32", s.fps_seconds),
         measure_fps(model, imagesB, KB, "cpu", "float32", s.fps_seconds),
     ]
+    entry["onnxruntime"] = (
+        measure_onnxruntime_fps(model, [(images1, K1), (imagesB, KB)], s.fps_seconds)
+        if s.onnxruntime_fps
+        else {"status": "skipped", "reason": "not measured (--no-onnxruntime)"}
+    )
     if torch.cuda.is_available():
         entry["auto_implementations"]["cuda"] = auto_choices(config, "cuda")
         for dtype in dict.fromkeys([s.cuda_dtype, "float32"]):
@@ -207,6 +221,7 @@ def run_report(s: ReportSettings) -> dict[str, Any]:
             "git_commit": git_commit(),
             "environment": environment("cpu"),
             "cuda": environment("cuda") if torch.cuda.is_available() else None,
+            "onnxruntime": onnxruntime_version(),  # None: not installed, the ONNX Runtime column shows why
             "dataset": {
                 "root": os.path.abspath(root),
                 "synthetic": synthetic,
@@ -327,7 +342,8 @@ def run_report(s: ReportSettings) -> dict[str, Any]:
                 print(
                     f"  {spec.key}: AUC ADD-S {pct_text(acc['auc_add_s'])}, AUC ADD(-S) {pct_text(acc['auc_add_or_add_s'])}, "
                     f"{entry['params'] / 1e6:.2f} M params, {entry['flops']['total'] / 1e9:.3f} GFLOPs, "
-                    f"{entry['fps'][0]['fps']:.1f} fps (CPU, batch 1); {entry['seconds']:.0f} s",
+                    f"{entry['fps'][0]['fps']:.1f} fps (CPU, batch 1), {ort_fps_text(entry, 1)} in ONNX Runtime; "
+                    f"{entry['seconds']:.0f} s",
                     flush=True,
                 )
     except KeyboardInterrupt:

@@ -19,6 +19,9 @@ __all__ = [
     "floor_ratio",
     "format_markdown",
     "main_fps",
+    "onnxruntime_notes",
+    "ort_fps_record",
+    "ort_fps_text",
     "pct_text",
     "ranking_lines",
     "write_report",
@@ -71,11 +74,55 @@ def main_fps(entry: dict) -> dict | None:
     return (cuda or cpu or [None])[0]
 
 
+#: What an ONNX Runtime cell without a figure shows (the footnote says why).
+NOT_MEASURED = "–"
+
+
+def ort_fps_record(entry: dict, batch: int) -> dict | None:
+    """The ONNX Runtime CPU fps record of ``entry`` at ``batch``, or None."""
+    ort = entry.get("onnxruntime") or {}
+    return next((f for f in ort.get("fps") or [] if f["batch"] == batch), None)
+
+
+def ort_fps_text(entry: dict, batch: int) -> str:
+    """The ONNX Runtime CPU fps at ``batch`` as a table cell; ``–`` without one."""
+    f = ort_fps_record(entry, batch)
+    return f"{f['fps']:.1f}" if f else NOT_MEASURED
+
+
+def onnxruntime_notes(models: list) -> list[str]:
+    """One line per reason some models have no ONNX Runtime figures (onnxruntime not installed,
+    the export failed, a record from before the column), naming those models."""
+    why: dict[str, list[str]] = {}
+    for m in models:
+        ort = m.get("onnxruntime")
+        if ort and ort.get("status") == "done":
+            continue
+        reason = (ort or {}).get("reason") or "not measured (a record from before the ONNX Runtime column)"
+        why.setdefault(reason, []).append(m["key"])
+    return [f"ONNX Runtime CPU {NOT_MEASURED} ({', '.join(keys)}): {reason}" for reason, keys in why.items()]
+
+
+def _ort_sentence(done: list) -> str:
+    """The fps bullet's sentence on the ONNX Runtime figures."""
+    measured = [m["onnxruntime"] for m in done if (m.get("onnxruntime") or {}).get("status") == "done"]
+    if not measured:
+        return "ONNX Runtime CPU: none measured (see the note under the table)."
+    worst = max(r["export"]["max_abs_diff"] for r in measured)
+    return (
+        f"ONNX Runtime CPU: the same timing of the model exported to ONNX (posehead export: opset "
+        f"{measured[0]['export']['opset']}, deformable attention as GridSample) in onnxruntime "
+        f"{measured[0]['version']} (CPUExecutionProvider, intra-op threads = the torch threads), float32; "
+        f"its outputs matched PyTorch's on random batches within {worst:.1e} (max abs difference)."
+    )
+
+
 def format_markdown(report: dict) -> str:
     s = report["settings"]
     ds = s["dataset"]
     env = s["environment"]
     done = [m for m in report["models"] if m.get("status") == "done"]
+    ort = "onnxruntime_fps" in s  # reports written before the ONNX Runtime column render without it
     lines = [f"# posehead report{' (--quick)' if s.get('quick') else ''}", ""]
     budget = " or ".join(
         x
@@ -143,14 +190,15 @@ def format_markdown(report: dict) -> str:
         f"- **FLOPs**: one forward pass of one {ds['image_size'][0]}x{ds['image_size'][1]} image, 2 x multiply-adds "
         "(FlopCounterMode; deformable sampling by the attnops.flops formula where the implementation is invisible to it).",
         f"- **fps**: images/s of `model(images, K)` in eval mode under no_grad, median of >= 5 timed runs after "
-        f"2 warm-up runs; main table: {fps_dev} batch 1{', float32' if fps_dev == 'CPU' else ', ' + s['cuda_dtype']}.",
+        f"2 warm-up runs; main table: {fps_dev} batch 1{', float32' if fps_dev == 'CPU' else ', ' + s['cuda_dtype']}"
+        + (f" (PyTorch). {_ort_sentence(done)}" if ort else "."),
         "",
         "",
         METRICS_TEXT,
         "",
         f"| model | attention | AUC ADD-S | AUC ADD(-S) | ADD(-S) < 0.1d | × floor | {holdout_head} | params | FLOPs | "
-        f"fps ({fps_dev}, batch 1) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        f"fps ({fps_dev}, batch 1) |" + (" fps (ONNX Runtime CPU, batch 1) |" if ort else ""),
+        "|---|---|---|---|---|---|---|---|---|---|" + ("---|" if ort else ""),
     ]
     for m in report["models"]:
         if m.get("status") != "done":
@@ -168,6 +216,7 @@ def format_markdown(report: dict) -> str:
             f"{'-' if ratio is None else f'{ratio:.1f}×'} | "
             f"{_add_s_pair(holdout)} | "
             f"{_params_text(m['params'])} | {_flops_text(m['flops']['total'])} | {fps_text} |"
+            + (f" {ort_fps_text(m, 1)} |" if ort else "")
         )
     if report.get("floor"):
         fl = report["floor"]
@@ -175,22 +224,29 @@ def format_markdown(report: dict) -> str:
         lines.append(
             f"| *mean training pose* | *none (the floor a model must clear)* | {pct_text(fl['auc_add_s'])} | "
             f"{pct_text(fl['auc_add_or_add_s'])} | {pct_text(fl.get('accuracy_add_or_add_s_01d'))} | 1.0× | "
-            f"{_add_s_pair(ho)} | - | - | - |"
+            f"{_add_s_pair(ho)} | - | - | - |" + (" - |" if ort else "")
         )
     lines += ["", "× floor: AUC of ADD-S over the mean-pose floor's. " + holdout_note, ""]
+    if ort and onnxruntime_notes(done):
+        lines += [f"- {note}" for note in onnxruntime_notes(done)] + [""]
     lines += ranking_lines(done, report.get("floor"), fps_dev)
     if done:
+        # ONNX Runtime columns at the PyTorch CPU batches, beside PyTorch's
+        ort_batches = (
+            [f["batch"] for f in done[0]["fps"] if f["device"] == "cpu" and f["dtype"] == "float32"] if ort else []
+        )
+        headers = [_fps_header(f) for f in done[0]["fps"]] + [f"fps ONNX Runtime cpu float32 b{b}" for b in ort_batches]
         lines += [
             "## Details",
             "",
             "| model | ADD(-S) < 0.1d | detected | train steps | train min | final loss | "
-            + " | ".join(_fps_header(f) for f in done[0]["fps"])
+            + " | ".join(headers)
             + " | impl (CPU auto) |",
-            "|---|---|---|---|---|---|" + "---|" * len(done[0]["fps"]) + "---|",
+            "|---|---|---|---|---|---|" + "---|" * len(headers) + "---|",
         ]
         for m in done:
             acc, tr = m["accuracy"], m["training"]
-            fps_cells = " | ".join(f"{f['fps']:.1f}" for f in m["fps"])
+            fps_cells = " | ".join([f"{f['fps']:.1f}" for f in m["fps"]] + [ort_fps_text(m, b) for b in ort_batches])
             impls = ", ".join(f"{k}={v}" for k, v in m["auto_implementations"]["cpu"].items())
             loss = tr.get("final_loss")
             lines.append(

@@ -24,6 +24,7 @@ from posehead.export import (
     nest_outputs,
     require_onnx,
 )
+from posehead.measure import measure_onnxruntime_fps
 from posehead.models import build_model
 
 #: The tests that export: they need the onnx extra; the others run without it.
@@ -161,13 +162,17 @@ def test_cli_argument_errors(tmp_path, capsys):
 
 
 def test_a_missing_extra_is_named(tmp_path, monkeypatch, capsys):
-    """Without onnxruntime the export says which extra to install."""
+    """Without onnxruntime: the export says which extra to install, the report's measurement
+    records it instead of failing."""
     monkeypatch.setitem(sys.modules, "onnxruntime", None)  # `import onnxruntime` raises ImportError
     with pytest.raises(OnnxUnavailableError, match=r"onnxruntime not installed.*attnops-posehead\[onnx\]"):
         require_onnx()
     path = tmp_path / "m.onnx"
     assert posehead_main(["export", "--preset", "baseline", "--onnx", str(path)]) == 2
     assert "pip install 'attnops-posehead[onnx]'" in capsys.readouterr().err and not path.exists()
+    model = build_model("baseline", d_model=32, n_heads=2, ffn_dim=32, encoder_layers=1, decoder_layers=1)
+    record = measure_onnxruntime_fps(model, [model.example_inputs(1)], max_seconds=0.01)
+    assert record["status"] == "unavailable" and "attnops-posehead[onnx]" in record["reason"]
 
 
 @needs_onnxruntime

@@ -17,6 +17,7 @@ from posehead.cli import main as posehead_main
 from posehead.data import SynthConfig, generate_dataset
 from posehead.measure import count_model_flops
 from posehead.report import model_specs
+from posehead.report_format import format_markdown
 
 TINY = [
     "--set",
@@ -138,17 +139,66 @@ def test_json_numbers_are_finite_and_consistent(tiny_report):
     assert 0.0 <= report["floor"]["auc_add_s"] <= 1.0
 
 
+def test_onnxruntime_fps_beside_pytorch(tiny_report):
+    """The model exported to ONNX, checked against PyTorch, timed in ONNX Runtime at the PyTorch
+    CPU batches with as many threads; its figures in the main table and the details."""
+    ort = pytest.importorskip("onnxruntime")
+    report = json.loads((tiny_report / "report.json").read_text())
+    assert report["settings"]["onnxruntime"] == ort.__version__ and report["settings"]["onnxruntime_fps"]
+    (m,) = report["models"]
+    rec = m["onnxruntime"]
+    assert rec["status"] == "done" and rec["threads"] == 1 == report["settings"]["environment"]["threads"]
+    assert rec["export"]["max_abs_diff"] <= 1e-4 and rec["export"]["opset"] >= 16
+    assert [(f["batch"], f["runtime"], f["device"]) for f in rec["fps"]] == [
+        (1, "onnxruntime", "cpu"),
+        (2, "onnxruntime", "cpu"),
+    ]
+    for f in rec["fps"]:
+        assert f["fps"] == pytest.approx(f["batch"] / f["median_s"]) and f["runs"] >= 5 and f["threads"] == 1
+        assert f["image_size"] == [32, 48]
+    md = (tiny_report / "report.md").read_text()
+    assert "| FLOPs | fps (CPU, batch 1) | fps (ONNX Runtime CPU, batch 1) |" in md
+    row = next(line for line in md.splitlines() if line.startswith("| baseline |"))
+    assert row.endswith(f"| {m['fps'][0]['fps']:.1f} | {rec['fps'][0]['fps']:.1f} |")
+    assert (
+        "| fps cpu float32 b1 | fps cpu float32 b2 | fps ONNX Runtime cpu float32 b1 | fps ONNX Runtime cpu float32 b2 |"
+        in md
+    )
+    assert f"in onnxruntime {ort.__version__} (CPUExecutionProvider, intra-op threads = the torch threads)" in md
+
+
+def test_onnxruntime_column_says_why_it_is_empty(tiny_report):
+    """'–' with a footnote naming the models and the reason (here: onnxruntime not installed);
+    a report from before the column renders without it."""
+    report = json.loads((tiny_report / "report.json").read_text())
+    reason = (
+        "ONNX export needs the optional 'onnx' extra (onnxruntime not installed): pip install 'attnops-posehead[onnx]'"
+    )
+    report["models"][0]["onnxruntime"] = {"status": "unavailable", "reason": reason}
+    md = format_markdown(report)
+    row = next(line for line in md.splitlines() if line.startswith("| baseline |"))
+    assert row.endswith(f"| {report['models'][0]['fps'][0]['fps']:.1f} | – |")
+    assert f"- ONNX Runtime CPU – (baseline): {reason}" in md and "none measured" in md
+    details = [line for line in md.splitlines() if line.startswith("| baseline |")][1]
+    assert "| – | – |" in details  # both ONNX Runtime batches
+    del report["settings"]["onnxruntime_fps"]
+    assert "ONNX Runtime" not in format_markdown(report)
+
+
 def test_checkpoint_and_resume(tiny_data, tiny_report, tmp_path):
     """--checkpoint evaluates without training; --resume reuses a finished model."""
     report = json.loads((tiny_report / "report.json").read_text())
     ckpt = report["models"][0]["training"]["checkpoint"]
     out = tmp_path / "from_ckpt"
-    assert posehead_main(_report_args(tiny_data, out, "--checkpoint", f"baseline={ckpt}")) == 0
+    assert posehead_main(_report_args(tiny_data, out, "--checkpoint", f"baseline={ckpt}", "--no-onnxruntime")) == 0
     (m,) = json.loads((out / "report.json").read_text())["models"]
     assert m["training"]["source"] == "checkpoint" and m["training"]["steps"] == 3
     assert m["params"] == report["models"][0]["params"]
 
-    assert posehead_main(_report_args(tiny_data, out, "--checkpoint", f"baseline={ckpt}", "--resume")) == 0
+    assert (
+        posehead_main(_report_args(tiny_data, out, "--checkpoint", f"baseline={ckpt}", "--resume", "--no-onnxruntime"))
+        == 0
+    )
     (again,) = json.loads((out / "report.json").read_text())["models"]
     assert again["seconds"] == m["seconds"]  # the same record, not a new measurement
 
@@ -168,7 +218,7 @@ def test_an_earlier_report_is_refused_unless_resume_or_overwrite(tiny_data, tiny
     assert "exclude each other" in capsys.readouterr().err
     ckpt = out / "checkpoints" / "baseline" / "last.pt"
     os.utime(ckpt, (0, 0))
-    assert posehead_main(_report_args(tiny_data, out, "--overwrite", "--train-jobs", "2")) == 0
+    assert posehead_main(_report_args(tiny_data, out, "--overwrite", "--train-jobs", "2", "--no-onnxruntime")) == 0
     (m,) = json.loads((out / "report.json").read_text())["models"]
     assert m["status"] == "done" and m["training"]["steps"] == 3
     assert os.path.getmtime(ckpt) > 0 and load_checkpoint(ckpt)["step"] == 3  # trained again, by the job

@@ -130,6 +130,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default="bfloat16",
         help="autocast dtype of the CUDA fps figures (float32 is always measured too)",
     )
+    p.add_argument(
+        "--no-onnxruntime",
+        action="store_true",
+        help="skip the ONNX Runtime CPU fps (by default each model is exported to ONNX and timed in onnxruntime "
+        "when it is installed: 10-40 s of export per model on a 2-core CPU)",
+    )
     p.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads (quick: 1)")
     shared.add_device_argument(p, help="training / evaluation device: auto (default), cpu, cuda")
     shared.add_seed_argument(p, help="seed of weights and data order (default 0)")
@@ -189,6 +195,7 @@ def settings_from_args(args: argparse.Namespace) -> ReportSettings:
         fps_batch=pick("fps_batch", 8),
         fps_seconds=pick("fps_seconds", 2.0),
         cuda_dtype=args.cuda_dtype,
+        onnxruntime_fps=not args.no_onnxruntime,
         threads=pick("threads", None),
         device=args.device,
         seed=args.seed,
