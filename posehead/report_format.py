@@ -111,7 +111,8 @@ def _ort_sentence(done: list) -> str:
     worst = max(r["export"]["max_abs_diff"] for r in measured)
     return (
         f"ONNX Runtime CPU: the same timing of the model exported to ONNX (posehead export: opset "
-        f"{measured[0]['export']['opset']}, deformable attention as GridSample) in onnxruntime "
+        f"{measured[0]['export']['opset']}, deformable attention as GridSample, dense attention as MatMul/Softmax, "
+        "whatever implementation a row names) in onnxruntime "
         f"{measured[0]['version']} (CPUExecutionProvider, intra-op threads = the torch threads), float32; "
         f"its outputs matched PyTorch's on random batches within {worst:.1e} (max abs difference)."
     )
