@@ -127,6 +127,7 @@ def test_side_by_side_training_export_and_pretrained_rows(tiny_data, tmp_path, m
         "1",
         "--quiet",
         "--no-plugins",
+        "--no-onnxruntime",  # the ONNX Runtime column is tests/test_report.py's
         *sets,
     ]
     assert (
