@@ -49,6 +49,7 @@ from typing import Any, cast
 import numpy as np
 import torch
 from torch import Tensor, nn
+from torch.export import Dim
 
 from .checkpoint import atomic_write
 from .models import PoseHeadConfig, PoseHeadModel, build_from_config
@@ -258,8 +259,6 @@ def to_onnx(model: PoseHeadModel, image_size: tuple[int, int] | None = None) -> 
         OnnxExportError: the exporter failed (the message keeps its first line).
     """
     require_onnx()
-    from torch.export import Dim
-
     size = tuple(image_size or cast(PoseHeadConfig, model.config).image_size)
     twin = exportable_model(model)
     images, K = example_inputs(twin, _TRACE_BATCH, (size[0], size[1]), seed=0)

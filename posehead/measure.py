@@ -30,6 +30,16 @@ from attnops.bench import SHAPES, flop_counter, make_case
 from attnops.flops import ms_deform_attn_flops
 from attnops.timing import measure
 
+from .export import (
+    OPSET,
+    OnnxCheckError,
+    OnnxUnavailableError,
+    check_onnxruntime,
+    error_summary,
+    onnxruntime_session,
+    onnxruntime_version,
+    to_onnx,
+)
 from .models import PoseHeadModel
 
 __all__ = [
@@ -192,17 +202,6 @@ def measure_onnxruntime_fps(
         installed) / ``"failed"`` (the export or the check failed) with the ``reason``: a
         record, never an exception, so a model that does not export still gets its PyTorch row.
     """
-    from .export import (
-        OPSET,
-        OnnxCheckError,
-        OnnxUnavailableError,
-        check_onnxruntime,
-        error_summary,
-        onnxruntime_session,
-        onnxruntime_version,
-        to_onnx,
-    )
-
     pose = cast(PoseHeadModel, model.cpu().eval())
     size = tuple(int(v) for v in batches[0][0].shape[-2:])
     threads = torch.get_num_threads()

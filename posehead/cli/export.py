@@ -11,6 +11,7 @@ import sys
 from typing import cast
 
 from ..checkpoint import CheckpointError, build_model_from_checkpoint, load_checkpoint
+from ..export import OnnxCheckError, OnnxExportError, OnnxUnavailableError, export_onnx
 from ..measure import git_commit
 from ..models import BENCHMARK, PoseHeadModel, build_model, list_presets, weights_path
 from . import args as shared
@@ -77,9 +78,6 @@ def _model(args: argparse.Namespace) -> tuple[PoseHeadModel, tuple[int, int] | N
 
 
 def run(args: argparse.Namespace) -> int:
-    # the optional extra is imported on use, after the arguments parsed
-    from ..export import OnnxCheckError, OnnxExportError, OnnxUnavailableError, export_onnx
-
     try:
         model, size, provenance = _model(args)
         if args.image_size:
