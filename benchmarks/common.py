@@ -1,5 +1,5 @@
 """What the benchmark tools and suites share: the level tables, encoder-like deformable inputs,
-the timed calls, the relative error and the argument checks.
+the timed calls and their interleaved medians, the relative error and the argument checks.
 
 The level tables are ``attnops.bench``'s (the shapes behind ``attnops bench``), so every
 benchmark times the same YCB-V and COCO shapes. Run the tools from the repository root as
@@ -9,12 +9,15 @@ modules (``python -m benchmarks.deformable_cpu``), so this package imports witho
 
 from __future__ import annotations
 
+import statistics
+import time
 from collections.abc import Callable, Sequence
 
 import torch
 
 from attnops.bench import SHAPES, YCBV_LEVELS
 from attnops.deformable import level_start_index_from_shapes, ms_deform_attn
+from attnops.timing import synchronize
 
 # the tools' number arguments say what was expected and what was given, like posehead's CLI
 from posehead.cli.args import non_negative_int, positive_float, positive_int
@@ -24,6 +27,7 @@ __all__ = [
     "YCBV_LEVELS",
     "deformable_calls",
     "encoder_inputs",
+    "interleaved_medians",
     "non_negative_int",
     "pixel_centres",
     "positive_float",
@@ -103,3 +107,30 @@ def deformable_calls(value, shapes, starts, loc, weights, impl: str) -> tuple[Ca
         return torch.autograd.grad(out, leaves, grad_out)
 
     return forward, forward_backward
+
+
+def interleaved_medians(
+    calls: dict[str, Callable], rounds: int, warmup: int = 1, repeat: int = 1, device: str = "cpu"
+) -> dict[str, float]:
+    """Median time in seconds of each call over ``rounds`` interleaved rounds.
+
+    ``repeat=1``: one run of each call per round, so every run follows the other
+    implementation (caches and the allocator's free memory as that one left them: "cold").
+    ``repeat=K>1``: K runs of each call back to back per round, the first one dropped
+    ("warm": the steady state of a call repeated, as inside one model's layer loop).
+    On CUDA the device is synchronised before and after each timed run.
+    """
+    for call in calls.values():
+        for _ in range(warmup):
+            call()
+    times: dict[str, list[float]] = {name: [] for name in calls}
+    for _ in range(rounds):
+        for name, call in calls.items():
+            for i in range(repeat):
+                synchronize(device)
+                t0 = time.perf_counter()
+                call()
+                synchronize(device)
+                if repeat == 1 or i > 0:
+                    times[name].append(time.perf_counter() - t0)
+    return {name: statistics.median(ts) for name, ts in times.items()}

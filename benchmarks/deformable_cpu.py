@@ -16,36 +16,12 @@ run, ...), so a change in machine load hits both alike; the ratio is of the medi
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import torch
 
 from attnops.timing import environment
 
-from .common import YCBV_LEVELS, deformable_calls, encoder_inputs, positive_int
-
-
-def interleaved_medians(calls: dict, rounds: int, warmup: int = 1, repeat: int = 1) -> dict:
-    """Median time of each call over ``rounds`` interleaved rounds.
-
-    ``repeat=1``: one run of each call per round, so every run follows the other
-    implementation (caches and the allocator's free memory as that one left them: "cold").
-    ``repeat=K>1``: K runs of each call back to back per round, the first one dropped
-    ("warm": the steady state of a call repeated, as inside one model's layer loop).
-    """
-    for call in calls.values():
-        for _ in range(warmup):
-            call()
-    times = {name: [] for name in calls}
-    for _ in range(rounds):
-        for name, call in calls.items():
-            for i in range(repeat):
-                t0 = time.perf_counter()
-                call()
-                if repeat == 1 or i > 0:
-                    times[name].append(time.perf_counter() - t0)
-    return {name: statistics.median(ts) for name, ts in times.items()}
+from .common import YCBV_LEVELS, deformable_calls, encoder_inputs, interleaved_medians, positive_int
 
 
 def main(argv: list[str] | None = None) -> None:
