@@ -44,7 +44,7 @@ def _hgnet(out_features: tuple[str, ...] = ("stage2", "stage3", "stage4")) -> T.
         stage_light_block=[False, False, True, True],
         stage_kernel_size=[3, 3, 5, 5],
         stage_numb_of_layers=[1, 1, 1, 1],
-        embeddings_size=8,
+        embedding_size=8,
         hidden_sizes=[16, 16, 16, 16],
         depths=[1, 1, 1, 1],
         out_features=list(out_features),
@@ -55,7 +55,7 @@ def _hgnet(out_features: tuple[str, ...] = ("stage2", "stage3", "stage4")) -> T.
 
 def _resnet(config_class: type = T.ResNetConfig) -> T.PretrainedConfig:
     return config_class(
-        embeddings_size=8,
+        embedding_size=8,
         hidden_sizes=[8, 16, 16, 16],
         depths=[1, 1, 1, 1],
         out_features=["stage2", "stage3", "stage4"],
