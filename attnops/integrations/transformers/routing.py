@@ -20,7 +20,8 @@ by module name     run with this route's implementation in     (a dispatcher tha
 A model's own route wins over the global one. One object is routed once at a time: routing it
 again raises until the earlier route is removed. If something else replaces a patched attribute
 afterwards (``kernels.kernelize``, ``model.set_use_kernels``), removing the route leaves that
-replacement alone and warns.
+replacement alone and warns. A ``copy.deepcopy`` of a routed model is routed too, by nothing that
+undoes it; remove the route before pickling the whole model (``state_dict`` is unaffected).
 """
 
 from __future__ import annotations
