@@ -149,7 +149,7 @@ def main(argv: list[str] | None = None) -> None:
     print(
         f"{env['device_name']}, torch {env['torch']}, transformers {transformers.__version__}, "
         + (
-            f"{env['threads']} threads (cpu_count {env['cpu_count']}, load {env.get('load_average_1min', '?')})"
+            f"{env['threads']} thread{'s' if env['threads'] != 1 else ''} (cpu_count {env['cpu_count']}, load {env.get('load_average_1min', '?')})"
             if args.device == "cpu"
             else f"CUDA {env.get('cuda')}"
         )
