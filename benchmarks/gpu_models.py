@@ -62,6 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--dtype", default="bfloat16", choices=["bfloat16", "float16", "float32"])
     p.add_argument("--modes", default="eager,graphs", help="comma-separated: eager, graphs (default both)")
+    p.add_argument("--configs", default="paper,paper P16,benchmark", help="comma-separated subset (default all)")
+    p.add_argument("--presets", default=",".join(PRESETS), help="comma-separated subset (default all four)")
     p.add_argument("--json", default=None, help="write every figure to this file")
     p.add_argument("--dry-run", action="store_true", help="tiny shapes on the CPU, eager only")
     a = p.parse_args(argv)
@@ -79,7 +81,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"# posehead fps · {name} · torch {torch.__version__} · {dtype}", flush=True)
     rows = []
     t0 = time.perf_counter()
+    configs = {c.strip() for c in a.configs.split(",")} | {"tiny"}
+    presets = {q.strip() for q in a.presets.split(",")}
     for cfg_name, preset, overrides in _configs(a.dry_run):
+        if cfg_name not in configs or preset not in presets:
+            continue
         torch.manual_seed(0)
         model = build_model(preset, **overrides).to(device).eval()
         H, W = model.config.image_size
