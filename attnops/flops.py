@@ -12,7 +12,12 @@ from __future__ import annotations
 import torch
 from torch.utils import flop_counter
 
-__all__ = ["MS_DEFORM_ATTN_MACS_PER_POINT_CHANNEL", "ms_deform_attn_flops", "register_sdpa_cpu_flop_formulas"]
+__all__ = [
+    "MS_DEFORM_ATTN_MACS_PER_POINT_CHANNEL",
+    "ms_deform_attn_flops",
+    "register_sdpa_cpu_flop_formulas",
+    "shifted_window_attention_flops",
+]
 
 #: Forward MACs per (sampling point, channel): bilinear interpolation of the four corners
 #: (4 MACs) + weighting the interpolated value by the attention weight (1 MAC).
@@ -32,6 +37,26 @@ def ms_deform_attn_flops(B: int, Q: int, M: int, L: int, P: int, D: int, backwar
         ``20 * B*Q*M*L*P*D``.
     """
     macs = B * Q * M * L * P * D * MS_DEFORM_ATTN_MACS_PER_POINT_CHANNEL
+    return 2 * macs * (2 if backward else 1)
+
+
+def shifted_window_attention_flops(
+    B: int, heads: int, H: int, W: int, d: int, window_size: int, backward: bool = False
+) -> int:
+    """FLOPs of shifted-window attention, forward or backward.
+
+    Counted as ``FlopCounterMode`` counts the ``"sdpa"`` implementation: the map padded to
+    whole windows, ``nW = ceil(H/w) * ceil(W/w)`` windows of ``N = w*w`` tokens, each a dense
+    attention (``Q Kᵀ`` and ``P V``, ``2 * N*N*d`` MACs) per image and head; masks, bias and
+    softmax are not counted. The backward counts its four products (dV, dP, dQ, dK), twice
+    the forward; a fused backward's recomputation of the scores is not counted.
+
+    Returns:
+        forward ``4 * B*heads*nW*N*N*d``, backward ``8 * B*heads*nW*N*N*d``.
+    """
+    w = window_size
+    windows = -(-H // w) * -(-W // w)
+    macs = B * heads * windows * (w * w) ** 2 * d * 2
     return 2 * macs * (2 if backward else 1)
 
 

@@ -166,5 +166,6 @@ def test_edge_cases_hold_for_a_plugin_and_for_triton_in_a_fresh_process():
     tail = (proc.stdout + proc.stderr)[-4000:]
     assert proc.returncode == 0 and "failed" not in proc.stdout, tail
     summary = proc.stdout.strip().splitlines()[-1]
-    # the plugin's 5 deformable cases and the Triton kernels' 5 ran there (nothing skipped)
-    assert summary.startswith("10 passed") and "skipped" not in summary, tail
+    # the plugin's 5 deformable cases and the Triton kernels' 8 (5 deformable, 3 shifted-window)
+    # ran there (nothing skipped)
+    assert summary.startswith("13 passed") and "skipped" not in summary, tail

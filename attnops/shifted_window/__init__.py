@@ -23,7 +23,9 @@ with the shift dropped as Swin does: the bias table belongs to the given window 
 who want Swin's behaviour shrink ``window_size`` and zero ``shift_size`` themselves.
 
 ``rel_pos_bias`` may have any floating dtype; it is cast to q's dtype (a float32 parameter
-under autocast). Implementations: ``reference`` (explicit softmax) and ``sdpa`` (default).
+under autocast). Implementations: ``reference`` (explicit softmax), ``sdpa`` (the default on
+CPU) and ``triton`` (fused Triton kernels behind ``torch.library`` ops, :mod:`.triton`; the
+default on CUDA; CPU tensors only under the Triton interpreter).
 
 Layout: :mod:`.functional` (the call and the operator record), :mod:`.inputs`
 (:class:`ShiftedWindowInputs`, checked once), :mod:`.module` and :mod:`.stages`, one file
@@ -37,6 +39,7 @@ from .module import ShiftedWindowAttention, SwinBlock
 from .reference import shifted_window_attention_reference
 from .sdpa import shifted_window_attention_sdpa
 from .stages import PatchMerging, SwinStages
+from .triton import shifted_window_attention_triton
 
 __all__ = [
     "PatchMerging",
