@@ -20,6 +20,8 @@ settings.register_profile(
     print_blob=True,
 )
 settings.register_profile("dev", max_examples=200, deadline=None)
+# the child pytests that rerun registry-generated cases under the (slow) Triton interpreter
+settings.register_profile("interpreter", settings.get_profile("ci"), max_examples=10)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 torch.set_num_threads(min(2, torch.get_num_threads()))
