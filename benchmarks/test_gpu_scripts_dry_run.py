@@ -1,8 +1,9 @@
-"""The GPU benchmark tool, smoke-tested on a CPU (``BENCH_DRY_RUN=1``: Triton interpreter,
-tiny shapes): every code path they take on the GPU runs, and their own checks pass."""
+"""The GPU benchmark tools, smoke-tested on a CPU (``BENCH_DRY_RUN=1`` or ``--dry-run``: Triton
+interpreter, tiny shapes): every code path they take on the GPU runs, and their own checks pass."""
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import subprocess
@@ -14,11 +15,11 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def dry_run(module: str) -> str:
-    """stdout of ``python -m module`` run from the repository root as a dry run."""
+def dry_run(module: str, *args: str) -> str:
+    """stdout of ``python -m module *args`` run from the repository root as a dry run."""
     env = dict(os.environ, BENCH_DRY_RUN="1", TRITON_INTERPRET="1", OUT="")
     proc = subprocess.run(
-        [sys.executable, "-m", module], env=env, cwd=ROOT, capture_output=True, text=True, timeout=600
+        [sys.executable, "-m", module, *args], env=env, cwd=ROOT, capture_output=True, text=True, timeout=600
     )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     return proc.stdout
@@ -31,3 +32,24 @@ def test_gpu_deformable_dry_run_checks_every_variant():
     assert found, out[-2000:]
     assert found.group(1) == found.group(2) and int(found.group(2)) >= 20
     assert "FAILED" not in out
+
+
+@pytest.mark.slow
+def test_gpu_shifted_window_dry_run_checks_times_and_writes_json(tmp_path):
+    path = tmp_path / "swin.json"
+    out = dry_run("benchmarks.gpu_shifted_window", "--dry-run", "--json", str(path))
+    found = re.search(r"correctness: (\d+)/(\d+) variants ok", out)
+    assert found, out[-2000:]
+    assert found.group(1) == found.group(2) and int(found.group(2)) >= 8
+    assert "FAILED" not in out and "bitwise reproducible (3 runs): True" in out
+    results = json.loads(path.read_text())
+    assert not results["errors"]
+    # every timed shape x implementation, the sweep and both model runs, and the table last
+    assert {(r["shape"], r["impl"]) for r in results["timings"]} >= {
+        (shape, impl)
+        for shape in ("swin-t stage1 (dry)", "model_a s0 (dry)")
+        for impl in ("sdpa", "triton", "reference")
+    }
+    assert results["sweep"] and [r["impl"] for r in results["model_fps"]] == ["sdpa", "triton"]
+    assert results["model_logits_rel_diff"] < 1e-5
+    assert out.rstrip().splitlines()[-1].startswith("total ")

@@ -1,0 +1,419 @@
+"""Shifted-window attention on one GPU: correctness of the Triton kernels, then timings.
+
+Run on the GPU machine, from the repository root::
+
+    python -m benchmarks.gpu_shifted_window --json gpu_shifted_window.json
+
+(about 2-3 minutes on an H100, Triton compilation included). Steps, each guarded (a failure is
+printed and the rest goes on):
+
+1. correctness: ``triton`` (the kernels, outputs and gradients pre-filled with NaN, and the
+   public call through autograd) and ``sdpa`` in fp32 and bf16, forward and the four
+   gradients against the fp64 reference (relative norm error), at reduced batches of the
+   timed shapes plus an odd one; and a bitwise-reproducibility check of the backward;
+2. timings (median of CUDA-event timings after warm-up, ``triton.testing.do_bench``, L2
+   flushed before each run) of the forward and forward+backward (gradients of q, k, v and the
+   bias table) of ``reference``, ``sdpa`` and ``triton`` in bf16 and fp32, at the Swin-T
+   stage-1 shape of a 480x640 image (B=8, 120x160 tokens, 3 heads x 32, window 7, shift 3)
+   and at every Swin stage of posehead's ``model_a`` at its benchmark configuration
+   (``posehead.models.BENCHMARK``: 96x128 images, batch 8, both shifts); plus the peak memory
+   a forward allocates beyond its output (``torch.cuda.max_memory_allocated``) and, for the
+   Triton launchers alone, the ratio to the DRAM floor (q, k, v read and the output written
+   once, at the measured device-to-device copy bandwidth);
+3. a sweep of the Triton blockings (windows per program x warps) at the Swin-T shape;
+4. posehead ``model_a`` forward fps at batch 8 under bf16 autocast, the same weights with
+   the ``sdpa`` and the ``triton`` shifted-window attention.
+
+``--budget-s`` (default 150) is the time after which optional work (the sweep, the reference
+timings) is skipped. ``--dry-run`` smoke-tests the script on a CPU: Triton interpreter, tiny
+shapes, fp32 only, one plain wall-clock run per timing (numbers meaningless, code paths not).
+The markdown tables come last; ``--json PATH`` writes every number.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+# first: a dry run needs TRITON_INTERPRET before Triton (or an attnops kernel) is imported
+DRY_RUN = "--dry-run" in sys.argv[1:] or os.environ.get("BENCH_DRY_RUN") == "1"
+if DRY_RUN:
+    os.environ["TRITON_INTERPRET"] = "1"
+
+# isort: split
+import argparse  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import platform  # noqa: E402
+import time  # noqa: E402
+import traceback  # noqa: E402
+
+import torch  # noqa: E402
+import triton  # noqa: E402
+from triton.testing import do_bench as _triton_do_bench  # noqa: E402
+
+import attnops  # noqa: E402
+from attnops.shifted_window import ShiftedWindowAttention  # noqa: E402
+from attnops.shifted_window import triton_kernels as kernels  # noqa: E402
+from attnops.shifted_window.reference import shifted_window_attention_reference  # noqa: E402
+from posehead.models import BENCHMARK, build_model, get_config  # noqa: E402
+
+from .common import rel_err  # noqa: E402
+
+DEVICE = "cpu" if DRY_RUN else "cuda"
+F64 = torch.float64
+DTYPES = {"bf16": torch.bfloat16, "fp32": torch.float32} if not DRY_RUN else {"fp32": torch.float32}
+REL_TOL = {"fp32": 1e-5, "bf16": 1e-2}
+IMPLS = ("reference", "sdpa", "triton")
+T0 = time.time()
+RESULTS: dict = {"correctness": [], "timings": [], "sweep": [], "model_fps": [], "errors": []}
+
+
+def log(msg: str) -> None:
+    print(f"[{time.time() - T0:6.1f}s] {msg}", flush=True)
+
+
+def guarded(label, fn, *args, **kwargs):
+    try:
+        return fn(*args, **kwargs)
+    except Exception as exc:  # one variant failing must not stop the others
+        text = f"{type(exc).__name__}: {str(exc).splitlines()[0][:300] if str(exc) else ''}"
+        log(f"FAILED {label}: {text}")
+        RESULTS["errors"].append({"label": label, "error": text, "traceback": traceback.format_exc()[-3000:]})
+        return None
+
+
+def bench_ms(fn, heavy=False) -> float:
+    """Median ms of ``fn()``: CUDA events after warm-up, L2 flushed (one wall-clock run in a dry run)."""
+    if DRY_RUN:
+        start = time.perf_counter()
+        fn()
+        return (time.perf_counter() - start) * 1e3
+    return _triton_do_bench(fn, warmup=10 if heavy else 25, rep=50 if heavy else 100, return_mode="median")
+
+
+# ----------------------------------------------------------------------------- shapes
+def model_a_stages(batch: int) -> dict[str, tuple]:
+    """(B, heads, H, W, d, window, shift) of every Swin block of posehead's model_a at the
+    benchmark configuration, as its encoder builds them (posehead.models.encoders)."""
+    c = get_config("model_a", **BENCHMARK)
+    stride, w = c.strides[0], c.window_size
+    assert isinstance(w, int)
+    head_dim = c.d_model // c.n_heads
+    H, W = c.image_size[0] // stride, c.image_size[1] // stride
+    shapes = {}
+    for i, dim in enumerate(c.swin_dims_resolved):
+        if i:
+            H, W = -(-H // 2), -(-W // 2)
+        for shift in (0, w // 2):
+            shapes[f"model_a s{i} {H}x{W} shift{shift}"] = (batch, max(1, dim // head_dim), H, W, head_dim, w, shift)
+    return shapes
+
+
+SWIN_T = {"swin-t stage1 480x640": (8, 3, 120, 160, 32, 7, 3)}
+if DRY_RUN:
+    SWIN_T = {"swin-t stage1 (dry)": (1, 2, 9, 11, 4, 4, 2)}
+    MODEL_A = {"model_a s0 (dry)": (1, 2, 5, 6, 4, 7, 3), "model_a s3 (dry)": (1, 2, 3, 4, 4, 7, 0)}
+else:
+    MODEL_A = model_a_stages(8)
+TIMED = {**SWIN_T, **MODEL_A}
+
+
+def make_inputs(B, heads, H, W, d, w, dtype, seed=0):
+    gen = torch.Generator(device=DEVICE).manual_seed(seed)
+    q, k, v = (torch.randn(B, heads, H, W, d, generator=gen, device=DEVICE).to(dtype) for _ in range(3))
+    table = (0.02 * torch.randn(heads, (2 * w - 1) ** 2, generator=gen, device=DEVICE)).to(dtype)
+    return q, k, v, table
+
+
+def call(impl, q, k, v, w, s, table):
+    return attnops.shifted_window_attention(q, k, v, w, s, table, impl=impl)
+
+
+# ----------------------------------------------------------------------------- 0. bandwidth
+def copy_bandwidth() -> float:
+    """Device-to-device copy bandwidth, bytes read + written per second: the DRAM floor below."""
+    n = 2**16 if DRY_RUN else 2**28  # 1 GiB of fp32
+    src = torch.randn(n, device=DEVICE)
+    dst = torch.empty_like(src)
+    ms = bench_ms(lambda: dst.copy_(src))
+    return 2 * n * 4 / (ms * 1e-3)
+
+
+# ----------------------------------------------------------------------------- 1. correctness
+def check_case(label, spec, dtype_name):
+    B, heads, H, W, d, w, s = spec
+    dtype = DTYPES[dtype_name]
+    q, k, v, table = make_inputs(min(B, 2), heads, H, W, d, w, dtype, seed=1)
+    grad_out = torch.randn_like(q)
+    leaves = [t.detach().to(F64).requires_grad_() for t in (q, k, v, table)]
+    ref = shifted_window_attention_reference(*leaves[:3], w, s, leaves[3])
+    ref_grads = torch.autograd.grad(ref, leaves, grad_out.to(F64))
+    ref = ref.detach()
+    for impl in ("sdpa", "triton"):
+        row = {"case": label, "dtype": dtype_name, "impl": impl}
+        if impl == "triton":  # the kernels into NaN-filled outputs: every element must be written
+            out = kernels.token_major_empty(*q.shape, dtype, DEVICE).fill_(math.nan)
+            kernels.shifted_window_attention_forward_triton(q, k, v, w, s, table, out=out)
+            bufs = tuple(kernels.token_major_empty(*q.shape, dtype, DEVICE).fill_(math.nan) for _ in range(3))
+            kern_grads = kernels.shifted_window_attention_backward_triton(grad_out, q, k, v, w, s, table, out=bufs)
+            row["nan_left"] = int(out.isnan().sum()) + sum(int(g.isnan().sum()) for g in kern_grads)
+        args = [t.clone().requires_grad_() for t in (q, k, v, table)]
+        pub = call(impl, *args[:3], w, s, args[3])
+        grads = torch.autograd.grad(pub, args, grad_out)
+        if impl == "triton":
+            row["public_matches_kernel"] = bool(torch.equal(pub, out)) and all(
+                torch.equal(a, b) for a, b in zip(grads, kern_grads)
+            )
+        row["fwd"] = rel_err(pub, ref)
+        for name, g, r in zip(("dq", "dk", "dv", "dbias"), grads, ref_grads):
+            row[name] = rel_err(g, r)
+        errs = [row[n] for n in ("fwd", "dq", "dk", "dv", "dbias")]
+        tol = REL_TOL[dtype_name]
+        row["ok"] = (
+            all(e <= tol * 2 for e in errs) and row.get("nan_left", 0) == 0 and row.get("public_matches_kernel", True)
+        )
+        RESULTS["correctness"].append(row)
+        log(
+            f"check {label:<28} {dtype_name} {impl:<6} fwd {row['fwd']:.1e} dq {row['dq']:.1e} dk {row['dk']:.1e} "
+            f"dv {row['dv']:.1e} dbias {row['dbias']:.1e} {'ok' if row['ok'] else 'FAIL'}"
+        )
+
+
+def determinism_check():
+    B, heads, H, W, d, w, s = next(iter(SWIN_T.values()))
+    q, k, v, table = make_inputs(B, heads, H, W, d, w, next(iter(DTYPES.values())))
+    grad_out = torch.randn_like(q)
+    runs = [kernels.shifted_window_attention_backward_triton(grad_out, q, k, v, w, s, table) for _ in range(3)]
+    same = all(torch.equal(a, b) for other in runs[1:] for a, b in zip(runs[0], other))
+    RESULTS["bitwise_reproducible_backward"] = same
+    log(f"triton backward bitwise reproducible over 3 runs: {same}")
+
+
+# ----------------------------------------------------------------------------- 2. timings
+def forward_peak_extra_bytes(fn, out_bytes: int) -> int | None:
+    """Peak memory one forward allocates beyond its output (None off CUDA)."""
+    if DEVICE != "cuda":
+        return None
+    torch.cuda.synchronize()
+    torch.cuda.reset_peak_memory_stats()
+    before = torch.cuda.memory_allocated()
+    out = fn()
+    torch.cuda.synchronize()
+    peak = torch.cuda.max_memory_allocated() - before
+    del out
+    return peak - out_bytes
+
+
+def time_variant(label, spec, dtype_name, impl):
+    B, heads, H, W, d, w, s = spec
+    q, k, v, table = make_inputs(B, heads, H, W, d, w, DTYPES[dtype_name])
+    grad_out = torch.randn_like(q)
+    leaves = [t.clone().requires_grad_() for t in (q, k, v, table)]
+
+    def fwd():
+        with torch.no_grad():
+            return call(impl, q, k, v, w, s, table)
+
+    def fwd_bwd():
+        out = call(impl, *leaves[:3], w, s, leaves[3])
+        return torch.autograd.grad(out, leaves, grad_out)
+
+    heavy = impl == "reference"
+    row = {"shape": label, "dtype": dtype_name, "impl": impl, "spec": spec}
+    row["fwd_ms"] = bench_ms(fwd, heavy)
+    row["fwd_bwd_ms"] = bench_ms(fwd_bwd, heavy)
+    row["fwd_extra_bytes"] = forward_peak_extra_bytes(fwd, q.numel() * q.element_size())
+    if impl == "triton":  # the launchers alone: the public call adds validation and dispatch
+        row["kernel_fwd_ms"] = bench_ms(lambda: kernels.shifted_window_attention_forward_triton(q, k, v, w, s, table))
+        row["kernel_bwd_ms"] = bench_ms(
+            lambda: kernels.shifted_window_attention_backward_triton(grad_out, q, k, v, w, s, table)
+        )
+    # the DRAM floor of the forward: q, k, v read once, the output written once, at copy speed
+    row["fwd_floor_ms"] = 4 * q.numel() * q.element_size() / RESULTS["copy_bandwidth_Bps"] * 1e3
+    RESULTS["timings"].append(row)
+    extra = row["fwd_extra_bytes"]
+    log(
+        f"time {label:<28} {dtype_name} {impl:<9} fwd {row['fwd_ms']:8.3f} ms  fwd+bwd {row['fwd_bwd_ms']:8.3f} ms"
+        + (f"  fwd extra {extra / 2**20:.1f} MiB" if extra is not None else "")
+        + (f"  kernels {row['kernel_fwd_ms']:.3f} / {row['kernel_bwd_ms']:.3f} ms" if impl == "triton" else "")
+    )
+
+
+# ----------------------------------------------------------------------------- 3. sweep
+def sweep(label, spec, dtype_name):
+    B, heads, H, W, d, w, s = spec
+    q, k, v, table = make_inputs(B, heads, H, W, d, w, DTYPES[dtype_name])
+    grad_out = torch.randn_like(q)
+    for per_program in (1, 2, 4) if DRY_RUN else (1, 2, 4, 8, 16, 32):
+        for warps in (4,) if DRY_RUN else (4, 8):
+            cfg = kernels.KernelConfig(windows_per_program=per_program, num_warps=warps)
+            row = {"shape": label, "dtype": dtype_name, "windows_per_program": per_program, "num_warps": warps}
+            if per_program <= 8:
+                row["fwd_ms"] = bench_ms(
+                    lambda cfg=cfg: kernels.shifted_window_attention_forward_triton(q, k, v, w, s, table, config=cfg)
+                )
+            row["bwd_ms"] = bench_ms(
+                lambda cfg=cfg: kernels.shifted_window_attention_backward_triton(
+                    grad_out, q, k, v, w, s, table, config=cfg
+                )
+            )
+            RESULTS["sweep"].append(row)
+            fwd = f"{row['fwd_ms']:.3f}" if "fwd_ms" in row else "-"
+            log(
+                f"sweep {label} {dtype_name} windows/program {per_program:>2} warps {warps}: fwd {fwd} bwd {row['bwd_ms']:.3f} ms"
+            )
+
+
+# ----------------------------------------------------------------------------- 4. model fps
+def model_fps():
+    from posehead.measure import measure_fps
+
+    batch, size = (1, (32, 32)) if DRY_RUN else (8, tuple(BENCHMARK["image_size"]))
+    torch.manual_seed(0)
+    model = build_model("model_a", **BENCHMARK).eval()
+    images = torch.rand(batch, 3, *size)
+    K = torch.tensor([[500.0, 0, size[1] / 2], [0, 500.0, size[0] / 2], [0, 0, 1]]).expand(batch, 3, 3).clone()
+    dtype = "float32" if DRY_RUN else "bfloat16"
+    outputs = {}
+    for impl in ("sdpa", "triton"):
+        for m in model.modules():
+            if isinstance(m, ShiftedWindowAttention):
+                m.impl = impl
+        r = measure_fps(model, images, K, DEVICE, dtype, max_seconds=0.2 if DRY_RUN else 3.0)
+        with torch.no_grad(), torch.autocast(DEVICE, dtype=torch.bfloat16, enabled=not DRY_RUN):
+            outputs[impl] = model(images.to(DEVICE), K.to(DEVICE))["pred_logits"].float()
+        row = {"impl": impl, "batch": batch, "dtype": dtype, "fps": r["fps"], "median_ms": r["median_s"] * 1e3}
+        RESULTS["model_fps"].append(row)
+        log(
+            f"model_a forward batch {batch} {dtype} shifted_window={impl}: {r['fps']:.0f} fps ({row['median_ms']:.2f} ms)"
+        )
+    # the same weights either way: the class logits agree to the dtype's rounding
+    diff = ((outputs["sdpa"] - outputs["triton"]).abs().max() / outputs["sdpa"].abs().max()).item()
+    RESULTS["model_logits_rel_diff"] = diff
+    log(f"model_a pred_logits sdpa vs triton: max |diff| / max |logit| {diff:.1e}")
+
+
+# ----------------------------------------------------------------------------- report
+def device_name() -> str:
+    return "CPU (dry run)" if DRY_RUN else torch.cuda.get_device_name()
+
+
+def tables() -> str:
+    lines = [
+        f"\n## shifted-window attention on {device_name()} (torch {torch.__version__}, triton {triton.__version__}); "
+        f"copy bandwidth {RESULTS['copy_bandwidth_Bps'] / 1e9:.0f} GB/s\n"
+    ]
+    rows = RESULTS["correctness"]
+    bad = [r for r in rows if not r["ok"]]
+    lines.append(
+        f"correctness: {len(rows) - len(bad)}/{len(rows)} variants ok (rel. norm error of the output and "
+        "dq, dk, dv, dbias vs fp64; tol fp32 2e-5, bf16 2e-2; triton outputs NaN-poisoned)"
+    )
+    worst: dict = {}
+    for r in rows:
+        key = (r["dtype"], r["impl"])
+        worst[key] = max(worst.get(key, 0.0), *(r[n] for n in ("fwd", "dq", "dk", "dv", "dbias")))
+    lines.append("worst rel err: " + ", ".join(f"{d}/{i} {e:.1e}" for (d, i), e in sorted(worst.items())))
+    lines.extend(f"  FAIL {r}" for r in bad)
+    lines.append(f"triton backward bitwise reproducible (3 runs): {RESULTS.get('bitwise_reproducible_backward')}\n")
+    lines.append(
+        "(public shifted_window_attention calls; x sdpa: speed-up over sdpa; fwd extra: peak memory a forward "
+        "allocates beyond its output; kern: the triton launchers alone)\n"
+    )
+    lines.append(
+        "| shape | dtype | impl | fwd ms | fwd+bwd ms | fwd x sdpa | f+b x sdpa | fwd extra MiB "
+        "| kern fwd / bwd ms | kern fwd / floor |"
+    )
+    lines.append("|---|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    base = {(r["shape"], r["dtype"]): r for r in RESULTS["timings"] if r["impl"] == "sdpa"}
+    for r in RESULTS["timings"]:
+        b = base.get((r["shape"], r["dtype"]))
+        sf = f"{b['fwd_ms'] / r['fwd_ms']:.2f}" if b else "-"
+        sb = f"{b['fwd_bwd_ms'] / r['fwd_bwd_ms']:.2f}" if b else "-"
+        extra = "-" if r["fwd_extra_bytes"] is None else f"{r['fwd_extra_bytes'] / 2**20:.1f}"
+        kern = f"{r['kernel_fwd_ms']:.3f} / {r['kernel_bwd_ms']:.3f}" if "kernel_fwd_ms" in r else ""
+        floor = f"{r['kernel_fwd_ms'] / r['fwd_floor_ms']:.1f}" if "kernel_fwd_ms" in r else ""
+        lines.append(
+            f"| {r['shape']} | {r['dtype']} | {r['impl']} | {r['fwd_ms']:.3f} | {r['fwd_bwd_ms']:.3f} | "
+            f"{sf} | {sb} | {extra} | {kern} | {floor} |"
+        )
+    if RESULTS["sweep"]:
+        lines.append("\n| sweep shape | dtype | windows/program | warps | kernel fwd ms | kernel bwd ms |")
+        lines.append("|---|---|---:|---:|---:|---:|")
+        for r in RESULTS["sweep"]:
+            fwd = f"{r['fwd_ms']:.3f}" if "fwd_ms" in r else "-"
+            lines.append(
+                f"| {r['shape']} | {r['dtype']} | {r['windows_per_program']} | {r['num_warps']} | {fwd} | {r['bwd_ms']:.3f} |"
+            )
+    if RESULTS["model_fps"]:
+        lines.append("\n| model | batch | dtype | shifted_window impl | fps | ms / batch |")
+        lines.append("|---|---:|---|---|---:|---:|")
+        for r in RESULTS["model_fps"]:
+            lines.append(
+                f"| model_a (BENCHMARK) | {r['batch']} | {r['dtype']} | {r['impl']} | {r['fps']:.0f} | {r['median_ms']:.2f} |"
+            )
+        lines.append(
+            f"\npred_logits sdpa vs triton: max |diff| / max |logit| {RESULTS.get('model_logits_rel_diff', math.nan):.1e}"
+        )
+    if RESULTS["errors"]:
+        lines.append(f"\n{len(RESULTS['errors'])} variant(s) FAILED:")
+        lines.extend(f"- {e['label']}: {e['error'][:200]}" for e in RESULTS["errors"])
+    lines.append(f"\ntotal {time.time() - T0:.0f} s")
+    return "\n".join(lines)
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.gpu_shifted_window", description=__doc__.split("\n")[0])
+    parser.add_argument("--json", metavar="PATH", help="write every result to this JSON file")
+    parser.add_argument("--budget-s", type=float, default=150.0, help="skip optional work after this many seconds")
+    parser.add_argument("--dry-run", action="store_true", help="smoke-test on a CPU (Triton interpreter, tiny shapes)")
+    args = parser.parse_args(argv)
+    if args.json:  # fail now, not after the run
+        with open(args.json, "a"):
+            pass
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if not DRY_RUN and not torch.cuda.is_available():
+        print("no CUDA device: nothing to do (--dry-run smoke-tests the script on a CPU)")
+        return 1
+    torch.manual_seed(0)
+    RESULTS["env"] = dict(
+        device=device_name(), torch=torch.__version__, triton=triton.__version__, python=platform.python_version()
+    )
+    log(f"{RESULTS['env']}")
+    RESULTS["copy_bandwidth_Bps"] = guarded("copy bandwidth", copy_bandwidth) or 3.0e12
+    log(f"copy bandwidth {RESULTS['copy_bandwidth_Bps'] / 1e9:.0f} GB/s")
+    checks = {**SWIN_T, **dict(list(MODEL_A.items())[:2]), "odd d5 w4 s2": (2, 3, 9, 13, 5, 4, 2)}
+    if DRY_RUN:
+        checks["odd d5 w4 s2"] = (1, 2, 5, 7, 5, 4, 2)
+    for label, spec in checks.items():
+        for dtype_name in DTYPES:
+            guarded(f"check {label} {dtype_name}", check_case, label, spec, dtype_name)
+    guarded("determinism", determinism_check)
+    for label, spec in TIMED.items():
+        for dtype_name in DTYPES:
+            for impl in IMPLS:
+                if impl == "reference" and time.time() - T0 > args.budget_s - 60:
+                    continue
+                guarded(f"time {label} {dtype_name} {impl}", time_variant, label, spec, dtype_name, impl)
+    for label, spec in SWIN_T.items():
+        for dtype_name in DTYPES:
+            if time.time() - T0 > args.budget_s:
+                log("time budget reached: sweep skipped")
+                break
+            guarded(f"sweep {label} {dtype_name}", sweep, label, spec, dtype_name)
+    guarded("model fps", model_fps)
+    report = tables()
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(RESULTS, f, indent=1, default=str)
+    print(report)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
