@@ -42,6 +42,7 @@ if DRY_RUN:
 
 # isort: split
 import argparse  # noqa: E402
+import itertools  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import platform  # noqa: E402
@@ -241,28 +242,30 @@ def time_variant(label, spec, dtype_name, impl):
 
 
 # ----------------------------------------------------------------------------- 3. sweep
-def sweep(label, spec, dtype_name):
+def sweep(label, spec, dtype_name, budget_s):
+    """The launchers at every (warps, pipeline stages, windows per program) blocking."""
     B, heads, H, W, d, w, s = spec
     q, k, v, table = make_inputs(B, heads, H, W, d, w, DTYPES[dtype_name])
     grad_out = torch.randn_like(q)
-    for per_program in (1, 2, 4) if DRY_RUN else (1, 2, 4, 8, 16, 32):
-        for warps in (4,) if DRY_RUN else (4, 8):
-            cfg = kernels.KernelConfig(windows_per_program=per_program, num_warps=warps)
-            row = {"shape": label, "dtype": dtype_name, "windows_per_program": per_program, "num_warps": warps}
-            if per_program <= 8:
-                row["fwd_ms"] = bench_ms(
-                    lambda cfg=cfg: kernels.shifted_window_attention_forward_triton(q, k, v, w, s, table, config=cfg)
-                )
-            row["bwd_ms"] = bench_ms(
-                lambda cfg=cfg: kernels.shifted_window_attention_backward_triton(
-                    grad_out, q, k, v, w, s, table, config=cfg
-                )
-            )
-            RESULTS["sweep"].append(row)
-            fwd = f"{row['fwd_ms']:.3f}" if "fwd_ms" in row else "-"
-            log(
-                f"sweep {label} {dtype_name} windows/program {per_program:>2} warps {warps}: fwd {fwd} bwd {row['bwd_ms']:.3f} ms"
-            )
+    # float32's IEEE dots run on the FMA units with their operands in registers: 4 warps spill
+    variants = [(4, 2)] if DRY_RUN else [(4, 1), (4, 2), (8, 1), (8, 2)] if dtype_name == "bf16" else [(8, 1), (8, 2)]
+    for (warps, stages), per_program in itertools.product(variants, (1, 2, 4) if DRY_RUN else (1, 2, 4, 8, 16)):
+        if time.time() - T0 > budget_s:
+            log("time budget reached: sweep cut short")
+            return
+        cfg = kernels.KernelConfig(windows_per_program=per_program, num_warps=warps, num_stages=stages)
+        row = dict(shape=label, dtype=dtype_name, windows_per_program=per_program, num_warps=warps, num_stages=stages)
+        row["fwd_ms"] = bench_ms(
+            lambda cfg=cfg: kernels.shifted_window_attention_forward_triton(q, k, v, w, s, table, config=cfg)
+        )
+        row["bwd_ms"] = bench_ms(
+            lambda cfg=cfg: kernels.shifted_window_attention_backward_triton(grad_out, q, k, v, w, s, table, config=cfg)
+        )
+        RESULTS["sweep"].append(row)
+        log(
+            f"sweep {label} {dtype_name} warps {warps} stages {stages} windows/program {per_program:>2}: "
+            f"fwd {row['fwd_ms']:.3f} bwd {row['bwd_ms']:.3f} ms"
+        )
 
 
 # ----------------------------------------------------------------------------- 4. model fps
@@ -339,12 +342,12 @@ def tables() -> str:
             f"{sf} | {sb} | {extra} | {kern} | {floor} |"
         )
     if RESULTS["sweep"]:
-        lines.append("\n| sweep shape | dtype | windows/program | warps | kernel fwd ms | kernel bwd ms |")
-        lines.append("|---|---|---:|---:|---:|---:|")
+        lines.append("\n| sweep shape | dtype | warps | stages | windows/program | kernel fwd ms | kernel bwd ms |")
+        lines.append("|---|---|---:|---:|---:|---:|---:|")
         for r in RESULTS["sweep"]:
-            fwd = f"{r['fwd_ms']:.3f}" if "fwd_ms" in r else "-"
             lines.append(
-                f"| {r['shape']} | {r['dtype']} | {r['windows_per_program']} | {r['num_warps']} | {fwd} | {r['bwd_ms']:.3f} |"
+                f"| {r['shape']} | {r['dtype']} | {r['num_warps']} | {r['num_stages']} | {r['windows_per_program']} "
+                f"| {r['fwd_ms']:.3f} | {r['bwd_ms']:.3f} |"
             )
     if RESULTS["model_fps"]:
         lines.append("\n| model | batch | dtype | shifted_window impl | fps | ms / batch |")
@@ -405,7 +408,7 @@ def main(argv=None) -> int:
             if time.time() - T0 > args.budget_s:
                 log("time budget reached: sweep skipped")
                 break
-            guarded(f"sweep {label} {dtype_name}", sweep, label, spec, dtype_name)
+            guarded(f"sweep {label} {dtype_name}", sweep, label, spec, dtype_name, args.budget_s)
     guarded("model fps", model_fps)
     report = tables()
     if args.json:

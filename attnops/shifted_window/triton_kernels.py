@@ -155,13 +155,25 @@ def _program_setup(heads, n_windows, windows_per_program, D: tl.constexpr, BLOCK
 
 
 @triton.jit
-def _offsets(b, head, i, j, ch, s_b, s_h, s_row, s_col, s_ch, USE_INT64: tl.constexpr):
-    """[BLOCK, BLOCK_D] element offsets of tokens (i, j), channels ``ch`` of image ``b`` and
-    head ``head`` (int64 scalars) in a (B, heads, H, W, d) tensor of strides ``s_*``."""
+def _tile_ptrs(ptr, b, head, i, j, ch, s_b, s_h, s_row, s_col, s_ch, USE_INT64: tl.constexpr):
+    """[BLOCK, BLOCK_D] pointers to tokens (i, j), channels ``ch`` of image ``b`` and head
+    ``head`` (int64 scalars) of a (B, heads, H, W, d) tensor with strides ``s_*``: the int64
+    (image, head) base is added to the scalar pointer first, so the per-element offsets stay
+    int32 (unless USE_INT64)."""
     if USE_INT64:
         i = i.to(tl.int64)
         j = j.to(tl.int64)
-    return (b * s_b + head * s_h) + (i * s_row + j * s_col)[:, None] + (ch * s_ch)[None, :]
+    base = ptr + (b * s_b + head * s_h)
+    return base + ((i * s_row + j * s_col)[:, None] + (ch * s_ch)[None, :])
+
+
+@triton.jit
+def _tile_mask(real, ch_ok, D: tl.constexpr, BLOCK_D: tl.constexpr):
+    """[BLOCK, BLOCK_D] mask of real tokens' channels. With no channel tail it is constant along
+    the channels, which lets the loads and stores of a row vectorise."""
+    if D == BLOCK_D:
+        return tl.broadcast_to(real[:, None], [real.shape[0], BLOCK_D])
+    return real[:, None] & ch_ok[None, :]
 
 
 # --------------------------------------------------------------------------- forward
@@ -213,7 +225,7 @@ def _swin_attn_fwd_kernel(
 ):
     head, _, first, last, ch, scale = _program_setup(heads, n_windows, windows_per_program, D, BLOCK_D, IS_F64)
     cdt = scale.dtype
-    ch_ok = (ch < D)[None, :]
+    ch_ok = ch < D
     bias = _bias_tile(bias_ptr, head, WINDOW, BLOCK, cdt) if HAS_BIAS else 0.0
     windows_per_image = n_win_rows * n_win_cols
     h64 = head.to(tl.int64)
@@ -223,14 +235,14 @@ def _swin_attn_fwd_kernel(
         i, j, real, row_region, col_region = _window_slots(
             n, n_win_rows, n_win_cols, H, W, Hp, Wp, WINDOW, SHIFT, BLOCK
         )
-        mask = real[:, None] & ch_ok
-        q = tl.load(q_ptr + _offsets(b, h64, i, j, ch, sq_b, sq_h, sq_i, sq_j, sq_c, USE_INT64), mask=mask, other=0.0)
-        k = tl.load(k_ptr + _offsets(b, h64, i, j, ch, sk_b, sk_h, sk_i, sk_j, sk_c, USE_INT64), mask=mask, other=0.0)
-        v = tl.load(v_ptr + _offsets(b, h64, i, j, ch, sv_b, sv_h, sv_i, sv_j, sv_c, USE_INT64), mask=mask, other=0.0)
+        mask = _tile_mask(real, ch_ok, D, BLOCK_D)
+        q = tl.load(_tile_ptrs(q_ptr, b, h64, i, j, ch, sq_b, sq_h, sq_i, sq_j, sq_c, USE_INT64), mask=mask, other=0.0)
+        k = tl.load(_tile_ptrs(k_ptr, b, h64, i, j, ch, sk_b, sk_h, sk_i, sk_j, sk_c, USE_INT64), mask=mask, other=0.0)
+        v = tl.load(_tile_ptrs(v_ptr, b, h64, i, j, ch, sv_b, sv_h, sv_i, sv_j, sv_c, USE_INT64), mask=mask, other=0.0)
         p = _window_probabilities(q, k, bias, scale, row_region, col_region, real, HAS_BIAS, PRECISION)
         out = tl.dot(p.to(v.dtype), v, input_precision=PRECISION)
-        o_off = _offsets(b, h64, i, j, ch, so_b, so_h, so_i, so_j, so_c, USE_INT64)
-        tl.store(out_ptr + o_off, out.to(out_ptr.dtype.element_ty), mask=mask)
+        o_ptrs = _tile_ptrs(out_ptr, b, h64, i, j, ch, so_b, so_h, so_i, so_j, so_c, USE_INT64)
+        tl.store(o_ptrs, out.to(out_ptr.dtype.element_ty), mask=mask)
 
 
 # --------------------------------------------------------------------------- backward
@@ -291,7 +303,7 @@ def _swin_attn_bwd_kernel(
 ):
     head, group, first, last, ch, scale = _program_setup(heads, n_windows, windows_per_program, D, BLOCK_D, IS_F64)
     cdt = scale.dtype
-    ch_ok = (ch < D)[None, :]
+    ch_ok = ch < D
     bias = _bias_tile(bias_ptr, head, WINDOW, BLOCK, cdt) if HAS_BIAS else 0.0
     dbias = tl.zeros([BLOCK, BLOCK], dtype=cdt)  # this program's sum of dS over its windows
     windows_per_image = n_win_rows * n_win_cols
@@ -302,13 +314,13 @@ def _swin_attn_bwd_kernel(
         i, j, real, row_region, col_region = _window_slots(
             n, n_win_rows, n_win_cols, H, W, Hp, Wp, WINDOW, SHIFT, BLOCK
         )
-        mask = real[:, None] & ch_ok
-        q = tl.load(q_ptr + _offsets(b, h64, i, j, ch, sq_b, sq_h, sq_i, sq_j, sq_c, USE_INT64), mask=mask, other=0.0)
-        k = tl.load(k_ptr + _offsets(b, h64, i, j, ch, sk_b, sk_h, sk_i, sk_j, sk_c, USE_INT64), mask=mask, other=0.0)
-        v = tl.load(v_ptr + _offsets(b, h64, i, j, ch, sv_b, sv_h, sv_i, sv_j, sv_c, USE_INT64), mask=mask, other=0.0)
+        mask = _tile_mask(real, ch_ok, D, BLOCK_D)
+        q = tl.load(_tile_ptrs(q_ptr, b, h64, i, j, ch, sq_b, sq_h, sq_i, sq_j, sq_c, USE_INT64), mask=mask, other=0.0)
+        k = tl.load(_tile_ptrs(k_ptr, b, h64, i, j, ch, sk_b, sk_h, sk_i, sk_j, sk_c, USE_INT64), mask=mask, other=0.0)
+        v = tl.load(_tile_ptrs(v_ptr, b, h64, i, j, ch, sv_b, sv_h, sv_i, sv_j, sv_c, USE_INT64), mask=mask, other=0.0)
         # dO of padded query slots is 0 (masked): their rows of dP, and so of dS, vanish
-        do_off = _offsets(b, h64, i, j, ch, sdo_b, sdo_h, sdo_i, sdo_j, sdo_c, USE_INT64)
-        do = tl.load(do_ptr + do_off, mask=mask, other=0.0).to(q.dtype)
+        do_ptrs = _tile_ptrs(do_ptr, b, h64, i, j, ch, sdo_b, sdo_h, sdo_i, sdo_j, sdo_c, USE_INT64)
+        do = tl.load(do_ptrs, mask=mask, other=0.0).to(q.dtype)
         p = _window_probabilities(q, k, bias, scale, row_region, col_region, real, HAS_BIAS, PRECISION)
         dv = tl.dot(tl.trans(p.to(q.dtype)), do, input_precision=PRECISION)
         dp = tl.dot(do, tl.trans(v), input_precision=PRECISION)
@@ -316,11 +328,16 @@ def _swin_attn_bwd_kernel(
         ds = p * (dp - tl.sum(p * dp, axis=1)[:, None])
         dq = tl.dot(ds.to(q.dtype), k, input_precision=PRECISION) * scale
         dk = tl.dot(tl.trans(ds.to(q.dtype)), q, input_precision=PRECISION) * scale
-        g_off = _offsets(b, h64, i, j, ch, sg_b, sg_h, sg_i, sg_j, sg_c, USE_INT64)
-        out_ty = dq_ptr.dtype.element_ty
-        tl.store(dq_ptr + g_off, dq.to(out_ty), mask=mask)
-        tl.store(dk_ptr + g_off, dk.to(out_ty), mask=mask)
-        tl.store(dv_ptr + g_off, dv.to(out_ty), mask=mask)
+        out_ty = dq_ptr.dtype.element_ty  # dq, dk and dv share one layout (strides sg_*)
+        tl.store(
+            _tile_ptrs(dq_ptr, b, h64, i, j, ch, sg_b, sg_h, sg_i, sg_j, sg_c, USE_INT64), dq.to(out_ty), mask=mask
+        )
+        tl.store(
+            _tile_ptrs(dk_ptr, b, h64, i, j, ch, sg_b, sg_h, sg_i, sg_j, sg_c, USE_INT64), dk.to(out_ty), mask=mask
+        )
+        tl.store(
+            _tile_ptrs(dv_ptr, b, h64, i, j, ch, sg_b, sg_h, sg_i, sg_j, sg_c, USE_INT64), dv.to(out_ty), mask=mask
+        )
         if HAS_BIAS:
             dbias += ds
     if HAS_BIAS:
@@ -353,22 +370,32 @@ def _block(window_size: int) -> int:
     return max(16, triton.next_power_of_2(window_size * window_size))
 
 
-def _warps(block: int) -> int:
-    return {16: 1, 32: 2, 64: 4}.get(block, 8)
+def _warps(block: int, wide: int) -> int:
+    """Warps for a tile of ``block`` slots: one per 16 rows of a 16/32-slot tile, ``wide`` (4 or
+    8) for 64 slots, 8 for 128."""
+    return {16: 1, 32: 2, 64: wide}.get(block, 8)
 
 
 @functools.lru_cache(maxsize=256)
-def forward_config(n_windows: int, heads: int, window_size: int) -> KernelConfig:
-    """Forward: two windows a program (one head), 4 warps for a 64-slot tile."""
-    return KernelConfig(windows_per_program=2, num_warps=_warps(_block(window_size)), num_stages=2)
+def forward_config(n_windows: int, heads: int, window_size: int, dtype: torch.dtype) -> KernelConfig:
+    """Forward blocking: two windows a program. 16-bit: 4 warps, 2 pipeline stages (the next
+    window's q, k, v copied asynchronously; 149 registers for w = 7, d = 32 on sm_90). float32
+    (IEEE dots on the FMA units, operands in registers): 8 warps, 1 stage (122 registers; 4
+    warps spill)."""
+    half = dtype in (torch.float16, torch.bfloat16)
+    block = _block(window_size)
+    return KernelConfig(windows_per_program=2, num_warps=_warps(block, 4 if half else 8), num_stages=2 if half else 1)
 
 
 @functools.lru_cache(maxsize=256)
-def backward_config(n_windows: int, heads: int, window_size: int) -> KernelConfig:
-    """Backward: enough windows a program that the bias-gradient buffer (one N x N tile a
-    program) stays near 1024 programs' worth, at least one window a program."""
+def backward_config(n_windows: int, heads: int, window_size: int, dtype: torch.dtype) -> KernelConfig:
+    """Backward blocking: 8 warps (P, dP, dS, the dS sum and three gradient tiles are live: 4
+    warps spill), 2 stages for 16-bit inputs, 1 for float32; enough windows a program that the
+    bias-gradient buffer (one N x N tile a program) holds about 1024 programs' tiles."""
+    half = dtype in (torch.float16, torch.bfloat16)
     per_program = max(1, triton.cdiv(n_windows * heads, 1024))
-    return KernelConfig(windows_per_program=per_program, num_warps=_warps(_block(window_size)), num_stages=2)
+    block = _block(window_size)
+    return KernelConfig(windows_per_program=per_program, num_warps=_warps(block, 8), num_stages=2 if half else 1)
 
 
 def token_major_empty(
@@ -400,7 +427,8 @@ def _common_args(q, window_size, shift_size, tensors, config: KernelConfig):
         BLOCK_D=max(16, triton.next_power_of_2(d)),
         IS_F64=is_f64,
         USE_INT64=max(_extent(t) for t in tensors) > _INT32_SAFE_EXTENT,
-        PRECISION="ieee",  # float32 dots in true fp32 (Triton's default is TF32); ignored for 16-bit
+        # float32 dots in true fp32 (Triton's default would be TF32); 16-bit inputs: the default
+        PRECISION="ieee" if q.dtype in (torch.float32, torch.float64) else "tf32",
         num_warps=config.num_warps,
         num_stages=config.num_stages,
     )
@@ -427,7 +455,7 @@ def shifted_window_attention_forward_triton(
         out = token_major_empty(B, heads, H, W, d, q.dtype, q.device)
     if out.numel() == 0:
         return out
-    cfg = config or forward_config(B * -(-H // window_size) * -(-W // window_size), heads, window_size)
+    cfg = config or forward_config(B * -(-H // window_size) * -(-W // window_size), heads, window_size, q.dtype)
     sizes, meta, groups = _common_args(q, window_size, shift_size, (q, k, v, out), cfg)
     bias = rel_pos_bias.contiguous() if rel_pos_bias is not None else q
     _swin_attn_fwd_kernel[(groups * heads,)](
@@ -465,7 +493,7 @@ def shifted_window_attention_backward_triton(
         dbias = None if rel_pos_bias is None else torch.zeros_like(rel_pos_bias)
         return dq, dk, dv, dbias
     n_windows = B * -(-H // w) * -(-W // w)
-    cfg = config or backward_config(n_windows, heads, w)
+    cfg = config or backward_config(n_windows, heads, w, q.dtype)
     sizes, meta, groups = _common_args(q, w, shift_size, (q, k, v, grad_out, dq), cfg)
     has_bias = rel_pos_bias is not None
     bias = rel_pos_bias.contiguous() if rel_pos_bias is not None else q
