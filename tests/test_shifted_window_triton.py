@@ -41,6 +41,7 @@ import attnops  # noqa: E402
 from attnops.flops import shifted_window_attention_flops  # noqa: E402
 from attnops.registry import registry  # noqa: E402
 from attnops.shifted_window import triton as triton_impl  # noqa: E402
+from attnops.shifted_window import triton_common  # noqa: E402
 from attnops.shifted_window import triton_kernels as kernels  # noqa: E402
 from attnops.shifted_window.reference import shifted_window_attention_reference  # noqa: E402
 
@@ -190,7 +191,7 @@ def test_int64_index_path_matches(monkeypatch):
     grad_out = torch.randn_like(q)
     out32 = kernels.shifted_window_attention_forward_triton(q, k, v, w, s, table)
     grads32 = kernels.shifted_window_attention_backward_triton(grad_out, q, k, v, w, s, table)
-    monkeypatch.setattr(kernels, "_INT32_SAFE_EXTENT", 0)
+    monkeypatch.setattr(triton_common, "_INT32_SAFE_EXTENT", 0)
     out64 = kernels.shifted_window_attention_forward_triton(q, k, v, w, s, table)
     grads64 = kernels.shifted_window_attention_backward_triton(grad_out, q, k, v, w, s, table)
     assert torch.equal(out32, out64)

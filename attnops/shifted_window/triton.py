@@ -18,7 +18,8 @@ None).
 
 Kernels:
 
-* ``cuda``: the Triton kernels of :mod:`.triton_kernels`;
+* ``cuda``: the Triton kernels of :mod:`.triton_kernels` (:mod:`.triton_common`,
+  :mod:`.triton_forward`, :mod:`.triton_backward`);
 * ``cpu``, chosen by the op's ``cpu_kernel`` argument (no global switch): ``"torch"`` (the
   default for a direct call) runs the ``"sdpa"`` implementation forward and the explicit
   window-attention gradient formulas of :func:`shifted_window_attention_backward_torch`;
@@ -31,7 +32,7 @@ Validation: a direct call checks its inputs (:class:`~.inputs.ShiftedWindowInput
 
 Autograd saves q, k, v and the bias (no forward output, no log-sum-exp: the backward
 recomputes each window's softmax whole). The bias gradient is deterministic (per-program
-partial sums reduced in a fixed order, see :mod:`.triton_kernels`); there are no atomics, so no
+partial sums reduced in a fixed order, see :mod:`.triton_backward`); there are no atomics, so no
 non-deterministic mode either. Double backward is not supported.
 
 FLOPs: :func:`attnops.flops.shifted_window_attention_flops` (the count ``FlopCounterMode``
@@ -82,13 +83,14 @@ def _kernels():
 
 def kernels_interpreted() -> bool:
     """Whether the Triton kernels run under the interpreter (``TRITON_INTERPRET=1`` was set
-    before ``triton.language`` and :mod:`.triton_kernels` were first imported)."""
+    before ``triton.language`` and the kernel modules were first imported)."""
     if triton_unavailable_reason() is not None:
         return False
     import triton.language as tl
 
-    k = _kernels()
-    return all(type(fn).__name__ == "InterpretedFunction" for fn in (k._swin_attn_fwd_kernel, tl.sum, tl.zeros))
+    from .triton_forward import _swin_attn_fwd_kernel
+
+    return all(type(fn).__name__ == "InterpretedFunction" for fn in (_swin_attn_fwd_kernel, tl.sum, tl.zeros))
 
 
 def _check_cpu_kernel(cpu_kernel: str) -> None:
