@@ -105,7 +105,9 @@ def _bias_tile(bias_ptr, head, WINDOW: tl.constexpr, BLOCK: tl.constexpr, cdt: t
 
 
 @triton.jit
-def _window_probabilities(q, k, bias, scale, row_region, col_region, real, HAS_BIAS: tl.constexpr, PRECISION):
+def _window_probabilities(
+    q, k, bias, scale, row_region, col_region, real, HAS_BIAS: tl.constexpr, PRECISION: tl.constexpr
+):
     """Softmax over the allowed keys of each query row of one window tile: [BLOCK, BLOCK] in
     the compute dtype. Rows with no allowed key (slots that are not real tokens) are all 0."""
     scores = tl.dot(q, tl.trans(k), input_precision=PRECISION) * scale
