@@ -9,10 +9,19 @@ left out, as elementwise ops are); the backward of a MAC ``y += u * v`` is two M
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from torch.utils import flop_counter
 
-__all__ = ["MS_DEFORM_ATTN_MACS_PER_POINT_CHANNEL", "ms_deform_attn_flops", "register_sdpa_cpu_flop_formulas"]
+__all__ = [
+    "GRID_SAMPLE_MACS_PER_SAMPLE_CHANNEL",
+    "MS_DEFORM_ATTN_MACS_PER_POINT_CHANNEL",
+    "grid_sample_flops",
+    "ms_deform_attn_flops",
+    "register_grid_sample_flop_formulas",
+    "register_sdpa_cpu_flop_formulas",
+]
 
 #: Forward MACs per (sampling point, channel): bilinear interpolation of the four corners
 #: (4 MACs) + weighting the interpolated value by the attention weight (1 MAC).
@@ -33,6 +42,56 @@ def ms_deform_attn_flops(B: int, Q: int, M: int, L: int, P: int, D: int, backwar
     """
     macs = B * Q * M * L * P * D * MS_DEFORM_ATTN_MACS_PER_POINT_CHANNEL
     return 2 * macs * (2 if backward else 1)
+
+
+#: Multiply-adds per output sample and channel of 2-D ``grid_sample`` by interpolation mode
+#: (aten's ``interpolation_mode``: 0 bilinear, 1 nearest, 2 bicubic): the 4 (16) corner taps
+#: weighted and summed; nearest copies one value.
+GRID_SAMPLE_MACS_PER_SAMPLE_CHANNEL = {0: 4, 1: 0, 2: 16}
+
+
+def grid_sample_flops(
+    input_shape: Sequence[int], grid_shape: Sequence[int], interpolation_mode: int, backward_outputs: int = 0
+) -> int:
+    """FLOPs of 2-D ``grid_sample`` (``aten.grid_sampler_2d``), forward or backward.
+
+    Forward: ``2 * macs * N * C * H_out * W_out`` with ``macs`` from
+    :data:`GRID_SAMPLE_MACS_PER_SAMPLE_CHANNEL`. Backward (``backward_outputs`` = how many of
+    grad_input and grad_grid are computed): each is one such pass (grad_input scatters every tap,
+    grad_grid takes a dot product per tap; nearest has neither), so both twice the forward.
+    """
+    N, C = input_shape[0], input_shape[1]
+    H_out, W_out = grid_shape[1], grid_shape[2]
+    flops = 2 * GRID_SAMPLE_MACS_PER_SAMPLE_CHANNEL.get(int(interpolation_mode), 0) * N * C * H_out * W_out
+    return flops * backward_outputs if backward_outputs else flops
+
+
+def register_grid_sample_flop_formulas() -> None:
+    """Teach ``FlopCounterMode`` 2-D ``grid_sample`` (which it counts as 0).
+
+    Why a formula on aten's op rather than another path for the deformable reference: the
+    reference is ``grid_sample``, and counting what it runs is the honest count; with its
+    weighted sum written as a matrix product (counted by PyTorch's own formula) its total is
+    :func:`ms_deform_attn_flops`, forward and backward. Any other ``grid_sample`` a user counts
+    gets the same convention (multiply-adds proportional to the channels). Called once when
+    attnops is imported; a torch that already has a formula is left alone.
+    """
+    aten = torch.ops.aten
+    if aten.grid_sampler_2d not in flop_counter.flop_registry:
+        flop_counter.register_flop_formula(aten.grid_sampler_2d)(_grid_sample_forward_flops)
+    if aten.grid_sampler_2d_backward not in flop_counter.flop_registry:
+        flop_counter.register_flop_formula(aten.grid_sampler_2d_backward)(_grid_sample_backward_flops)
+
+
+def _grid_sample_forward_flops(input_shape, grid_shape, interpolation_mode, *args, out_shape=None, **kwargs) -> int:
+    return grid_sample_flops(input_shape, grid_shape, interpolation_mode)
+
+
+def _grid_sample_backward_flops(
+    grad_shape, input_shape, grid_shape, interpolation_mode, padding_mode, align_corners, output_mask,
+    *args, out_shape=None, **kwargs,
+) -> int:  # fmt: skip
+    return grid_sample_flops(input_shape, grid_shape, interpolation_mode, backward_outputs=sum(map(bool, output_mask)))
 
 
 def register_sdpa_cpu_flop_formulas() -> None:
@@ -66,3 +125,4 @@ def _sdpa_cpu_backward_flops(
 
 
 register_sdpa_cpu_flop_formulas()
+register_grid_sample_flop_formulas()

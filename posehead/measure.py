@@ -2,9 +2,9 @@
 
 * **FLOPs** of one forward pass: ``FlopCounterMode`` (2 × multiply-adds of matmuls,
   convolutions, attention kernels and custom ops with a formula; softmax, norms and elementwise
-  work are not counted), plus, for deformable attention run by an implementation
-  ``FlopCounterMode`` cannot see (``grid_sample``, ``embedding_bag``), the op-level formula of
-  :mod:`attnops.flops`, so every implementation of a model reports the same count;
+  work are not counted), with every deformable-attention core counted once as the op-level
+  formula of :mod:`attnops.flops` (added where ``FlopCounterMode`` cannot see the
+  implementation), so every implementation of a model reports the same count;
 * **fps**: images per second of ``model(images, K)`` under ``no_grad``, median of many
   synchronised runs after warm-up (:mod:`attnops.timing`);
 * which attnops implementation ``impl="auto"`` picks per family, and the git commit measured.
@@ -66,33 +66,66 @@ def families_in_config(config) -> list[str]:
 
 
 def count_model_flops(model: nn.Module, images: torch.Tensor, K: torch.Tensor) -> dict[str, Any]:
-    """FLOPs of ``model(images, K)`` (see the module doc). Returns ``total``, ``by_op``,
-    ``deformable_formula`` (FLOPs added from :mod:`attnops.flops`, 0 if none) and ``method``."""
-    formula: list[int] = []
+    """FLOPs of ``model(images, K)`` (see the module doc).
 
-    def on_deformable(module, args, kwargs, output):
+    Every deformable-attention core is counted once, as :func:`attnops.flops.ms_deform_attn_flops`,
+    whatever implementation runs it: each ``MSDeformAttn`` call's own count (what
+    ``FlopCounterMode`` saw inside it, less its projections) is replaced by the formula. The
+    built-in implementations count exactly the formula on the CPU (the op's registered formula;
+    the reference's ``grid_sample`` and matrix product), so nothing changes for them; an
+    implementation ``FlopCounterMode`` cannot see (the ``"torch"`` one on CUDA, a plugin) gets it
+    added.
+
+    Returns ``total``, ``by_op``, ``deformable`` (FLOPs of the deformable cores, from the
+    formula), ``deformable_formula`` (what was added to ``FlopCounterMode``'s count for them, 0
+    if it counted them all), ``method``, ``batch`` and ``image_size``.
+    """
+    formula: list[int] = []
+    counted: list[int] = []
+    frames: list[list[int]] = []  # per open MSDeformAttn call: [total at entry, FLOPs of its children]
+    child_starts: list[int] = []
+
+    def total_now() -> int:
+        return int(counter.get_total_flops())
+
+    def on_enter(module, args):
+        frames.append([total_now(), 0])
+
+    def on_exit(module, args, kwargs, output):
         query = args[0] if args else kwargs["query"]
         B, Q = query.shape[:2]
+        start, children = frames.pop()
+        counted.append(total_now() - start - children)
         formula.append(
             ms_deform_attn_flops(
                 B=B, Q=Q, M=module.n_heads, L=module.n_levels, P=module.n_points, D=module.d_model // module.n_heads
             )
         )
 
-    hooks = [
-        m.register_forward_hook(on_deformable, with_kwargs=True)
-        for m in model.modules()
-        if isinstance(m, attnops.MSDeformAttn)
-    ]
+    def on_child_enter(module, args):
+        child_starts.append(total_now())
+
+    def on_child_exit(module, args, output):
+        frames[-1][1] += total_now() - child_starts.pop()
+
+    hooks = []
+    for m in model.modules():
+        if isinstance(m, attnops.MSDeformAttn):
+            hooks.append(m.register_forward_pre_hook(on_enter))
+            hooks.append(m.register_forward_hook(on_exit, with_kwargs=True))
+            for child in m.children():  # the projections
+                hooks.append(child.register_forward_pre_hook(on_child_enter))
+                hooks.append(child.register_forward_hook(on_child_exit))
     # FlopCounterMode's module tracker fails on views of parameters taken under no_grad
     # (they require grad but have no grad_fn): freeze the parameters while counting.
     requires = [p.requires_grad for p in model.parameters()]
     was_training = model.training
+    counter = flop_counter()
     try:
         model.eval()
         for p in model.parameters():
             p.requires_grad_(False)
-        with torch.no_grad(), flop_counter() as counter:
+        with torch.no_grad(), counter:
             model(images, K)
     finally:
         for p, r in zip(model.parameters(), requires):
@@ -101,17 +134,16 @@ def count_model_flops(model: nn.Module, images: torch.Tensor, K: torch.Tensor) -
             h.remove()
         model.train(was_training)
     by_op = {str(k).replace("aten.", ""): int(v) for k, v in counter.get_flop_counts().get("Global", {}).items()}
-    counted_deformable = sum(v for k, v in by_op.items() if "deform" in k)
     total = int(counter.get_total_flops())
-    added = 0
-    if formula and counted_deformable == 0:
-        added = int(sum(formula))
+    added = int(sum(formula) - sum(counted))
+    if added:
         total += added
         by_op["ms_deform_attn (attnops.flops formula)"] = added
     method = "FlopCounterMode" + (" + attnops.flops formula for ms_deform_attn" if added else "")
     return {
         "total": total,
         "by_op": by_op,
+        "deformable": int(sum(formula)),
         "deformable_formula": added,
         "method": method,
         "batch": int(images.shape[0]),

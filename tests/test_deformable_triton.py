@@ -305,14 +305,18 @@ def test_opcheck(cpu_kernel):
 
 
 @not_in_child
-def test_cpu_torch_backward_chunked_matches_reference():
-    """The plain-PyTorch CPU backward, forced into many chunks, equals the reference."""
+def test_cpu_torch_backward_op_chunked_matches_reference(monkeypatch):
+    """The op's CPU backward kernel (the "torch" implementation's), forced into many pieces,
+    equals the reference."""
+    from attnops.deformable import torch as torch_impl
+
     c = CASES["one_level_d3"]
     value, loc, attn = make_inputs(**c)
     grad_out = torch.randn(c["B"], c["Q"], c["M"] * c["D"], dtype=F64)
     _, ref_grads = reference_with_grads(value, c["shapes"], loc, attn, grad_out)
-    grads = triton_impl.ms_deform_attn_backward_cpu(
-        grad_out, value, torch.tensor(c["shapes"]), loc, attn, chunk_elements=64
+    monkeypatch.setattr(torch_impl, "_CHUNK_ENTRIES", 64)
+    grads = torch.ops.attnops.ms_deform_attn_backward(
+        grad_out, value, torch.tensor(c["shapes"]), loc, attn, False, "torch"
     )
     for got, want in zip(grads, ref_grads):
         torch.testing.assert_close(got, want, atol=1e-11, rtol=1e-9)
@@ -372,11 +376,13 @@ def test_op_validates_inputs():
 
 @not_in_child
 def test_spatial_shapes_list_is_cached_on_device():
-    first = triton_impl._shapes_on_device([(2, 3), (1, 1)], torch.device("cpu"))
+    from attnops.deformable.inputs import shapes_on_device
+
+    first = shapes_on_device([(2, 3), (1, 1)], torch.device("cpu"))
     assert first.dtype == torch.int64 and first.tolist() == [[2, 3], [1, 1]]
-    assert triton_impl._shapes_on_device(((2, 3), (1, 1)), torch.device("cpu")) is first
+    assert shapes_on_device(((2, 3), (1, 1)), torch.device("cpu")) is first
     t = torch.tensor([[4, 4]])
-    assert triton_impl._shapes_on_device(t, torch.device("cpu")) is t
+    assert shapes_on_device(t, torch.device("cpu")) is t
 
 
 # ----------------------------------------------------------------------------- registry

@@ -12,8 +12,10 @@ Two counters are checked:
   ``xfail(strict=True)`` with the reason (:data:`NOT_COUNTED_BY_FLOPCOUNTERMODE`): when the
   owner registers a formula the test passes, strict xfail fails it, and the mark goes.
 
-The deformable family is counted by the op-level formula of ``attnops.flops`` in the bench
-(every implementation computes the same sampling); its hand count is checked here too.
+Deformable attention is counted by the formula of ``attnops.flops`` on every CPU implementation:
+the ``torch.library`` op has it registered (``"torch"``, ``"triton"``), and the reference's
+``grid_sample`` has the formula ``attnops.flops`` registers, with its weighted sum a counted
+matrix product; the two add up to the op's formula, forward and backward.
 """
 
 from __future__ import annotations
@@ -81,11 +83,9 @@ def hand_forward_backward_flops(family: str, p: dict, fused: bool, B: int = BATC
 #: (family, impl, device) → why plain FlopCounterMode counts 0 there, and whose fix it is
 #: (device "*": every device).
 NOT_COUNTED_BY_FLOPCOUNTERMODE = {
-    ("deformable", "reference", "*"): "grid_sample has no FLOP formula; deformable owner: register one for the "
-    "reference path (the bench uses attnops.flops instead)",
-    ("deformable", "torch", "*"): "embedding_bag gathers are not counted; deformable owner: route the 'torch' "
-    "implementation through the torch.library op with register_flop_formula "
-    "(the bench uses attnops.flops instead)",
+    ("deformable", "torch", "cuda"): "on CUDA the 'torch' implementation runs under an autograd.Function (the "
+    "op's CUDA kernels are Triton's), whose embedding_bag gathers are not counted (the bench uses "
+    "attnops.flops instead)",
 }
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
@@ -121,11 +121,9 @@ def test_bench_counter_matches_hand_count(family, impl, device, uncounted):
     expected = hand_forward_flops(family, CASES[family].params)
     if family == "deformable":
         assert deformable_flops(CASES[family], BATCH) == expected
-        counted = count_flops(lambda: case.call(impl))
-        # FlopCounterMode sees either the op's registered formula or nothing, never a wrong count
-        assert counted in (0, expected)
-    else:
-        assert count_flops(lambda: case.call(impl)) == expected
+    counted = count_flops(lambda: case.call(impl))
+    # where FlopCounterMode has no formula it sees nothing, never a wrong count
+    assert counted in ((0, expected) if uncounted else (expected,))
 
 
 @pytest.mark.parametrize("family, impl, device, uncounted", runnable_cases())
@@ -160,9 +158,7 @@ def test_forward_backward_count(family, impl, device, uncounted):
     expected = hand_forward_backward_flops(family, CASES[family].params, fused)
     if family == "deformable":
         assert deformable_flops(CASES[family], BATCH, backward=True) == expected
-        assert counter.get_total_flops() in (0, expected)
-    else:
-        assert counter.get_total_flops() == expected
+    assert counter.get_total_flops() in ((0, expected) if uncounted else (expected,))
 
 
 def test_named_shapes_cover_every_family():
@@ -182,8 +178,10 @@ def test_named_shapes_cover_every_family():
     assert deformable_flops(enc, 1) == 10 * 6380 * 8 * 4 * 4 * 32
 
 
-def test_model_flops_include_deformable_formula():
-    """posehead.report counts deformable sampling once, whichever implementation runs."""
+def test_model_flops_count_deformable_once():
+    """posehead.report counts deformable sampling once, whichever implementation runs: every
+    CPU implementation is counted by FlopCounterMode itself (nothing added), and one it cannot
+    see gets the formula added, for the same total."""
     import posehead
     from posehead.measure import count_model_flops
 
@@ -199,12 +197,33 @@ def test_model_flops_include_deformable_formula():
     )
     images, K = torch.rand(1, 3, 64, 64), torch.eye(3)[None]
     counts = {}
-    for impl in ("reference", "auto"):  # auto: the "torch" embedding_bag path on the CPU
-        model = posehead.build_model("model_b", impl=impl, **tiny)
-        counts[impl] = count_model_flops(model, images, K)
-    assert counts["reference"]["total"] == counts["auto"]["total"] > 0
+    for impl in ("reference", "auto", "uncounted"):  # auto: the "torch" op on the CPU
+        model = posehead.build_model("model_b", impl="reference" if impl == "uncounted" else impl, **tiny)
+        if impl == "uncounted":  # as an implementation FlopCounterMode cannot see: no ops counted in the core
+            from attnops.deformable import module as deformable_module
+
+            with pytest.MonkeyPatch.context() as mp:
+                mp.setattr(deformable_module, "ms_deform_attn", _uncounted_ms_deform_attn)
+                counts[impl] = count_model_flops(model, images, K)
+        else:
+            counts[impl] = count_model_flops(model, images, K)
+    assert counts["reference"]["total"] == counts["auto"]["total"] == counts["uncounted"]["total"] > 0
     cfg = model.config
     S = sum((64 // s) * (64 // s) for s in cfg.strides)  # tokens of all levels
     L, P, M, D = len(cfg.strides), cfg.n_points, cfg.n_heads, cfg.d_model // cfg.n_heads
     expected = 10 * M * L * P * D * (S * cfg.encoder_layers + cfg.num_queries * cfg.decoder_layers)
-    assert counts["auto"]["deformable_formula"] == expected
+    for impl, c in counts.items():
+        assert c["deformable"] == expected, impl
+    assert counts["auto"]["deformable_formula"] == counts["reference"]["deformable_formula"] == 0
+    assert "attnops.ms_deform_attn" in counts["auto"]["by_op"] and "grid_sampler_2d" in counts["reference"]["by_op"]
+    assert counts["uncounted"]["deformable_formula"] == expected
+
+
+def _uncounted_ms_deform_attn(value, spatial_shapes, level_start_index, sampling_locations, attention_weights, impl):
+    """The reference's result, with every op hidden from FlopCounterMode (as a plugin's may be)."""
+    from torch.utils._python_dispatch import _disable_current_modes
+
+    with _disable_current_modes():
+        return attnops.ms_deform_attn(
+            value, spatial_shapes, level_start_index, sampling_locations, attention_weights, impl="reference"
+        )

@@ -9,9 +9,9 @@ one file each:
 * ``"reference"`` (:mod:`.reference`): one ``grid_sample`` per level, Deformable DETR's
   ``ms_deform_attn_core_pytorch``;
 * ``"torch"`` (:mod:`.torch`): ``embedding_bag`` gather-sum with a hand-written backward, the
-  fast CPU path;
-* ``"triton"`` (:mod:`.triton`): Triton kernels (:mod:`.triton_kernels`) behind
-  ``torch.library`` ops (CUDA; CPU tensors under the Triton interpreter).
+  fast CPU path: the CPU kernels of the ``torch.library`` ops of :mod:`.op`;
+* ``"triton"`` (:mod:`.triton`): Triton kernels (:mod:`.triton_kernels`), the CUDA kernels of
+  the same ops (CPU tensors under the Triton interpreter).
 """
 
 # functional first: it registers the operator the implementations below add themselves to
@@ -24,6 +24,7 @@ from .inputs import (
     shapes_as_tensor,
 )
 from .module import MSDeformAttn
+from .op import CPU_KERNELS  # registers attnops::ms_deform_attn and its backward
 from .reference import ms_deform_attn_reference
 from .torch import ms_deform_attn_torch
 from .triton import ms_deform_attn_triton

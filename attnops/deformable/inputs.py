@@ -44,6 +44,7 @@ __all__ = [
     "level_start_index_from_shapes",
     "shapes_as_list",
     "shapes_as_tensor",
+    "shapes_on_device",
 ]
 
 #: What ``spatial_shapes`` may be: an ``(L, 2)`` integer tensor or a sequence of (H, W) pairs.
@@ -114,6 +115,36 @@ def shapes_as_tensor(spatial_shapes: SpatialShapes, device: torch.device) -> tor
         return spatial_shapes.to(device=device, dtype=torch.int64)
     pairs = torch.tensor(_shapes_from_sequence(spatial_shapes), dtype=torch.int64)
     return to_device_without_sync(pairs, device)
+
+
+_SHAPES_CACHE: dict[tuple, torch.Tensor] = {}
+_SHAPES_CACHE_SIZE = 64
+
+
+def shapes_on_device(spatial_shapes: SpatialShapes, device: torch.device) -> torch.Tensor:
+    """``spatial_shapes`` as an ``(L, 2)`` int64 tensor on ``device``, without a sync.
+
+    A tensor is returned as is (validation checks its device). A list is converted once per
+    (shapes, device) and cached; under ``torch.compile`` it becomes a graph constant.
+    """
+    if isinstance(spatial_shapes, torch.Tensor):
+        return spatial_shapes
+    try:
+        pairs = tuple(tuple(int(v) for v in pair) for pair in spatial_shapes)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"spatial_shapes must be an (L, 2) integer tensor or a list of (H, W) pairs, got {spatial_shapes!r}"
+        ) from None
+    if torch.compiler.is_compiling():
+        return torch.tensor(pairs, dtype=torch.int64, device=device)
+    key = (pairs, device)
+    cached = _SHAPES_CACHE.get(key)
+    if cached is None:
+        cached = shapes_as_tensor(pairs, device)  # validates; pinned non-blocking copy
+        if len(_SHAPES_CACHE) >= _SHAPES_CACHE_SIZE:
+            _SHAPES_CACHE.pop(next(iter(_SHAPES_CACHE)))
+        _SHAPES_CACHE[key] = cached
+    return cached
 
 
 def level_start_index_from_shapes(spatial_shapes: SpatialShapes, device: torch.device) -> torch.Tensor:

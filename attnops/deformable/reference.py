@@ -1,8 +1,9 @@
 """Reference multi-scale deformable attention: Deformable DETR's ``ms_deform_attn_core_pytorch``.
 
 One ``grid_sample`` per level (bilinear, zero padding, ``align_corners=False``), then a
-weighted sum over levels and points. Written to be read; it is the ground truth the other
-implementations are tested against.
+weighted sum over levels and points, written as a matrix product so that ``FlopCounterMode``
+counts it (``grid_sample`` is counted by the formula :mod:`attnops.flops` registers). Written
+to be read; it is the ground truth the other implementations are tested against.
 """
 
 from __future__ import annotations
@@ -60,27 +61,33 @@ def ms_deform_attn_reference(
     _, Q, _, L, P, _ = sampling_locations.shape
     shapes = shapes_as_list(spatial_shapes)  # a CUDA tensor is read back here (a sync)
     compute = torch.promote_types(torch.promote_types(value.dtype, sampling_locations.dtype), attention_weights.dtype)
-
-    value_per_level = value.to(compute).split([h * w for h, w in shapes], dim=1)
-    # grid_sample wants [-1, 1]; clamped into [-3, 3], still outside the map, so that a ±inf
-    # location samples zero padding (grid_sample would give NaN); NaN stays NaN
-    grids = (2 * sampling_locations.to(compute) - 1).clamp(-3, 3)
-    samples = []
-    for level, (h, w) in enumerate(shapes):
-        # (B, H*W, M, D) -> (B, H*W, M*D) -> (B, M*D, H*W) -> (B*M, D, H, W); contiguous:
-        # at B = 1 reshape returns a strided view, on which the CPU grid_sample reads garbage in
-        # float16/bfloat16 (PyTorch 2.13)
-        v = value_per_level[level].flatten(2).transpose(1, 2).reshape(B * M, D, h, w).contiguous()
-        # (B, Q, M, P, 2) -> (B, M, Q, P, 2) -> (B*M, Q, P, 2)
-        g = grids[:, :, :, level].transpose(1, 2).flatten(0, 1)
-        # (B*M, D, Q, P)
-        samples.append(F.grid_sample(v, g, mode="bilinear", padding_mode="zeros", align_corners=False))
-    # (B, Q, M, L, P) -> (B, M, Q, L, P) -> (B*M, 1, Q, L*P)
-    weights = attention_weights.to(compute).transpose(1, 2).reshape(B * M, 1, Q, L * P)
-    # (B*M, D, Q, L, P) -> (B*M, D, Q, L*P) -> sum -> (B*M, D, Q)
-    out = (torch.stack(samples, dim=-2).flatten(-2) * weights).sum(-1)
-    # (B, M*D, Q) -> (B, Q, M*D)
-    return out.view(B, M * D, Q).transpose(1, 2).contiguous().to(value.dtype)
+    # computed in `compute` whatever autocast would pick for grid_sample and the matmul; the
+    # result has value's dtype, as every implementation's (the rule of ms_deform_attn)
+    with torch.autocast(value.device.type, enabled=False):
+        value_per_level = value.to(compute).split([h * w for h, w in shapes], dim=1)
+        # grid_sample wants [-1, 1]; clamped into [-3, 3], still outside the map, so that a ±inf
+        # location samples zero padding (grid_sample would give NaN); NaN stays NaN
+        grids = (2 * sampling_locations.to(compute) - 1).clamp(-3, 3)
+        samples = []
+        for level, (h, w) in enumerate(shapes):
+            # (B, H*W, M, D) -> (B, H*W, M*D) -> (B, M*D, H*W) -> (B*M, D, H, W); contiguous:
+            # at B = 1 reshape returns a strided view, on which the CPU grid_sample reads garbage
+            # in float16/bfloat16 (PyTorch 2.13)
+            v = value_per_level[level].flatten(2).transpose(1, 2).reshape(B * M, D, h, w).contiguous()
+            # (B, Q, M, P, 2) -> (B, M, Q, P, 2) -> (B*M, Q, P, 2)
+            g = grids[:, :, :, level].transpose(1, 2).flatten(0, 1)
+            # (B*M, D, Q, P)
+            samples.append(F.grid_sample(v, g, mode="bilinear", padding_mode="zeros", align_corners=False))
+        # (B*M, D, Q, L, P) -> (B*M, D, Q, L*P) -> (B*M, Q, D, L*P)
+        stacked = torch.stack(samples, dim=-2).flatten(-2).transpose(1, 2)
+        # (B, Q, M, L, P) -> (B, M, Q, L, P) -> (B*M, Q, L*P, 1)
+        weights = attention_weights.to(compute).transpose(1, 2).reshape(B * M, Q, L * P, 1)
+        # the weighted sum over levels and points as a matrix product, (B*M, Q, D, 1): the same
+        # sum, and FlopCounterMode counts it (1 multiply-add per sample and channel; with
+        # grid_sample's 4, which attnops.flops registers, the 5 of attnops.flops' formula)
+        out = torch.matmul(stacked, weights)
+    # (B*M, Q, D, 1) -> (B, M, Q, D) -> (B, Q, M, D) -> (B, Q, M*D)
+    return out.view(B, M, Q, D).transpose(1, 2).reshape(B, Q, M * D).to(value.dtype)
 
 
 def near_bilinear_kink(

@@ -49,10 +49,9 @@ import torch
 import torch.nn.functional as F
 
 from ..registry import implementation
-from .inputs import SpatialShapes, shapes_as_list, to_device_without_sync
-from .reference import ms_deform_attn_reference
+from .inputs import SpatialShapes, shapes_as_list, shapes_on_device, to_device_without_sync
 
-__all__ = ["ms_deform_attn_torch", "TOLERANCES"]
+__all__ = ["TOLERANCES", "ms_deform_attn_torch", "ms_deform_attn_torch_backward", "ms_deform_attn_torch_forward"]
 
 #: (atol, rtol) against the float64 reference, per dtype of ``value``; used by the tests.
 TOLERANCES = {
@@ -303,8 +302,8 @@ def _compute_dtype(*dtypes: torch.dtype) -> torch.dtype:
     return torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype
 
 
-def _forward(value, shapes, sampling_locations, attention_weights, keep: bool):
-    """The forward pass; ``keep``: also return what the backward needs (every corner)."""
+def _setup(value, shapes, sampling_locations, attention_weights):
+    """Compute dtype, geometry, padded table and the (b, q, m, point) views of the inputs."""
     B, S, M, D = value.shape
     _, Q, _, L, P, _ = sampling_locations.shape
     dtype = _compute_dtype(value.dtype, sampling_locations.dtype, attention_weights.dtype)
@@ -314,57 +313,112 @@ def _forward(value, shapes, sampling_locations, attention_weights, keep: bool):
     table = _pad_value(value.to(dtype), shapes, geo)
     locations = sampling_locations.to(dtype).reshape(B, Q, M, LP, 2)
     weights = attention_weights.to(dtype).reshape(B, Q, M, LP)
-    kept = _Corners.empty(n, LP, geo, dtype, value.device) if keep else None
+    return dtype, geo, table, locations, weights
+
+
+def _is_empty(value: torch.Tensor, sampling_locations: torch.Tensor) -> bool:
+    # B, M or D is 0, no queries or no points: nothing to sample (the padded table would cost)
+    return value.numel() == 0 or sampling_locations.numel() == 0
+
+
+def ms_deform_attn_torch_forward(
+    value: torch.Tensor,
+    shapes: tuple[tuple[int, int], ...],
+    sampling_locations: torch.Tensor,
+    attention_weights: torch.Tensor,
+) -> torch.Tensor:
+    """The forward: ``(B, Q, M * D)`` in ``value``'s dtype (the op's CPU kernel; no autograd).
+
+    The corners live one cache-sized piece at a time: nothing is kept for the backward,
+    which recomputes them (:func:`ms_deform_attn_torch_backward`).
+    """
+    B, S, M, D = value.shape
+    _, Q, _, L, P, _ = sampling_locations.shape
+    if _is_empty(value, sampling_locations):
+        return value.new_zeros(B, Q, M * D)
+    dtype, geo, table, locations, weights = _setup(value, shapes, sampling_locations, attention_weights)
+    LP = L * P
     out = table.new_empty(B, Q, M, D)
     for bs, qs in _chunks(B, Q, M, LP):
         rows = (bs.stop - bs.start) * (qs.stop - qs.start) * M
-        first = (bs.start * Q + qs.start) * M
-        piece = (
-            kept.rows(first, first + rows) if kept is not None else _Corners.empty(rows, LP, geo, dtype, value.device)
-        )
+        piece = _Corners.empty(rows, LP, geo, dtype, value.device)
         _corners(locations[bs, qs], weights[bs, qs], geo.base[bs], geo, piece)
         out[bs, qs] = F.embedding_bag(
             piece.idx.view(rows, 4 * LP), table, per_sample_weights=piece.cw.view(rows, 4 * LP), mode="sum"
         ).view(-1, qs.stop - qs.start, M, D)
-    out = out.view(B, Q, M * D).to(value.dtype)
-    return out, (geo, table, weights, kept)
+    return out.view(B, Q, M * D).to(value.dtype)
+
+
+def ms_deform_attn_torch_backward(
+    grad_output: torch.Tensor,
+    value: torch.Tensor,
+    shapes: tuple[tuple[int, int], ...],
+    sampling_locations: torch.Tensor,
+    attention_weights: torch.Tensor,
+    needs: tuple[bool, bool, bool] = (True, True, True),
+) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor | None]:
+    """Gradients of value, sampling locations and attention weights (the op's CPU backward).
+
+    The corners are recomputed from the locations, piece by piece, and each piece's point
+    gradients are taken while its corners are in cache; the corner rows and weights of every
+    point are kept (``4 * B*Q*M*L*P`` each) for the transposed product that gives grad_value.
+    ``needs``: which of the three to compute (None for the others).
+    """
+    need_value, need_loc, need_weight = needs
+    B, S, M, D = value.shape
+    _, Q, _, L, P, _ = sampling_locations.shape
+    if _is_empty(value, sampling_locations):
+        zeros = (torch.zeros_like(t) for t in (value, sampling_locations, attention_weights))
+        return tuple(z if need else None for z, need in zip(zeros, needs))  # type: ignore[return-value]
+    dtype, geo, table, locations, weights = _setup(value, shapes, sampling_locations, attention_weights)
+    n, LP = B * Q * M, L * P
+    grad_rows = grad_output.reshape(n, D).to(dtype).contiguous()
+    kept = _Corners.empty(n, LP, geo, dtype, value.device) if need_value else None
+    point_grads = need_loc or need_weight
+    grad_pix = table.new_empty(n, LP, 2) if point_grads else None  # d loss / d (fx, fy), per point
+    grad_weight = table.new_empty(n, LP) if point_grads else None
+    flat_weights = weights.view(n, LP)
+    for bs, qs in _chunks(B, Q, M, LP):
+        first = (bs.start * Q + qs.start) * M
+        r = slice(first, first + (bs.stop - bs.start) * (qs.stop - qs.start) * M)
+        piece = (
+            kept.rows(r.start, r.stop)
+            if kept is not None
+            else _Corners.empty(r.stop - r.start, LP, geo, dtype, value.device)
+        )
+        _corners(locations[bs, qs], weights[bs, qs], geo.base[bs], geo, piece)
+        if grad_pix is not None and grad_weight is not None:
+            _point_grads(grad_rows[r], table, piece.idx, piece.frac, flat_weights[r], grad_pix[r], grad_weight[r])
+    grad_value = grad_loc = grad_attn = None
+    if kept is not None:
+        grad_table = _transposed_product(grad_rows, kept.idx00, kept.cw, geo)
+        grad_value = _unpad_grad(grad_table, shapes, geo, B, S, M).to(value.dtype)
+    if grad_pix is not None and grad_weight is not None:
+        # pix = location * (W, H) + const, so d pix / d location = (W, H)
+        grad_loc = grad_pix.mul_(geo.scale).view(B, Q, M, L, P, 2).to(sampling_locations.dtype) if need_loc else None
+        grad_attn = grad_weight.view(B, Q, M, L, P).to(attention_weights.dtype) if need_weight else None
+    return grad_value, grad_loc, grad_attn
 
 
 class _MSDeformAttnTorch(torch.autograd.Function):
+    """Autograd for the ``"torch"`` implementation on accelerators (CPU tensors go through
+    the ``attnops::ms_deform_attn`` op, whose CPU kernels are the two functions above)."""
+
     @staticmethod
     def forward(ctx, value, shapes, sampling_locations, attention_weights):
-        out, (geo, table, weights, kept) = _forward(value, shapes, sampling_locations, attention_weights, keep=True)
-        ctx.save_for_backward(table, weights, kept.idx00, kept.frac, kept.idx, kept.cw)
-        ctx.meta = (shapes, geo, value.dtype, sampling_locations.dtype, attention_weights.dtype)
-        ctx.sizes = (*value.shape, *sampling_locations.shape[1:2], *sampling_locations.shape[3:5])
-        return out
+        ctx.save_for_backward(value, sampling_locations, attention_weights)
+        ctx.shapes = shapes
+        return ms_deform_attn_torch_forward(value, shapes, sampling_locations, attention_weights)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out):
-        table, weights, idx00, frac, idx, cw = ctx.saved_tensors
-        shapes, geo, value_dtype, loc_dtype, weight_dtype = ctx.meta
-        B, S, M, D, Q, L, P = ctx.sizes
-        n, LP = B * Q * M, L * P
-        grad_rows = grad_out.reshape(n, D).to(table.dtype).contiguous()
+        value, sampling_locations, attention_weights = ctx.saved_tensors
         need_value, _, need_loc, need_weight = ctx.needs_input_grad
-        grad_value = grad_loc = grad_weight = None
-
-        if need_loc or need_weight:
-            grad_pix = torch.empty_like(frac)  # d loss / d (fx, fy), per point
-            grad_weight = torch.empty_like(weights).view(n, LP)
-            for bs, qs in _chunks(B, Q, M, LP):
-                first = (bs.start * Q + qs.start) * M
-                r = slice(first, first + (bs.stop - bs.start) * (qs.stop - qs.start) * M)
-                _point_grads(grad_rows[r], table, idx[r], frac[r], weights.view(n, LP)[r], grad_pix[r], grad_weight[r])
-            grad_weight = grad_weight.view(B, Q, M, L, P).to(weight_dtype)
-            # pix = location * (W, H) + const, so d pix / d location = (W, H)
-            grad_loc = grad_pix.mul_(geo.scale).view(B, Q, M, L, P, 2).to(loc_dtype)
-
-        if need_value:
-            grad_table = _transposed_product(grad_rows, idx00, cw, geo)
-            grad_value = _unpad_grad(grad_table, shapes, geo, B, S, M).to(value_dtype)
-        return grad_value, None, grad_loc, grad_weight
+        grads = ms_deform_attn_torch_backward(
+            grad_out, value, ctx.shapes, sampling_locations, attention_weights, (need_value, need_loc, need_weight)
+        )
+        return grads[0], None, grads[1], grads[2]
 
 
 def _point_grads(grad_rows, table, idx, frac, weights, grad_pix, grad_weight) -> None:
@@ -386,8 +440,6 @@ def _point_grads(grad_rows, table, idx, frac, weights, grad_pix, grad_weight) ->
     torch.mul(dy, weights, out=grad_pix[..., 1])
 
 
-# Opaque to torch.compile (one graph break): the index arithmetic uses out= views and
-# host-side caches that dynamo would otherwise split into many graphs.
 @implementation(
     "deformable",
     "torch",
@@ -395,7 +447,6 @@ def _point_grads(grad_rows, table, idx, frac, weights, grad_pix, grad_weight) ->
     tolerances=TOLERANCES,
     description="embedding_bag gather-sum, hand-written sort-based backward; fp16/bf16 computed in fp32",
 )
-@torch.compiler.disable
 def ms_deform_attn_torch(
     value: torch.Tensor,
     spatial_shapes: SpatialShapes,
@@ -404,6 +455,12 @@ def ms_deform_attn_torch(
     attention_weights: torch.Tensor,
 ) -> torch.Tensor:
     """Multi-scale deformable attention via ``embedding_bag``; same contract as the reference.
+
+    CPU tensors run the ``attnops::ms_deform_attn`` op (whose CPU kernels are
+    :func:`ms_deform_attn_torch_forward` and :func:`ms_deform_attn_torch_backward`), so
+    ``torch.compile`` sees one op and ``FlopCounterMode`` counts its formula. Other devices
+    run the same two functions under an ``autograd.Function`` (the op's CUDA kernels are the
+    Triton ones), opaque to ``torch.compile``.
 
     Args:
         value: ``(B, S, M, D)``.
@@ -415,13 +472,18 @@ def ms_deform_attn_torch(
     Returns:
         ``(B, Q, M * D)`` in ``value``'s dtype.
     """
-    if value.numel() == 0 or sampling_locations.numel() == 0:
-        # B, M or D is 0, no queries or no points: nothing to sample. The reference's result
-        # (zeros or empty, with their zero gradients) costs nothing here; the padded table would.
-        return ms_deform_attn_reference(value, spatial_shapes, level_start_index, sampling_locations, attention_weights)
-    shapes = shapes_as_list(spatial_shapes)
+    if value.device.type == "cpu":
+        shapes = shapes_on_device(spatial_shapes, value.device)
+        return torch.ops.attnops.ms_deform_attn(value, shapes, sampling_locations, attention_weights, "torch", True)
+    return _on_accelerator(value, spatial_shapes, sampling_locations, attention_weights)
+
+
+# Opaque to torch.compile (one graph break, accelerators only): the index arithmetic uses out=
+# views and host-side caches that dynamo would otherwise split into many graphs.
+@torch.compiler.disable
+def _on_accelerator(value, spatial_shapes, sampling_locations, attention_weights):
+    shapes = shapes_as_list(spatial_shapes)  # a CUDA tensor is read back here (a sync)
     inputs = (value, sampling_locations, attention_weights)
     if torch.is_grad_enabled() and any(t.requires_grad for t in inputs):
         return _MSDeformAttnTorch.apply(value, shapes, sampling_locations, attention_weights)
-    # inference: nothing kept for a backward, the corners live one cache-sized piece at a time
-    return _forward(value, shapes, sampling_locations, attention_weights, keep=False)[0]
+    return ms_deform_attn_torch_forward(value, shapes, sampling_locations, attention_weights)
