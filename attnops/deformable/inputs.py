@@ -15,7 +15,9 @@ implementation avoid reading a device tensor back to the host.
 
 Every check here reads metadata only, never tensor values on an accelerator: there is no
 ``.item()`` and no GPU→CPU sync. The one value check, ``sum(H * W) == S``, runs only where it
-is free: for a list, or for a CPU tensor. For ``spatial_shapes`` on CUDA it is skipped.
+is free: for a list, or for a CPU tensor outside ``torch.compile``. For ``spatial_shapes`` on
+CUDA it is skipped; while compiling (where reading a value would be a data-dependent guard) the
+CPU kernel of the op checks it when it runs.
 Every implementation in this package derives the level offsets from ``spatial_shapes`` (as
 ``ms_deform_attn_core_pytorch`` does); a given ``level_start_index`` is checked for shape,
 dtype and device, and its values against the shapes where both are free to read (a list or
@@ -51,6 +53,12 @@ __all__ = [
 SpatialShapes = torch.Tensor | Sequence[Sequence[int]]
 
 _INT_DTYPES = (torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64)
+
+
+def _values_readable(t: torch.Tensor) -> bool:
+    """Whether checking ``t``'s values is free: a CPU tensor, outside ``torch.compile`` (where
+    a value would be a data-dependent guard; the op's CPU kernel checks the shapes instead)."""
+    return t.device.type == "cpu" and not torch.compiler.is_compiling()
 
 
 def _check_integer_tensor(name: str, t: torch.Tensor) -> None:
@@ -183,7 +191,7 @@ def _check_level_start_index(
             raise ValueError(
                 f"level_start_index must be on value's device ({device}), got it on {level_start_index.device}"
             )
-        if level_start_index.device.type != "cpu":
+        if not _values_readable(level_start_index):
             return  # reading a device tensor back would be a sync: its values are not checked
         given = [int(v) for v in level_start_index.tolist()]
     elif isinstance(level_start_index, Sequence) and all(type(v) is int for v in level_start_index):
@@ -194,7 +202,7 @@ def _check_level_start_index(
         raise ValueError(
             f"level_start_index must be an (L,) integer tensor, a list of ints or None, got {level_start_index!r}"
         )
-    if isinstance(shapes, torch.Tensor) and shapes.device.type != "cpu":
+    if isinstance(shapes, torch.Tensor) and not _values_readable(shapes):
         return
     pairs = shapes.tolist() if isinstance(shapes, torch.Tensor) else shapes
     expected, offset = [], 0
@@ -250,7 +258,7 @@ def check_ms_deform_inputs(
         if L == 0:
             raise ValueError("spatial_shapes must have at least one level, got shape (0, 2)")
         total = None  # on CUDA, summing H*W would be a sync: skipped there
-        if spatial_shapes.device.type == "cpu":
+        if _values_readable(spatial_shapes):
             if bool((spatial_shapes <= 0).any()):
                 raise ValueError(f"spatial_shapes must be positive (H, W), got {spatial_shapes.tolist()}")
             total = int((spatial_shapes[:, 0].long() * spatial_shapes[:, 1].long()).sum())

@@ -83,9 +83,16 @@ def _check_cpu_kernel(cpu_kernel: str) -> None:
         )
 
 
-def _pairs(spatial_shapes: Tensor) -> tuple[tuple[int, int], ...]:
-    """A CPU ``(L, 2)`` tensor as (H, W) int pairs (inside a CPU kernel: no sync)."""
-    return tuple((int(h), int(w)) for h, w in spatial_shapes.tolist())
+def _pairs(spatial_shapes: Tensor, value: Tensor) -> tuple[tuple[int, int], ...]:
+    """A CPU ``(L, 2)`` tensor as (H, W) int pairs (inside a CPU kernel: no sync), checked
+    against ``value``'s S tokens (under ``torch.compile`` the validation could not read them)."""
+    pairs = tuple((int(h), int(w)) for h, w in spatial_shapes.tolist())
+    if any(h <= 0 or w <= 0 for h, w in pairs) or sum(h * w for h, w in pairs) != value.shape[1]:
+        raise ValueError(
+            f"spatial_shapes must be positive (H, W) pairs with sum(H*W) == S = {value.shape[1]} "
+            f"(value.shape[1]), got {[list(p) for p in pairs]}"
+        )
+    return pairs
 
 
 def _check_op_inputs(value: Tensor, spatial_shapes: Tensor, loc: Tensor, attn: Tensor) -> None:
@@ -121,7 +128,7 @@ def _ms_deform_attn_cpu(
         _check_op_inputs(value, spatial_shapes, sampling_locations, attention_weights)
     if cpu_kernel == "triton":
         return _kernels().ms_deform_attn_forward_triton(value, spatial_shapes, sampling_locations, attention_weights)
-    return ms_deform_attn_torch_forward(value, _pairs(spatial_shapes), sampling_locations, attention_weights)
+    return ms_deform_attn_torch_forward(value, _pairs(spatial_shapes, value), sampling_locations, attention_weights)
 
 
 @_ms_deform_attn_op.register_fake
@@ -180,7 +187,7 @@ def _ms_deform_attn_backward_cpu(
             deterministic=deterministic,
         )
     grads = ms_deform_attn_torch_backward(
-        grad_output, value, _pairs(spatial_shapes), sampling_locations, attention_weights
+        grad_output, value, _pairs(spatial_shapes, value), sampling_locations, attention_weights
     )
     return grads  # type: ignore[return-value]  # every gradient is computed (needs defaults to all)
 

@@ -64,16 +64,18 @@ def ms_deform_attn_reference(
     # computed in `compute` whatever autocast would pick for grid_sample and the matmul; the
     # result has value's dtype, as every implementation's (the rule of ms_deform_attn)
     with torch.autocast(value.device.type, enabled=False):
-        value_per_level = value.to(compute).split([h * w for h, w in shapes], dim=1)
+        # (B, S, M, D) -> (B, M, D, S) -> (B*M, D, S), split into the levels' (B*M, D, H*W)
+        value_per_level = (
+            value.to(compute).permute(0, 2, 3, 1).reshape(B * M, D, S).split([h * w for h, w in shapes], -1)
+        )
         # grid_sample wants [-1, 1]; clamped into [-3, 3], still outside the map, so that a ±inf
         # location samples zero padding (grid_sample would give NaN); NaN stays NaN
         grids = (2 * sampling_locations.to(compute) - 1).clamp(-3, 3)
         samples = []
         for level, (h, w) in enumerate(shapes):
-            # (B, H*W, M, D) -> (B, H*W, M*D) -> (B, M*D, H*W) -> (B*M, D, H, W); contiguous:
-            # at B = 1 reshape returns a strided view, on which the CPU grid_sample reads garbage
-            # in float16/bfloat16 (PyTorch 2.13)
-            v = value_per_level[level].flatten(2).transpose(1, 2).reshape(B * M, D, h, w).contiguous()
+            # (B*M, D, H*W) -> (B*M, D, H, W); contiguous: on a strided view (a slice of the
+            # tokens) the CPU grid_sample reads garbage in float16/bfloat16 (PyTorch 2.13)
+            v = value_per_level[level].unflatten(-1, (h, w)).contiguous()
             # (B, Q, M, P, 2) -> (B, M, Q, P, 2) -> (B*M, Q, P, 2)
             g = grids[:, :, :, level].transpose(1, 2).flatten(0, 1)
             # (B*M, D, Q, P)

@@ -20,8 +20,8 @@ entirely outside (a ±inf location included) reads only zero rows, so its gradie
 too. A NaN location gives NaN (the rule of :func:`~.functional.ms_deform_attn`).
 
 Nothing of size ``B*Q*M*L*P*4*D`` is ever held: the largest tensors are the
-``B*Q*M*L*P*4`` corner indices and weights (kept for the backward only when it will run)
-and the ``(rows, D)`` tables. The index arithmetic runs in pieces of about 2**21 corners,
+``B*Q*M*L*P*4`` corner indices and weights (held by the backward only, which recomputes them
+from the locations: the forward keeps nothing) and the ``(rows, D)`` tables. The index arithmetic runs in pieces of about 2**21 corners,
 so its temporaries stay small enough to be reused rather than page-faulted in anew.
 
 Precision: float32 and float64 are computed in their own dtype. float16 and bfloat16 are
@@ -29,12 +29,16 @@ computed in float32 (the table is upcast, a copy the size of ``value``) and roun
 the end, so they are *more* accurate than the reference's half-precision ``grid_sample``.
 Locations or weights in a wider dtype than ``value`` widen the computation the same way.
 
-The spatial shapes are needed as Python ints (to pad the table): a CUDA ``spatial_shapes``
-tensor is read back once per call (a sync); pass a list of (H, W) pairs to avoid it.
+On the CPU the two functions :func:`ms_deform_attn_torch_forward` and
+:func:`ms_deform_attn_torch_backward` are the kernels of the ``attnops::ms_deform_attn`` op and
+its backward (:mod:`.op`): ``torch.compile(fullgraph=True)`` traces one op, ``FlopCounterMode``
+counts its formula. The kernels read the spatial shapes as Python ints from the CPU tensor (to
+pad the table). On CUDA the same functions run under an ``autograd.Function`` (a
+``spatial_shapes`` tensor is read back once per call, a sync: pass a list of (H, W) pairs to
+avoid it), opaque to ``torch.compile`` (one graph break; the ``"triton"`` implementation is the
+compilable one there).
 Indices are int32 while the padded table's rows and the B*Q*M*L*P*4 corners stay below
-2**31, else int64.
-Double backward is not supported (the backward is written by hand). Under ``torch.compile``
-this implementation runs eagerly (one graph break); the ``"triton"`` one is compilable.
+2**31, else int64. Double backward is not supported (the backward is written by hand).
 """
 
 from __future__ import annotations
