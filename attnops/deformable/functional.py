@@ -52,6 +52,13 @@ def ms_deform_attn(
     Returns:
         ``(B, Q, M * D)`` in ``value``'s dtype: bilinear samples (``align_corners=False``,
         zero padding) weighted by ``attention_weights`` and summed over levels and points.
+        Under ``torch.autocast`` too: autocast changes no implementation's computation
+        (``"torch"`` and ``"triton"`` compute in float32, float64 if an input is float64;
+        the reference in the widest input dtype), and each returns ``value``'s dtype. In a model ``value`` comes from a projection
+        that autocast runs in its dtype, so the result is that dtype, as for the dense
+        families; float32 inputs give float32. (Hugging Face's
+        ``multi_scale_deformable_attention`` returns float32 there instead, because
+        autocast runs ``grid_sample`` in float32.) Tested in tests/test_autocast.py.
 
     Raises:
         ValueError: inputs that don't fit together (the message names the argument; an

@@ -33,6 +33,9 @@ def global_attention(
 
     Returns:
         (B, heads, Nq, d). An image whose keys are all masked gets zeros (see the module doc).
+        Under ``torch.autocast(device, dtype)`` every implementation returns ``dtype``
+        (float16/bfloat16), float32 inputs included: autocast runs the reference's matrix
+        products and SDPA in ``dtype`` (tests/test_autocast.py).
 
     Raises:
         ValueError: malformed inputs (the message names the argument), or a named

@@ -35,6 +35,9 @@ def shifted_window_attention(
 
     Returns:
         (B, heads, H, W, d).
+        Under ``torch.autocast(device, dtype)`` every implementation returns ``dtype``
+        (float16/bfloat16), float32 inputs included: autocast runs the reference's matrix
+        products and SDPA in ``dtype`` (tests/test_autocast.py).
 
     Raises:
         ValueError: malformed inputs (naming the argument), or a named implementation that
