@@ -246,27 +246,29 @@ def _chunks(B: int, Q: int, M: int, LP: int):
             yield slice(b, min(B, b + batches)), slice(0, Q)
 
 
-def _corner_dots(grad_rows: torch.Tensor, table: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """<grad_rows[i], table[idx[i, k]]> for every (i, k), as an (n, K) tensor, not (n, K, D)."""
+def _corner_dots(grad_rows: torch.Tensor, table: torch.Tensor, idx: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    """<grad_rows[i], table[idx[i, k]]> for every (i, k), as an (n, K) tensor, not (n, K, D).
+
+    ``out``: ``n * K`` finite values (zeros on first use) the dots are written into:
+    ``sampled_addmm`` into its own pattern skips the copy of the pattern's indices and values
+    it makes otherwise (a third of its time at the ycbv-enc shape).
+    """
     n, K = idx.shape
     crow = torch.arange(0, n * K + 1, K, dtype=idx.dtype, device=idx.device)
     with warnings.catch_warnings():  # "sparse CSR support is in beta": the pattern is ours
         warnings.simplefilter("ignore", UserWarning)
-        pattern = torch.sparse_csr_tensor(
-            crow,
-            idx.reshape(-1),
-            # zeros, not empty: sampled_addmm computes beta * values even for beta=0
-            torch.zeros(n * K, dtype=table.dtype, device=table.device),
-            size=(n, table.shape[0]),
-            check_invariants=False,
-        )
-        dots = torch.sparse.sampled_addmm(pattern, grad_rows, table.t(), beta=0.0)
-    return dots.values().view(n, K)
+        pattern = torch.sparse_csr_tensor(crow, idx.reshape(-1), out, size=(n, table.shape[0]), check_invariants=False)
+        # beta=0 still multiplies out's old values by 0: they must be finite, never NaN
+        torch.sparse.sampled_addmm(pattern, grad_rows, table.t(), beta=0.0, out=pattern)
+    return out.view(n, K)
 
 
-def _transposed_product(grad_rows: torch.Tensor, idx00: torch.Tensor, cw: torch.Tensor, geo: _Geometry) -> torch.Tensor:
+def _transposed_product(
+    grad_rows: torch.Tensor, idx00: torch.Tensor, corner_weights: torch.Tensor, geo: _Geometry
+) -> torch.Tensor:
     """grad_table[r] = sum over (i, k) with idx[i, k] == r of cw[i, k] * grad_rows[i].
 
+    ``idx00``: (n, L*P) top-left rows; ``corner_weights``: (4, n * L*P), corner-major.
     The points are grouped by their top-left row with one stable sort (the sums then run
     in a fixed order: deterministic). One ``embedding_bag`` per corner sums, for every
     top-left row k, the weighted gradient rows of its points; corner c of a point at k is
@@ -276,14 +278,12 @@ def _transposed_product(grad_rows: torch.Tensor, idx00: torch.Tensor, cw: torch.
     n, LP = idx00.shape
     keys = idx00.view(-1)
     _, order = torch.sort(keys, stable=True)
-    # output row (b, q, m) of each sorted point, gathered (int64 division is slow)
-    bag_of_point = torch.arange(n, dtype=idx00.dtype, device=idx00.device).view(n, 1).expand(n, LP)
-    source = bag_of_point.reshape(-1).index_select(0, order)
+    # output row (b, q, m) of each sorted point: its position in (n, L*P) divided by L*P
+    source = torch.div(order, LP, rounding_mode="floor")
     # offsets[k] = number of points with top-left row < k: where bag k starts (no sync on CUDA)
-    counts = torch.zeros(geo.rows + 1, dtype=idx00.dtype, device=idx00.device)
-    counts[1:].index_add_(0, keys, torch.ones(1, dtype=idx00.dtype, device=idx00.device).expand_as(keys))
-    offsets = counts.cumsum(0, dtype=idx00.dtype)[:-1]
-    corner_weights = cw.transpose(0, 1).reshape(4, n * LP)  # corner-major for 1-D gathers
+    counts = torch.zeros(geo.rows + 1, dtype=torch.int64, device=idx00.device)
+    counts[1:].index_add_(0, keys, torch.ones(1, dtype=torch.int64, device=idx00.device).expand_as(keys))
+    offsets = counts.cumsum(0)[:-1]
     B, _, M, _ = geo.base.shape
     grad_table = None
     for c in range(4):
@@ -377,25 +377,36 @@ def ms_deform_attn_torch_backward(
     dtype, geo, table, locations, weights = _setup(value, shapes, sampling_locations, attention_weights)
     n, LP = B * Q * M, L * P
     grad_rows = grad_output.reshape(n, D).to(dtype).contiguous()
-    kept = _Corners.empty(n, LP, geo, dtype, value.device) if need_value else None
+    ints: dict[str, Any] = dict(dtype=geo.index_dtype, device=value.device)
+    # kept for the transposed product: top-left rows and corner-major corner weights
+    idx00 = torch.empty(n, LP, **ints) if need_value else None
+    corner_weights = table.new_empty(4, n, LP) if need_value else None
     point_grads = need_loc or need_weight
     grad_pix = table.new_empty(n, LP, 2) if point_grads else None  # d loss / d (fx, fy), per point
     grad_weight = table.new_empty(n, LP) if point_grads else None
     flat_weights = weights.view(n, LP)
+    # one piece's scratch, reused by every piece (fresh memory would be page-faulted in anew)
+    rows = max((bs.stop - bs.start) * (qs.stop - qs.start) * M for bs, qs in _chunks(B, Q, M, LP))
+    scratch = _Corners.empty(rows, LP, geo, dtype, value.device)
+    dots = table.new_zeros(rows * 4 * LP) if point_grads else None
     for bs, qs in _chunks(B, Q, M, LP):
         first = (bs.start * Q + qs.start) * M
         r = slice(first, first + (bs.stop - bs.start) * (qs.stop - qs.start) * M)
-        piece = (
-            kept.rows(r.start, r.stop)
-            if kept is not None
-            else _Corners.empty(r.stop - r.start, LP, geo, dtype, value.device)
+        k = r.stop - r.start
+        piece = _Corners(
+            idx00[r] if idx00 is not None else scratch.idx00[:k],
+            scratch.frac[:k],
+            scratch.idx[:k],
+            # (k, 4, L*P) view of the corner-major buffer: the corners are written in place
+            corner_weights[:, r].transpose(0, 1) if corner_weights is not None else scratch.cw[:k],
         )
         _corners(locations[bs, qs], weights[bs, qs], geo.base[bs], geo, piece)
-        if grad_pix is not None and grad_weight is not None:
-            _point_grads(grad_rows[r], table, piece.idx, piece.frac, flat_weights[r], grad_pix[r], grad_weight[r])
+        if grad_pix is not None and grad_weight is not None and dots is not None:
+            d = _corner_dots(grad_rows[r], table, piece.idx.view(k, 4 * LP), dots[: k * 4 * LP])
+            _point_grads(d, piece.frac, flat_weights[r], grad_pix[r], grad_weight[r])
     grad_value = grad_loc = grad_attn = None
-    if kept is not None:
-        grad_table = _transposed_product(grad_rows, kept.idx00, kept.cw, geo)
+    if idx00 is not None and corner_weights is not None:
+        grad_table = _transposed_product(grad_rows, idx00, corner_weights.view(4, n * LP), geo)
         grad_value = _unpad_grad(grad_table, shapes, geo, B, S, M).to(value.dtype)
     if grad_pix is not None and grad_weight is not None:
         # pix = location * (W, H) + const, so d pix / d location = (W, H)
@@ -425,16 +436,15 @@ class _MSDeformAttnTorch(torch.autograd.Function):
         return grads[0], None, grads[1], grads[2]
 
 
-def _point_grads(grad_rows, table, idx, frac, weights, grad_pix, grad_weight) -> None:
+def _point_grads(d, frac, weights, grad_pix, grad_weight) -> None:
     """d loss / d (fx, fy) and d loss / d attention weight of n output rows' points.
 
     Args:
-        grad_rows: (n, D); table: (rows, D); idx: (n, 4, L*P); frac: (n, L*P, 2);
-        weights: (n, L*P). Writes grad_pix (n, L*P, 2) and grad_weight (n, L*P).
+        d: (n, 4 * L*P) corner dots <grad_out row, value at corner (cy, cx)>;
+        frac: (n, L*P, 2); weights: (n, L*P). Writes grad_pix (n, L*P, 2) and grad_weight (n, L*P).
     """
-    n, _, LP = idx.shape
-    # d[:, cy, cx] = <grad_out row, value at corner (cy, cx)>
-    d = _corner_dots(grad_rows, table, idx.view(n, 4 * LP)).view(n, 2, 2, LP)
+    n, LP = weights.shape
+    d = d.view(n, 2, 2, LP)
     fx, fy = frac[..., 0], frac[..., 1]
     dx = d[:, :, 1] - d[:, :, 0]  # (n, 2, LP) x-difference in rows y0 and y1
     along_x = torch.addcmul(d[:, :, 0], fx.unsqueeze(1), dx)  # interpolated in x
