@@ -278,12 +278,13 @@ def _transposed_product(
     n, LP = idx00.shape
     keys = idx00.view(-1)
     _, order = torch.sort(keys, stable=True)
-    # output row (b, q, m) of each sorted point: its position in (n, L*P) divided by L*P
-    source = torch.div(order, LP, rounding_mode="floor")
+    # output row (b, q, m) of each sorted point: its position in (n, L*P) divided by L*P; in
+    # the index dtype, as the offsets (int32 embedding_bag indices are a third faster)
+    source = torch.div(order.to(idx00.dtype), LP, rounding_mode="floor")
     # offsets[k] = number of points with top-left row < k: where bag k starts (no sync on CUDA)
-    counts = torch.zeros(geo.rows + 1, dtype=torch.int64, device=idx00.device)
-    counts[1:].index_add_(0, keys, torch.ones(1, dtype=torch.int64, device=idx00.device).expand_as(keys))
-    offsets = counts.cumsum(0)[:-1]
+    counts = torch.zeros(geo.rows + 1, dtype=idx00.dtype, device=idx00.device)
+    counts[1:].index_add_(0, keys, torch.ones(1, dtype=idx00.dtype, device=idx00.device).expand_as(keys))
+    offsets = counts.cumsum(0, dtype=idx00.dtype)[:-1]
     B, _, M, _ = geo.base.shape
     grad_table = None
     for c in range(4):
