@@ -20,9 +20,17 @@ entirely outside (a ±inf location included) reads only zero rows, so its gradie
 too. A NaN location gives NaN (the rule of :func:`~.functional.ms_deform_attn`).
 
 Nothing of size ``B*Q*M*L*P*4*D`` is ever held: the largest tensors are the
-``B*Q*M*L*P*4`` corner indices and weights (held by the backward only, which recomputes them
-from the locations: the forward keeps nothing) and the ``(rows, D)`` tables. The index arithmetic runs in pieces of about 2**21 corners,
-so its temporaries stay small enough to be reused rather than page-faulted in anew.
+``B*Q*M*L*P*4`` corner weights and the ``B*Q*M*L*P`` top-left rows (held by the backward
+only, which recomputes the corners from the locations: the forward keeps nothing) and the
+``(rows, D)`` tables. The index arithmetic runs in pieces of about 2**21 corners, so its
+temporaries stay small enough to be reused rather than page-faulted in anew.
+
+What bounds the backward (ycbv-enc, 1 thread, AMD EPYC): the three primitives it is built on,
+``sampled_addmm`` (one vectorised dot and its horizontal sum per corner: about a third), the
+four ``embedding_bag`` of the transposed product with its sort of B*Q*M*L*P keys (about
+two fifths), and the corners' elementwise arithmetic, computed once in the forward and again
+in the backward (about a fifth). Each already streams its operands once; going further would
+take a compiled kernel that fuses them.
 
 Precision: float32 and float64 are computed in their own dtype. float16 and bfloat16 are
 computed in float32 (the table is upcast, a copy the size of ``value``) and rounded once at
