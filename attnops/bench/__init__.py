@@ -16,8 +16,10 @@ counts them (softmax, masking, normalisation and elementwise work are not counte
   kernel of ``scaled_dot_product_attention`` (it counts 0); :func:`count_flops` adds the
   standard SDPA formula for it, so the CPU and CUDA counts agree.
 * deformable: the op-level formula of :mod:`attnops.flops` (the same for every
-  implementation; the sampling is gathers and ``grid_sample``, which ``FlopCounterMode`` does
-  not count). The count ``FlopCounterMode`` itself sees is kept in ``--json`` output.
+  implementation). On the CPU ``FlopCounterMode`` counts the same (the ``torch.library`` op's
+  registered formula; the reference's ``grid_sample``, whose formula :mod:`attnops.flops`
+  registers, and its weighted sum as a matrix product); an implementation it cannot see (the
+  ``"torch"`` one on CUDA) counts 0 there. That count is kept in ``--json`` output.
 
 Named shapes (:data:`SHAPES`) follow the paper's YCB-V setting (640×480 images, d_model 256 =
 8 heads × 32): ``small`` (every family, seconds on a laptop), ``ycbv`` (every family) and, for
