@@ -4,7 +4,12 @@ The ``ycbv-enc`` shape is a Deformable-DETR encoder layer on a 640x480 image: le
 (60, 80), (30, 40), (15, 20), (8, 10) (S = Q = 6380 tokens), 8 heads of 32 channels,
 4 levels, 4 or 16 points, batch 1, float32. Sampling locations are encoder-like (each query
 samples around its own pixel, a few pixels out) and uniform (anywhere); ``--locations`` picks.
-Every table is headed by the CPU model, thread count and load it was measured at.
+Every table is headed by the CPU model, thread count and load it was measured at, and the
+OpenMP wait policy: on a shared machine whose other core is busy, OpenMP's default active
+wait makes every parallel op wait for a time slice (a 0.7 ms elementwise op took 6-8 ms at 2
+threads, load 3.5, AMD EPYC), which punishes a path of many small ops far more than one of
+a few large ones; ``OMP_WAIT_POLICY=PASSIVE`` (set before Python starts) measures the work
+instead.
 
 Both implementations are timed in one process and interleaved (one reference run, one torch
 run, ...), so a change in machine load hits both alike; the ratio is of the medians::
@@ -12,11 +17,13 @@ run, ...), so a change in machine load hits both alike; the ratio is of the medi
     python -m benchmarks.deformable_cpu                  # 2 threads, points 4 and 16, both locations
     python -m benchmarks.deformable_cpu --threads 1 --points 4 --locations uniform --rounds 5
     python -m benchmarks.deformable_cpu --repeat 3       # each timed warm, after a run of itself
+    OMP_WAIT_POLICY=PASSIVE python -m benchmarks.deformable_cpu   # on a shared, loaded machine
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -69,7 +76,8 @@ def main(argv: list[str] | None = None) -> None:
         env = environment("cpu")
         print(
             f"CPU {env['device_name']}, {env['threads']} threads (cpu_count {env['cpu_count']}, "
-            f"load {env.get('load_average_1min', '?')}), torch {env['torch']}: ycbv-enc batch 1 fp32, "
+            f"load {env.get('load_average_1min', '?')}, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}), "
+            f"torch {env['torch']}: ycbv-enc batch 1 fp32, "
             f"{locations} locations, median of {args.rounds} interleaved rounds"
             + (f" ({args.repeat} runs back to back, first dropped)" if args.repeat > 1 else " (one run each: cold)")
         )
