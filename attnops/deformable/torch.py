@@ -25,12 +25,12 @@ only, which recomputes the corners from the locations: the forward keeps nothing
 ``(rows, D)`` tables. The index arithmetic runs in pieces of about 2**21 corners, so its
 temporaries stay small enough to be reused rather than page-faulted in anew.
 
-What bounds the backward (ycbv-enc, 1 thread, AMD EPYC): the three primitives it is built on,
-``sampled_addmm`` (one vectorised dot and its horizontal sum per corner: about a third), the
-four ``embedding_bag`` of the transposed product with its sort of B*Q*M*L*P keys (about
-two fifths), and the corners' elementwise arithmetic, computed once in the forward and again
-in the backward (about a fifth). Each already streams its operands once; going further would
-take a compiled kernel that fuses them.
+What bounds the backward (torch.profiler, ycbv-enc, 2 threads, AMD EPYC): the primitives it is
+built on, the transposed product's four ``embedding_bag`` (a quarter), its gathers of the
+sorted corner weights (an eighth) and sort of B*Q*M*L*P keys (6%), ``sampled_addmm`` (one
+vectorised dot and its horizontal sum per corner: a sixth), and the elementwise arithmetic of
+the corners, computed in the forward and again here, and of the point gradients (a fifth).
+Each streams its operands once; going further would take a compiled kernel that fuses them.
 
 Precision: float32 and float64 are computed in their own dtype. float16 and bfloat16 are
 computed in float32 (the table is upcast, a copy the size of ``value``) and rounded once at
