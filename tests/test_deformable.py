@@ -139,6 +139,26 @@ def test_torch_pieces_agree_with_reference(monkeypatch, queries_per_piece):
         torch.testing.assert_close(g, w, **tol)
 
 
+def test_torch_backward_inf_value_stays_in_its_piece(monkeypatch):
+    # The backward reuses one buffer for every piece's corner dots. An inf in value gives inf
+    # dots for the points that touch it; the next piece (one query each here) must not see
+    # them (sampled_addmm's beta=0 still computes 0 * old value, and 0 * inf is NaN).
+    from attnops.deformable import torch as torch_cpu  # the "torch" implementation's module
+
+    value, shapes, starts, locations, weights = make_inputs([(4, 4)], 1, 2, 1, 2, 1, seed=16)
+    value[0, 0] = float("inf")  # pixel (0, 0)
+    locations[0, 0] = 0.125  # query 0 samples the centre of pixel (0, 0) ...
+    locations[0, 1] = 0.875  # ... query 1 that of pixel (3, 3), far from it
+    monkeypatch.setattr(torch_cpu, "_CHUNK_ENTRIES", 4)  # one query a piece: 4 corners
+    want, want_grads = forward_and_grads("reference", value, shapes, starts, locations, weights)
+    got, got_grads = forward_and_grads("torch", value, shapes, starts, locations, weights)
+    tol = tolerances("torch", torch.float64)
+    torch.testing.assert_close(got[0, 1], want[0, 1], **tol)
+    for g, w in zip(got_grads[1:], want_grads[1:]):  # locations, weights: query 1 is finite
+        assert torch.isfinite(w[0, 1]).all()
+        torch.testing.assert_close(g[0, 1], w[0, 1], **tol)
+
+
 def test_torch_backward_is_deterministic():
     inputs = make_inputs([(9, 11), (4, 6)], 2, 40, 2, 5, 4, seed=4, dtype=torch.float32)
     (_, first), (_, second) = (forward_and_grads("torch", *inputs) for _ in range(2))

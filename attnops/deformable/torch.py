@@ -198,10 +198,6 @@ class _Corners:
             torch.empty(n, 4, LP, **floats),
         )
 
-    def rows(self, start: int, stop: int) -> _Corners:
-        # (not dataclasses.astuple: it deep-copies, and these must be views)
-        return _Corners(*(t[start:stop] for t in (self.idx00, self.frac, self.idx, self.cw)))
-
 
 def _corners(locations: torch.Tensor, weights: torch.Tensor, base: torch.Tensor, geo: _Geometry, out: _Corners) -> None:
     """Fill ``out`` with the corners of every sampling point.
@@ -257,7 +253,7 @@ def _chunks(B: int, Q: int, M: int, LP: int):
 def _corner_dots(grad_rows: torch.Tensor, table: torch.Tensor, idx: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
     """<grad_rows[i], table[idx[i, k]]> for every (i, k), as an (n, K) tensor, not (n, K, D).
 
-    ``out``: ``n * K`` finite values (zeros on first use) the dots are written into:
+    ``out``: ``n * K`` zeros the dots are written into:
     ``sampled_addmm`` into its own pattern skips the copy of the pattern's indices and values
     it makes otherwise (a third of its time at the ycbv-enc shape).
     """
@@ -266,7 +262,7 @@ def _corner_dots(grad_rows: torch.Tensor, table: torch.Tensor, idx: torch.Tensor
     with warnings.catch_warnings():  # "sparse CSR support is in beta": the pattern is ours
         warnings.simplefilter("ignore", UserWarning)
         pattern = torch.sparse_csr_tensor(crow, idx.reshape(-1), out, size=(n, table.shape[0]), check_invariants=False)
-        # beta=0 still multiplies out's old values by 0: they must be finite, never NaN
+        # beta=0 still multiplies out's old values by 0: they must be zeros, never inf or NaN
         torch.sparse.sampled_addmm(pattern, grad_rows, table.t(), beta=0.0, out=pattern)
     return out.view(n, K)
 
@@ -375,8 +371,9 @@ def ms_deform_attn_torch_backward(
     """Gradients of value, sampling locations and attention weights (the op's CPU backward).
 
     The corners are recomputed from the locations, piece by piece, and each piece's point
-    gradients are taken while its corners are in cache; the corner rows and weights of every
-    point are kept (``4 * B*Q*M*L*P`` each) for the transposed product that gives grad_value.
+    gradients are taken while its corners are in cache; every point's top-left row
+    (``B*Q*M*L*P``) and corner weights (``4 * B*Q*M*L*P``) are kept for the transposed product
+    that gives grad_value.
     ``needs``: which of the three to compute (None for the others).
     """
     need_value, need_loc, need_weight = needs
@@ -399,7 +396,7 @@ def ms_deform_attn_torch_backward(
     # one piece's scratch, reused by every piece (fresh memory would be page-faulted in anew)
     rows = max((bs.stop - bs.start) * (qs.stop - qs.start) * M for bs, qs in _chunks(B, Q, M, LP))
     scratch = _Corners.empty(rows, LP, geo, dtype, value.device)
-    dots = table.new_zeros(rows * 4 * LP) if point_grads else None
+    dots = table.new_empty(rows * 4 * LP) if point_grads else None
     for bs, qs in _chunks(B, Q, M, LP):
         first = (bs.start * Q + qs.start) * M
         r = slice(first, first + (bs.stop - bs.start) * (qs.stop - qs.start) * M)
@@ -413,7 +410,9 @@ def ms_deform_attn_torch_backward(
         )
         _corners(locations[bs, qs], weights[bs, qs], geo.base[bs], geo, piece)
         if grad_pix is not None and grad_weight is not None and dots is not None:
-            d = _corner_dots(grad_rows[r], table, piece.idx.view(k, 4 * LP), dots[: k * 4 * LP])
+            # zeroed for every piece: sampled_addmm's beta=0 still multiplies the old values, and an
+            # inf dot of one piece (an inf in value) would make 0 * inf = NaN dots in the next
+            d = _corner_dots(grad_rows[r], table, piece.idx.view(k, 4 * LP), dots[: k * 4 * LP].zero_())
             _point_grads(d, piece.frac, flat_weights[r], grad_pix[r], grad_weight[r])
     grad_value = grad_loc = grad_attn = None
     if idx00 is not None and corner_weights is not None:
