@@ -250,6 +250,11 @@ def _chunks(B: int, Q: int, M: int, LP: int):
             yield slice(b, min(B, b + batches)), slice(0, Q)
 
 
+def _piece_rows(B: int, Q: int, M: int, LP: int):
+    """Output rows of each piece of :func:`_chunks`."""
+    return ((bs.stop - bs.start) * (qs.stop - qs.start) * M for bs, qs in _chunks(B, Q, M, LP))
+
+
 def _corner_dots(grad_rows: torch.Tensor, table: torch.Tensor, idx: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
     """<grad_rows[i], table[idx[i, k]]> for every (i, k), as an (n, K) tensor, not (n, K, D).
 
@@ -350,9 +355,11 @@ def ms_deform_attn_torch_forward(
     dtype, geo, table, locations, weights = _setup(value, shapes, sampling_locations, attention_weights)
     LP = L * P
     out = table.new_empty(B, Q, M, D)
+    # one piece's scratch, reused by every piece (fresh memory would be page-faulted in anew)
+    scratch = _Corners.empty(max(_piece_rows(B, Q, M, LP)), LP, geo, dtype, value.device)
     for bs, qs in _chunks(B, Q, M, LP):
         rows = (bs.stop - bs.start) * (qs.stop - qs.start) * M
-        piece = _Corners.empty(rows, LP, geo, dtype, value.device)
+        piece = _Corners(scratch.idx00[:rows], scratch.frac[:rows], scratch.idx[:rows], scratch.cw[:rows])
         _corners(locations[bs, qs], weights[bs, qs], geo.base[bs], geo, piece)
         out[bs, qs] = F.embedding_bag(
             piece.idx.view(rows, 4 * LP), table, per_sample_weights=piece.cw.view(rows, 4 * LP), mode="sum"
@@ -394,7 +401,7 @@ def ms_deform_attn_torch_backward(
     grad_weight = table.new_empty(n, LP) if point_grads else None
     flat_weights = weights.view(n, LP)
     # one piece's scratch, reused by every piece (fresh memory would be page-faulted in anew)
-    rows = max((bs.stop - bs.start) * (qs.stop - qs.start) * M for bs, qs in _chunks(B, Q, M, LP))
+    rows = max(_piece_rows(B, Q, M, LP))
     scratch = _Corners.empty(rows, LP, geo, dtype, value.device)
     dots = table.new_empty(rows * 4 * LP) if point_grads else None
     for bs, qs in _chunks(B, Q, M, LP):
