@@ -15,7 +15,9 @@ implementation avoid reading a device tensor back to the host.
 
 Every check here reads metadata only, never tensor values on an accelerator: there is no
 ``.item()`` and no GPU→CPU sync. The one value check, ``sum(H * W) == S``, runs only where it
-is free: for a list, or for a CPU tensor. For ``spatial_shapes`` on CUDA it is skipped.
+is free: for a list, or for a CPU tensor outside ``torch.compile``. For ``spatial_shapes`` on
+CUDA it is skipped; while compiling (where reading a value would be a data-dependent guard) the
+CPU kernel of the op checks it when it runs.
 Every implementation in this package derives the level offsets from ``spatial_shapes`` (as
 ``ms_deform_attn_core_pytorch`` does); a given ``level_start_index`` is checked for shape,
 dtype and device, and its values against the shapes where both are free to read (a list or
@@ -46,12 +48,19 @@ __all__ = [
     "level_start_index_from_shapes",
     "shapes_as_list",
     "shapes_as_tensor",
+    "shapes_on_device",
 ]
 
 #: What ``spatial_shapes`` may be: an ``(L, 2)`` integer tensor or a sequence of (H, W) pairs.
 SpatialShapes = torch.Tensor | Sequence[Sequence[int]]
 
 _INT_DTYPES = (torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64)
+
+
+def _values_readable(t: torch.Tensor) -> bool:
+    """Whether checking ``t``'s values is free: a CPU tensor, outside ``torch.compile`` (where
+    a value would be a data-dependent guard; the op's CPU kernel checks the shapes instead)."""
+    return t.device.type == "cpu" and not torch.compiler.is_compiling()
 
 
 def _check_integer_tensor(name: str, t: torch.Tensor) -> None:
@@ -118,6 +127,36 @@ def shapes_as_tensor(spatial_shapes: SpatialShapes, device: torch.device) -> tor
     return to_device_without_sync(pairs, device)
 
 
+_SHAPES_CACHE: dict[tuple, torch.Tensor] = {}
+_SHAPES_CACHE_SIZE = 64
+
+
+def shapes_on_device(spatial_shapes: SpatialShapes, device: torch.device) -> torch.Tensor:
+    """``spatial_shapes`` as an ``(L, 2)`` int64 tensor on ``device``, without a sync.
+
+    A tensor is returned as is (validation checks its device). A list is converted once per
+    (shapes, device) and cached; under ``torch.compile`` it becomes a graph constant.
+    """
+    if isinstance(spatial_shapes, torch.Tensor):
+        return spatial_shapes
+    try:
+        pairs = tuple(tuple(int(v) for v in pair) for pair in spatial_shapes)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"spatial_shapes must be an (L, 2) integer tensor or a list of (H, W) pairs, got {spatial_shapes!r}"
+        ) from None
+    if torch.compiler.is_compiling():
+        return torch.tensor(pairs, dtype=torch.int64, device=device)
+    key = (pairs, device)
+    cached = _SHAPES_CACHE.get(key)
+    if cached is None:
+        cached = shapes_as_tensor(pairs, device)  # validates; pinned non-blocking copy
+        if len(_SHAPES_CACHE) >= _SHAPES_CACHE_SIZE:
+            _SHAPES_CACHE.pop(next(iter(_SHAPES_CACHE)))
+        _SHAPES_CACHE[key] = cached
+    return cached
+
+
 def level_start_index_from_shapes(spatial_shapes: SpatialShapes, device: torch.device) -> torch.Tensor:
     """``[0, H_0*W_0, H_0*W_0 + H_1*W_1, ...]`` as an ``(L,)`` int64 tensor on ``device``."""
     if isinstance(spatial_shapes, torch.Tensor):
@@ -154,7 +193,7 @@ def _check_level_start_index(
             raise ValueError(
                 f"level_start_index must be on value's device ({device}), got it on {level_start_index.device}"
             )
-        if level_start_index.device.type != "cpu":
+        if not _values_readable(level_start_index):
             return  # reading a device tensor back would be a sync: its values are not checked
         if is_tracing():
             # symbolic under torch.export / torch.compile (reading them fails, or guards on the
@@ -170,7 +209,7 @@ def _check_level_start_index(
         raise ValueError(
             f"level_start_index must be an (L,) integer tensor, a list of ints or None, got {level_start_index!r}"
         )
-    if isinstance(shapes, torch.Tensor) and shapes.device.type != "cpu":
+    if isinstance(shapes, torch.Tensor) and not _values_readable(shapes):
         return
     pairs = shapes.tolist() if isinstance(shapes, torch.Tensor) else shapes
     expected, offset = [], 0
@@ -226,7 +265,7 @@ def check_ms_deform_inputs(
         if L == 0:
             raise ValueError("spatial_shapes must have at least one level, got shape (0, 2)")
         total = None  # on CUDA, summing H*W would be a sync: skipped there
-        if spatial_shapes.device.type == "cpu":
+        if _values_readable(spatial_shapes):
             if bool((spatial_shapes <= 0).any()):
                 raise ValueError(f"spatial_shapes must be positive (H, W), got {spatial_shapes.tolist()}")
             total = int((spatial_shapes[:, 0].long() * spatial_shapes[:, 1].long()).sum())

@@ -20,21 +20,33 @@ entirely outside (a ±inf location included) reads only zero rows, so its gradie
 too. A NaN location gives NaN (the rule of :func:`~.functional.ms_deform_attn`).
 
 Nothing of size ``B*Q*M*L*P*4*D`` is ever held: the largest tensors are the
-``B*Q*M*L*P*4`` corner indices and weights (kept for the backward only when it will run)
-and the ``(rows, D)`` tables. The index arithmetic runs in pieces of about 2**21 corners,
-so its temporaries stay small enough to be reused rather than page-faulted in anew.
+``B*Q*M*L*P*4`` corner weights and the ``B*Q*M*L*P`` top-left rows (held by the backward
+only, which recomputes the corners from the locations: the forward keeps nothing) and the
+``(rows, D)`` tables. The index arithmetic runs in pieces of about 2**21 corners, so its
+temporaries stay small enough to be reused rather than page-faulted in anew.
+
+What bounds the backward (torch.profiler, ycbv-enc, 2 threads, AMD EPYC): the primitives it is
+built on, the transposed product's four ``embedding_bag`` (a quarter), its gathers of the
+sorted corner weights (an eighth) and sort of B*Q*M*L*P keys (6%), ``sampled_addmm`` (one
+vectorised dot and its horizontal sum per corner: a sixth), and the elementwise arithmetic of
+the corners, computed in the forward and again here, and of the point gradients (a fifth).
+Each streams its operands once; going further would take a compiled kernel that fuses them.
 
 Precision: float32 and float64 are computed in their own dtype. float16 and bfloat16 are
 computed in float32 (the table is upcast, a copy the size of ``value``) and rounded once at
 the end, so they are *more* accurate than the reference's half-precision ``grid_sample``.
 Locations or weights in a wider dtype than ``value`` widen the computation the same way.
 
-The spatial shapes are needed as Python ints (to pad the table): a CUDA ``spatial_shapes``
-tensor is read back once per call (a sync); pass a list of (H, W) pairs to avoid it.
+On the CPU the two functions :func:`ms_deform_attn_torch_forward` and
+:func:`ms_deform_attn_torch_backward` are the kernels of the ``attnops::ms_deform_attn`` op and
+its backward (:mod:`.op`): ``torch.compile(fullgraph=True)`` traces one op, ``FlopCounterMode``
+counts its formula. The kernels read the spatial shapes as Python ints from the CPU tensor (to
+pad the table). On CUDA the same functions run under an ``autograd.Function`` (a
+``spatial_shapes`` tensor is read back once per call, a sync: pass a list of (H, W) pairs to
+avoid it), opaque to ``torch.compile`` (one graph break; the ``"triton"`` implementation is the
+compilable one there).
 Indices are int32 while the padded table's rows and the B*Q*M*L*P*4 corners stay below
-2**31, else int64.
-Double backward is not supported (the backward is written by hand). Under ``torch.compile``
-this implementation runs eagerly (one graph break); the ``"triton"`` one is compilable.
+2**31, else int64. Double backward is not supported (the backward is written by hand).
 """
 
 from __future__ import annotations
@@ -49,10 +61,9 @@ import torch
 import torch.nn.functional as F
 
 from ..registry import implementation
-from .inputs import SpatialShapes, shapes_as_list, to_device_without_sync
-from .reference import ms_deform_attn_reference
+from .inputs import SpatialShapes, shapes_as_list, shapes_on_device, to_device_without_sync
 
-__all__ = ["ms_deform_attn_torch", "TOLERANCES"]
+__all__ = ["TOLERANCES", "ms_deform_attn_torch", "ms_deform_attn_torch_backward", "ms_deform_attn_torch_forward"]
 
 #: (atol, rtol) against the float64 reference, per dtype of ``value``; used by the tests.
 TOLERANCES = {
@@ -187,10 +198,6 @@ class _Corners:
             torch.empty(n, 4, LP, **floats),
         )
 
-    def rows(self, start: int, stop: int) -> _Corners:
-        # (not dataclasses.astuple: it deep-copies, and these must be views)
-        return _Corners(*(t[start:stop] for t in (self.idx00, self.frac, self.idx, self.cw)))
-
 
 def _corners(locations: torch.Tensor, weights: torch.Tensor, base: torch.Tensor, geo: _Geometry, out: _Corners) -> None:
     """Fill ``out`` with the corners of every sampling point.
@@ -243,27 +250,34 @@ def _chunks(B: int, Q: int, M: int, LP: int):
             yield slice(b, min(B, b + batches)), slice(0, Q)
 
 
-def _corner_dots(grad_rows: torch.Tensor, table: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """<grad_rows[i], table[idx[i, k]]> for every (i, k), as an (n, K) tensor, not (n, K, D)."""
+def _piece_rows(B: int, Q: int, M: int, LP: int):
+    """Output rows of each piece of :func:`_chunks`."""
+    return ((bs.stop - bs.start) * (qs.stop - qs.start) * M for bs, qs in _chunks(B, Q, M, LP))
+
+
+def _corner_dots(grad_rows: torch.Tensor, table: torch.Tensor, idx: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    """<grad_rows[i], table[idx[i, k]]> for every (i, k), as an (n, K) tensor, not (n, K, D).
+
+    ``out``: ``n * K`` zeros the dots are written into:
+    ``sampled_addmm`` into its own pattern skips the copy of the pattern's indices and values
+    it makes otherwise (a third of its time at the ycbv-enc shape).
+    """
     n, K = idx.shape
     crow = torch.arange(0, n * K + 1, K, dtype=idx.dtype, device=idx.device)
     with warnings.catch_warnings():  # "sparse CSR support is in beta": the pattern is ours
         warnings.simplefilter("ignore", UserWarning)
-        pattern = torch.sparse_csr_tensor(
-            crow,
-            idx.reshape(-1),
-            # zeros, not empty: sampled_addmm computes beta * values even for beta=0
-            torch.zeros(n * K, dtype=table.dtype, device=table.device),
-            size=(n, table.shape[0]),
-            check_invariants=False,
-        )
-        dots = torch.sparse.sampled_addmm(pattern, grad_rows, table.t(), beta=0.0)
-    return dots.values().view(n, K)
+        pattern = torch.sparse_csr_tensor(crow, idx.reshape(-1), out, size=(n, table.shape[0]), check_invariants=False)
+        # beta=0 still multiplies out's old values by 0: they must be zeros, never inf or NaN
+        torch.sparse.sampled_addmm(pattern, grad_rows, table.t(), beta=0.0, out=pattern)
+    return out.view(n, K)
 
 
-def _transposed_product(grad_rows: torch.Tensor, idx00: torch.Tensor, cw: torch.Tensor, geo: _Geometry) -> torch.Tensor:
+def _transposed_product(
+    grad_rows: torch.Tensor, idx00: torch.Tensor, corner_weights: torch.Tensor, geo: _Geometry
+) -> torch.Tensor:
     """grad_table[r] = sum over (i, k) with idx[i, k] == r of cw[i, k] * grad_rows[i].
 
+    ``idx00``: (n, L*P) top-left rows; ``corner_weights``: (4, n * L*P), corner-major.
     The points are grouped by their top-left row with one stable sort (the sums then run
     in a fixed order: deterministic). One ``embedding_bag`` per corner sums, for every
     top-left row k, the weighted gradient rows of its points; corner c of a point at k is
@@ -273,17 +287,18 @@ def _transposed_product(grad_rows: torch.Tensor, idx00: torch.Tensor, cw: torch.
     n, LP = idx00.shape
     keys = idx00.view(-1)
     _, order = torch.sort(keys, stable=True)
-    # output row (b, q, m) of each sorted point, gathered (int64 division is slow)
-    bag_of_point = torch.arange(n, dtype=idx00.dtype, device=idx00.device).view(n, 1).expand(n, LP)
-    source = bag_of_point.reshape(-1).index_select(0, order)
+    # output row (b, q, m) of each sorted point: its position in (n, L*P) divided by L*P; in
+    # the index dtype, as the offsets (int32 embedding_bag indices are a third faster)
+    source = torch.div(order.to(idx00.dtype), LP, rounding_mode="floor")
     # offsets[k] = number of points with top-left row < k: where bag k starts (no sync on CUDA)
     counts = torch.zeros(geo.rows + 1, dtype=idx00.dtype, device=idx00.device)
     counts[1:].index_add_(0, keys, torch.ones(1, dtype=idx00.dtype, device=idx00.device).expand_as(keys))
     offsets = counts.cumsum(0, dtype=idx00.dtype)[:-1]
-    corner_weights = cw.transpose(0, 1).reshape(4, n * LP)  # corner-major for 1-D gathers
     B, _, M, _ = geo.base.shape
     grad_table = None
     for c in range(4):
+        # one 1-D gather per corner: one index_select along dim 1 of the whole (4, n * L*P)
+        # took 20 ms against 4 x 2.6 ms (torch.profiler, ycbv-enc, 2 threads)
         weights_c = corner_weights[c].index_select(0, order)
         sums = F.embedding_bag(source, grad_rows, offsets, mode="sum", per_sample_weights=weights_c)
         if grad_table is None:  # corner 0 is the top-left one itself
@@ -303,8 +318,8 @@ def _compute_dtype(*dtypes: torch.dtype) -> torch.dtype:
     return torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype
 
 
-def _forward(value, shapes, sampling_locations, attention_weights, keep: bool):
-    """The forward pass; ``keep``: also return what the backward needs (every corner)."""
+def _setup(value, shapes, sampling_locations, attention_weights):
+    """Compute dtype, geometry, padded table and the (b, q, m, point) views of the inputs."""
     B, S, M, D = value.shape
     _, Q, _, L, P, _ = sampling_locations.shape
     dtype = _compute_dtype(value.dtype, sampling_locations.dtype, attention_weights.dtype)
@@ -314,69 +329,139 @@ def _forward(value, shapes, sampling_locations, attention_weights, keep: bool):
     table = _pad_value(value.to(dtype), shapes, geo)
     locations = sampling_locations.to(dtype).reshape(B, Q, M, LP, 2)
     weights = attention_weights.to(dtype).reshape(B, Q, M, LP)
-    kept = _Corners.empty(n, LP, geo, dtype, value.device) if keep else None
+    return dtype, geo, table, locations, weights
+
+
+def _is_empty(value: torch.Tensor, sampling_locations: torch.Tensor) -> bool:
+    # B, M or D is 0, no queries or no points: nothing to sample (the padded table would cost)
+    return value.numel() == 0 or sampling_locations.numel() == 0
+
+
+def ms_deform_attn_torch_forward(
+    value: torch.Tensor,
+    shapes: tuple[tuple[int, int], ...],
+    sampling_locations: torch.Tensor,
+    attention_weights: torch.Tensor,
+) -> torch.Tensor:
+    """The forward: ``(B, Q, M * D)`` in ``value``'s dtype (the op's CPU kernel; no autograd).
+
+    The corners live one cache-sized piece at a time: nothing is kept for the backward,
+    which recomputes them (:func:`ms_deform_attn_torch_backward`).
+    """
+    B, S, M, D = value.shape
+    _, Q, _, L, P, _ = sampling_locations.shape
+    if _is_empty(value, sampling_locations):
+        return value.new_zeros(B, Q, M * D)
+    dtype, geo, table, locations, weights = _setup(value, shapes, sampling_locations, attention_weights)
+    LP = L * P
     out = table.new_empty(B, Q, M, D)
+    # one piece's scratch, reused by every piece (fresh memory would be page-faulted in anew)
+    scratch = _Corners.empty(max(_piece_rows(B, Q, M, LP)), LP, geo, dtype, value.device)
     for bs, qs in _chunks(B, Q, M, LP):
         rows = (bs.stop - bs.start) * (qs.stop - qs.start) * M
-        first = (bs.start * Q + qs.start) * M
-        piece = (
-            kept.rows(first, first + rows) if kept is not None else _Corners.empty(rows, LP, geo, dtype, value.device)
-        )
+        piece = _Corners(scratch.idx00[:rows], scratch.frac[:rows], scratch.idx[:rows], scratch.cw[:rows])
         _corners(locations[bs, qs], weights[bs, qs], geo.base[bs], geo, piece)
         out[bs, qs] = F.embedding_bag(
             piece.idx.view(rows, 4 * LP), table, per_sample_weights=piece.cw.view(rows, 4 * LP), mode="sum"
         ).view(-1, qs.stop - qs.start, M, D)
-    out = out.view(B, Q, M * D).to(value.dtype)
-    return out, (geo, table, weights, kept)
+    return out.view(B, Q, M * D).to(value.dtype)
+
+
+def ms_deform_attn_torch_backward(
+    grad_output: torch.Tensor,
+    value: torch.Tensor,
+    shapes: tuple[tuple[int, int], ...],
+    sampling_locations: torch.Tensor,
+    attention_weights: torch.Tensor,
+    needs: tuple[bool, bool, bool] = (True, True, True),
+) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor | None]:
+    """Gradients of value, sampling locations and attention weights (the op's CPU backward).
+
+    The corners are recomputed from the locations, piece by piece, and each piece's point
+    gradients are taken while its corners are in cache; every point's top-left row
+    (``B*Q*M*L*P``) and corner weights (``4 * B*Q*M*L*P``) are kept for the transposed product
+    that gives grad_value.
+    ``needs``: which of the three to compute (None for the others).
+    """
+    need_value, need_loc, need_weight = needs
+    B, S, M, D = value.shape
+    _, Q, _, L, P, _ = sampling_locations.shape
+    if _is_empty(value, sampling_locations):
+        zeros = (torch.zeros_like(t) for t in (value, sampling_locations, attention_weights))
+        return tuple(z if need else None for z, need in zip(zeros, needs))  # type: ignore[return-value]
+    dtype, geo, table, locations, weights = _setup(value, shapes, sampling_locations, attention_weights)
+    n, LP = B * Q * M, L * P
+    grad_rows = grad_output.reshape(n, D).to(dtype).contiguous()
+    ints: dict[str, Any] = dict(dtype=geo.index_dtype, device=value.device)
+    # kept for the transposed product: top-left rows and corner-major corner weights
+    idx00 = torch.empty(n, LP, **ints) if need_value else None
+    corner_weights = table.new_empty(4, n, LP) if need_value else None
+    point_grads = need_loc or need_weight
+    grad_pix = table.new_empty(n, LP, 2) if point_grads else None  # d loss / d (fx, fy), per point
+    grad_weight = table.new_empty(n, LP) if point_grads else None
+    flat_weights = weights.view(n, LP)
+    # one piece's scratch, reused by every piece (fresh memory would be page-faulted in anew)
+    rows = max(_piece_rows(B, Q, M, LP))
+    scratch = _Corners.empty(rows, LP, geo, dtype, value.device)
+    dots = table.new_empty(rows * 4 * LP) if point_grads else None
+    for bs, qs in _chunks(B, Q, M, LP):
+        first = (bs.start * Q + qs.start) * M
+        r = slice(first, first + (bs.stop - bs.start) * (qs.stop - qs.start) * M)
+        k = r.stop - r.start
+        piece = _Corners(
+            idx00[r] if idx00 is not None else scratch.idx00[:k],
+            scratch.frac[:k],
+            scratch.idx[:k],
+            # (k, 4, L*P) view of the corner-major buffer: the corners are written in place
+            corner_weights[:, r].transpose(0, 1) if corner_weights is not None else scratch.cw[:k],
+        )
+        _corners(locations[bs, qs], weights[bs, qs], geo.base[bs], geo, piece)
+        if grad_pix is not None and grad_weight is not None and dots is not None:
+            # zeroed for every piece: sampled_addmm's beta=0 still multiplies the old values, and an
+            # inf dot of one piece (an inf in value) would make 0 * inf = NaN dots in the next
+            d = _corner_dots(grad_rows[r], table, piece.idx.view(k, 4 * LP), dots[: k * 4 * LP].zero_())
+            _point_grads(d, piece.frac, flat_weights[r], grad_pix[r], grad_weight[r])
+    grad_value = grad_loc = grad_attn = None
+    if idx00 is not None and corner_weights is not None:
+        grad_table = _transposed_product(grad_rows, idx00, corner_weights.view(4, n * LP), geo)
+        grad_value = _unpad_grad(grad_table, shapes, geo, B, S, M).to(value.dtype)
+    if grad_pix is not None and grad_weight is not None:
+        # pix = location * (W, H) + const, so d pix / d location = (W, H)
+        grad_loc = grad_pix.mul_(geo.scale).view(B, Q, M, L, P, 2).to(sampling_locations.dtype) if need_loc else None
+        grad_attn = grad_weight.view(B, Q, M, L, P).to(attention_weights.dtype) if need_weight else None
+    return grad_value, grad_loc, grad_attn
 
 
 class _MSDeformAttnTorch(torch.autograd.Function):
+    """Autograd for the ``"torch"`` implementation on accelerators (CPU tensors go through
+    the ``attnops::ms_deform_attn`` op, whose CPU kernels are the two functions above)."""
+
     @staticmethod
     def forward(ctx, value, shapes, sampling_locations, attention_weights):
-        out, (geo, table, weights, kept) = _forward(value, shapes, sampling_locations, attention_weights, keep=True)
-        ctx.save_for_backward(table, weights, kept.idx00, kept.frac, kept.idx, kept.cw)
-        ctx.meta = (shapes, geo, value.dtype, sampling_locations.dtype, attention_weights.dtype)
-        ctx.sizes = (*value.shape, *sampling_locations.shape[1:2], *sampling_locations.shape[3:5])
-        return out
+        ctx.save_for_backward(value, sampling_locations, attention_weights)
+        ctx.shapes = shapes
+        return ms_deform_attn_torch_forward(value, shapes, sampling_locations, attention_weights)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out):
-        table, weights, idx00, frac, idx, cw = ctx.saved_tensors
-        shapes, geo, value_dtype, loc_dtype, weight_dtype = ctx.meta
-        B, S, M, D, Q, L, P = ctx.sizes
-        n, LP = B * Q * M, L * P
-        grad_rows = grad_out.reshape(n, D).to(table.dtype).contiguous()
+        value, sampling_locations, attention_weights = ctx.saved_tensors
         need_value, _, need_loc, need_weight = ctx.needs_input_grad
-        grad_value = grad_loc = grad_weight = None
-
-        if need_loc or need_weight:
-            grad_pix = torch.empty_like(frac)  # d loss / d (fx, fy), per point
-            grad_weight = torch.empty_like(weights).view(n, LP)
-            for bs, qs in _chunks(B, Q, M, LP):
-                first = (bs.start * Q + qs.start) * M
-                r = slice(first, first + (bs.stop - bs.start) * (qs.stop - qs.start) * M)
-                _point_grads(grad_rows[r], table, idx[r], frac[r], weights.view(n, LP)[r], grad_pix[r], grad_weight[r])
-            grad_weight = grad_weight.view(B, Q, M, L, P).to(weight_dtype)
-            # pix = location * (W, H) + const, so d pix / d location = (W, H)
-            grad_loc = grad_pix.mul_(geo.scale).view(B, Q, M, L, P, 2).to(loc_dtype)
-
-        if need_value:
-            grad_table = _transposed_product(grad_rows, idx00, cw, geo)
-            grad_value = _unpad_grad(grad_table, shapes, geo, B, S, M).to(value_dtype)
-        return grad_value, None, grad_loc, grad_weight
+        grads = ms_deform_attn_torch_backward(
+            grad_out, value, ctx.shapes, sampling_locations, attention_weights, (need_value, need_loc, need_weight)
+        )
+        return grads[0], None, grads[1], grads[2]
 
 
-def _point_grads(grad_rows, table, idx, frac, weights, grad_pix, grad_weight) -> None:
+def _point_grads(d, frac, weights, grad_pix, grad_weight) -> None:
     """d loss / d (fx, fy) and d loss / d attention weight of n output rows' points.
 
     Args:
-        grad_rows: (n, D); table: (rows, D); idx: (n, 4, L*P); frac: (n, L*P, 2);
-        weights: (n, L*P). Writes grad_pix (n, L*P, 2) and grad_weight (n, L*P).
+        d: (n, 4 * L*P) corner dots <grad_out row, value at corner (cy, cx)>;
+        frac: (n, L*P, 2); weights: (n, L*P). Writes grad_pix (n, L*P, 2) and grad_weight (n, L*P).
     """
-    n, _, LP = idx.shape
-    # d[:, cy, cx] = <grad_out row, value at corner (cy, cx)>
-    d = _corner_dots(grad_rows, table, idx.view(n, 4 * LP)).view(n, 2, 2, LP)
+    n, LP = weights.shape
+    d = d.view(n, 2, 2, LP)
     fx, fy = frac[..., 0], frac[..., 1]
     dx = d[:, :, 1] - d[:, :, 0]  # (n, 2, LP) x-difference in rows y0 and y1
     along_x = torch.addcmul(d[:, :, 0], fx.unsqueeze(1), dx)  # interpolated in x
@@ -386,8 +471,6 @@ def _point_grads(grad_rows, table, idx, frac, weights, grad_pix, grad_weight) ->
     torch.mul(dy, weights, out=grad_pix[..., 1])
 
 
-# Opaque to torch.compile (one graph break): the index arithmetic uses out= views and
-# host-side caches that dynamo would otherwise split into many graphs.
 @implementation(
     "deformable",
     "torch",
@@ -395,7 +478,6 @@ def _point_grads(grad_rows, table, idx, frac, weights, grad_pix, grad_weight) ->
     tolerances=TOLERANCES,
     description="embedding_bag gather-sum, hand-written sort-based backward; fp16/bf16 computed in fp32",
 )
-@torch.compiler.disable
 def ms_deform_attn_torch(
     value: torch.Tensor,
     spatial_shapes: SpatialShapes,
@@ -404,6 +486,12 @@ def ms_deform_attn_torch(
     attention_weights: torch.Tensor,
 ) -> torch.Tensor:
     """Multi-scale deformable attention via ``embedding_bag``; same contract as the reference.
+
+    CPU tensors run the ``attnops::ms_deform_attn`` op (whose CPU kernels are
+    :func:`ms_deform_attn_torch_forward` and :func:`ms_deform_attn_torch_backward`), so
+    ``torch.compile`` sees one op and ``FlopCounterMode`` counts its formula. Other devices
+    run the same two functions under an ``autograd.Function`` (the op's CUDA kernels are the
+    Triton ones), opaque to ``torch.compile``.
 
     Args:
         value: ``(B, S, M, D)``.
@@ -415,13 +503,18 @@ def ms_deform_attn_torch(
     Returns:
         ``(B, Q, M * D)`` in ``value``'s dtype.
     """
-    if value.numel() == 0 or sampling_locations.numel() == 0:
-        # B, M or D is 0, no queries or no points: nothing to sample. The reference's result
-        # (zeros or empty, with their zero gradients) costs nothing here; the padded table would.
-        return ms_deform_attn_reference(value, spatial_shapes, level_start_index, sampling_locations, attention_weights)
-    shapes = shapes_as_list(spatial_shapes)
+    if value.device.type == "cpu":
+        shapes = shapes_on_device(spatial_shapes, value.device)
+        return torch.ops.attnops.ms_deform_attn(value, shapes, sampling_locations, attention_weights, "torch", True)
+    return _on_accelerator(value, spatial_shapes, sampling_locations, attention_weights)
+
+
+# Opaque to torch.compile (one graph break, accelerators only): the index arithmetic uses out=
+# views and host-side caches that dynamo would otherwise split into many graphs.
+@torch.compiler.disable
+def _on_accelerator(value, spatial_shapes, sampling_locations, attention_weights):
+    shapes = shapes_as_list(spatial_shapes)  # a CUDA tensor is read back here (a sync)
     inputs = (value, sampling_locations, attention_weights)
     if torch.is_grad_enabled() and any(t.requires_grad for t in inputs):
         return _MSDeformAttnTorch.apply(value, shapes, sampling_locations, attention_weights)
-    # inference: nothing kept for a backward, the corners live one cache-sized piece at a time
-    return _forward(value, shapes, sampling_locations, attention_weights, keep=False)[0]
+    return ms_deform_attn_torch_forward(value, shapes, sampling_locations, attention_weights)
