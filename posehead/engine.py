@@ -49,7 +49,15 @@ from .data import BOPFormatError, collate, ensure_default_dataset
 from .distributed import init_distributed, synced_seconds
 from .evaluation import evaluate_model
 from .models import build_model
-from .recipe import EpochSampler, TrainConfig, batches, build_criterion, learning_rate_factor, open_datasets
+from .recipe import (
+    EpochSampler,
+    TrainConfig,
+    batches,
+    build_criterion,
+    compile_model,
+    learning_rate_factor,
+    open_datasets,
+)
 from .run_folder import start_run_folder
 
 __all__ = ["TrainResult", "train"]
@@ -187,6 +195,7 @@ def train(
             ddp_model = nn.parallel.DistributedDataParallel(
                 model, device_ids=[device.index] if device.type == "cuda" else None
             )
+        ddp_model = compile_model(ddp_model, config.compile)  # the training forward only
 
         if dinfo.main:
             os.makedirs(config.out, exist_ok=True)

@@ -41,6 +41,7 @@ from .export import (
     to_onnx,
 )
 from .models import PoseHeadModel
+from .recipe import compile_model
 
 __all__ = [
     "attention_label",
@@ -184,20 +185,24 @@ def measure_fps(
     device: str = "cpu",
     dtype: str = "float32",
     max_seconds: float = 1.5,
+    compile: str = "off",
 ) -> dict[str, Any]:
     """Images per second of ``model(images, K)`` (eval mode, no_grad) on ``device``.
 
     ``dtype`` ``"bfloat16"``/``"float16"`` runs under autocast (CUDA), ``"float32"`` plain.
-    The model is moved to ``device`` and left there.
+    ``compile``: a ``torch.compile`` mode (``posehead.recipe.COMPILE_MODES``) the timed calls run
+    under, compiled in the warm-up; ``"off"`` runs eagerly. The model is moved to ``device`` and
+    left there.
     """
     dev = torch.device(device)
     model.to(dev).eval()
+    runner = compile_model(model, compile)
     x, k = images.to(dev), K.to(dev)
     amp = {"bfloat16": torch.bfloat16, "float16": torch.float16}.get(dtype)
 
     def run():
         with torch.no_grad(), torch.autocast(dev.type, dtype=amp, enabled=amp is not None):
-            return model(x, k)
+            return runner(x, k)
 
     t = measure(run, dev, warmup=2, min_runs=5, max_seconds=max_seconds, memory=True)
     B = int(images.shape[0])
@@ -207,6 +212,7 @@ def measure_fps(
         "device": dev.type,
         "dtype": dtype,
         "autocast": amp is not None,
+        "compile": compile,
         "threads": torch.get_num_threads(),
         "image_size": list(images.shape[-2:]),
         **t.to_dict(),

@@ -12,7 +12,7 @@ import dataclasses
 import math
 import os
 from collections.abc import Callable, Iterator
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import nn
@@ -27,10 +27,30 @@ __all__ = [
     "EpochSampler",
     "TrainConfig",
     "batches",
+    "COMPILE_MODES",
     "build_criterion",
+    "compile_model",
     "learning_rate_factor",
     "open_datasets",
 ]
+
+
+#: ``TrainConfig.compile`` / ``--compile``: ``off`` runs eagerly; the others are ``torch.compile``
+#: modes (``reduce-overhead`` adds CUDA graphs on the GPU, where these small models spend their
+#: time launching kernels).
+COMPILE_MODES = ("off", "default", "reduce-overhead", "max-autotune")
+
+
+def compile_model(model: nn.Module, mode: str) -> nn.Module:
+    """``model`` itself for ``mode="off"``, else ``torch.compile(model, mode=...)``.
+
+    The compiled wrapper shares the module's parameters; checkpoints and evaluation keep using
+    the module itself, so nothing stored depends on the mode."""
+    if mode not in COMPILE_MODES:
+        raise ValueError(f"compile mode must be one of {', '.join(COMPILE_MODES)}; got {mode!r}")
+    if mode == "off":
+        return model
+    return cast(nn.Module, torch.compile(model, mode=None if mode == "default" else mode))
 
 
 @dataclasses.dataclass
@@ -62,6 +82,7 @@ class TrainConfig:
     min_lr_ratio: float = 0.01
     clip_grad: float = 0.1
     amp: str = "auto"
+    compile: str = "off"
     device: str = "auto"
     workers: int = 0
     seed: int = 0
@@ -86,6 +107,8 @@ class TrainConfig:
             raise ValueError("weight_decay, warmup_steps, clip_grad and workers must be >= 0")
         if self.amp not in ("auto", "bf16", "fp16", "off"):
             raise ValueError(f"amp must be one of auto, bf16, fp16, off; got {self.amp!r}")
+        if self.compile not in COMPILE_MODES:
+            raise ValueError(f"compile must be one of {', '.join(COMPILE_MODES)}; got {self.compile!r}")
         if self.image_size is not None:
             self.image_size = (int(self.image_size[0]), int(self.image_size[1]))
 

@@ -136,8 +136,8 @@ def _measure_model(model: nn.Module, s: ReportSettings, test_set) -> dict[str, A
     if torch.cuda.is_available():
         entry["auto_implementations"]["cuda"] = auto_choices(config, "cuda")
         for dtype in dict.fromkeys([s.cuda_dtype, "float32"]):
-            fps.append(measure_fps(model, images1, K1, "cuda", dtype, s.fps_seconds))
-            fps.append(measure_fps(model, imagesB, KB, "cuda", dtype, s.fps_seconds))
+            fps.append(measure_fps(model, images1, K1, "cuda", dtype, s.fps_seconds, compile=s.compile))
+            fps.append(measure_fps(model, imagesB, KB, "cuda", dtype, s.fps_seconds, compile=s.compile))
         model.cpu()
     entry["fps"] = fps
     return entry

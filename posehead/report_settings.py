@@ -67,6 +67,7 @@ class ReportSettings:
     fps_batch: int = 8
     fps_seconds: float = 2.0
     cuda_dtype: str = "bfloat16"
+    compile: str = "off"  # torch.compile mode of the training forward and of the CUDA fps figures
     onnxruntime_fps: bool = True  # also time the model exported to ONNX in ONNX Runtime (when installed)
     threads: int | None = None
     device: str = "auto"

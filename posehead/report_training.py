@@ -86,6 +86,7 @@ def _train_config(spec: ModelSpec, s: ReportSettings, root: str) -> TrainConfig:
         batch_size=s.batch_size,
         lr=s.lr,
         warmup_steps=s.warmup_steps,
+        compile=s.compile,
         device=s.device,
         seed=s.seed,
         workers=s.workers,

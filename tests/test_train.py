@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import signal
@@ -15,9 +16,11 @@ import torch.multiprocessing as mp
 from train_cases import TINY_MODEL, tiny_config, tiny_dataset, train_args
 
 from posehead.checkpoint import CheckpointError, load_checkpoint
+from posehead.cli.train import add_arguments, config_from_args
 from posehead.data import SynthConfig, generate_dataset
 from posehead.engine import train
 from posehead.recipe import EpochSampler, TrainConfig, learning_rate_factor
+from posehead.train_jobs import TrainJob, train_command
 
 
 @pytest.fixture(scope="module")
@@ -108,6 +111,33 @@ def test_loss_decreases_when_overfitting_two_images(tmp_path):
     log = [json.loads(line) for line in open(tmp_path / "run" / "train_log.jsonl")]
     assert [r["step"] for r in log if "step" in r and "loss" in r] == list(range(1, 61))
     assert any("eval" in r for r in log)  # evaluated at the end
+
+
+def test_compile_runs_the_training_forward_compiled_and_matches_eager(data, tmp_path, monkeypatch):
+    """--compile wraps the training forward in torch.compile with the mode asked for; the run's
+    losses equal the eager run's (aot_eager stands in for Inductor, which needs a C++ toolchain and
+    minutes on a CPU), and the checkpoint holds the module's own parameter names."""
+    real_compile, modes = torch.compile, []
+
+    def compile_aot_eager(model, mode=None, **kw):
+        modes.append(mode)
+        return real_compile(model, backend="aot_eager")
+
+    runs = {}
+    for name in ("off", "reduce-overhead"):
+        losses: list[float] = []
+        monkeypatch.setattr(torch, "compile", compile_aot_eager)
+        train(
+            _config(data, tmp_path / name, max_steps=3, compile=name, model_overrides={**TINY_MODEL, "dropout": 0.0}),
+            on_step=lambda step, values, losses=losses: losses.append(values["loss"]),
+        )
+        runs[name] = losses
+    assert modes == ["reduce-overhead"]
+    assert runs["reduce-overhead"] == pytest.approx(runs["off"], rel=1e-4)
+    saved = load_checkpoint(str(tmp_path / "reduce-overhead" / "last.pt"))["model"]
+    assert not any(k.startswith("_orig_mod") for k in saved)
+    with pytest.raises(ValueError, match="compile must be one of off, default, reduce-overhead, max-autotune"):
+        _config(data, tmp_path / "x", max_steps=1, compile="fast")
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
@@ -305,3 +335,19 @@ def test_cuda_training_with_autocast_and_resume(data, tmp_path, amp):
     # CUDA kernels are not all deterministic: close, not bitwise
     for (k, a), b in zip(whole.model.state_dict().items(), rest.model.state_dict().values()):
         torch.testing.assert_close(a, b, atol=5e-3, rtol=5e-2, msg=k)
+
+
+def test_side_by_side_jobs_pass_every_setting_on(tmp_path):
+    """A report's side-by-side job trains with the same settings as an in-process run: the
+    ``posehead train`` command line parses back to the job's config (--compile included)."""
+    config = _config(None, tmp_path / "job", max_steps=7, compile="reduce-overhead", workers=2, seed=3)
+    cmd = train_command(TrainJob("b", config))
+    assert cmd[1:4] == ["-m", "posehead", "train"] and "--compile" in cmd
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    args = p.parse_args(cmd[4:])
+    args.command_line = None
+    parsed = config_from_args(args)
+    for field in ("compile", "max_steps", "batch_size", "lr", "warmup_steps", "device", "workers", "seed"):
+        assert getattr(parsed, field) == getattr(config, field), field
+    assert parsed.model_overrides == config.model_overrides

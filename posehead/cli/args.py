@@ -18,9 +18,12 @@ import json
 from collections.abc import Callable
 from typing import Any
 
+from ..recipe import COMPILE_MODES
+
 __all__ = [
     "AMP_MODES",
     "add_amp_argument",
+    "add_compile_argument",
     "add_batch_size_argument",
     "add_data_argument",
     "add_device_argument",
@@ -131,6 +134,11 @@ def add_device_argument(p: argparse.ArgumentParser, help: str, default: str | No
 def add_amp_argument(p: argparse.ArgumentParser, help: str, default: str | None = "auto") -> None:
     """``--amp``: the autocast mode on GPU, one of ``AMP_MODES``."""
     p.add_argument("--amp", choices=AMP_MODES, default=default, help=help)
+
+
+def add_compile_argument(p: argparse.ArgumentParser, help: str, default: str | None = "off") -> None:
+    """``--compile``: a ``torch.compile`` mode or ``off``, one of ``posehead.recipe.COMPILE_MODES``."""
+    p.add_argument("--compile", choices=COMPILE_MODES, default=default, help=help)
 
 
 def add_image_size_argument(p: argparse.ArgumentParser, help: str = "resize images to HEIGHTxWIDTH") -> None:

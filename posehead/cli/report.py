@@ -124,6 +124,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     shared.add_train_split_argument(p, default="auto", help="training split(s) (default: as posehead train)")
     p.add_argument("--fps-batch", type=positive_int, default=None, help="the larger fps batch (default 8)")
     p.add_argument("--fps-seconds", type=positive_float, default=None, help="timed seconds per fps figure (default 2)")
+    shared.add_compile_argument(
+        p,
+        help="torch.compile mode of the training forward and of the CUDA fps figures: off (default), "
+        "default, reduce-overhead (CUDA graphs), max-autotune",
+    )
     p.add_argument(
         "--cuda-dtype",
         choices=("bfloat16", "float16", "float32"),
@@ -195,6 +200,7 @@ def settings_from_args(args: argparse.Namespace) -> ReportSettings:
         fps_batch=pick("fps_batch", 8),
         fps_seconds=pick("fps_seconds", 2.0),
         cuda_dtype=args.cuda_dtype,
+        compile=args.compile,
         onnxruntime_fps=not args.no_onnxruntime,
         threads=pick("threads", None),
         device=args.device,

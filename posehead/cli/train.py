@@ -90,6 +90,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clip-grad", type=float, default=None, help="gradient max-norm, 0 = off (default 0.1)")
     # default None: unset, so --resume keeps the checkpoint's setting (TrainConfig holds the defaults)
     shared.add_amp_argument(p, default=None, help="autocast on GPU: auto = bf16 (default); CPU always runs float32")
+    shared.add_compile_argument(
+        p,
+        default=None,
+        help="torch.compile the training forward: off (default), default, reduce-overhead (CUDA graphs "
+        "on the GPU: these models are launch-bound there), max-autotune",
+    )
     shared.add_device_argument(p, default=None, help="auto (default: cuda if available), cpu, cuda, cuda:1")
     shared.add_workers_argument(p, default=None, help="data loader processes (default 0 = in-process)")
     shared.add_seed_argument(p, default=None, help="seed of initial weights and data order (default 0)")
@@ -122,6 +128,7 @@ _CLI_FIELDS = (
     "warmup_steps",
     "clip_grad",
     "amp",
+    "compile",
     "device",
     "workers",
     "seed",
