@@ -45,7 +45,7 @@ def test_gpu_deformable_host_dry_run_times_every_variant():
     out = dry_run("benchmarks.gpu_deformable_host")
     rows = re.findall(r"^\| (ycbv-\w+ b8 \w+) \| ([\w ]+) \| [\d.]+ \| [\d.]+ \| [\d.]+ \| [\d.]+ \|$", out, re.M)
     assert len(rows) == 8, out[-2000:]
-    assert "FAILED" not in out and "attnops::ms_deform_attn_backward" in out
+    assert "FAILED" not in out and "profile, self CPU us per forward+backward call" in out
 
 
 @pytest.mark.slow

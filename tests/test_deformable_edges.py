@@ -15,6 +15,7 @@ from registry_cases import implementations
 
 import attnops
 from attnops.deformable import ms_deform_attn, ms_deform_attn_reference
+from attnops.deformable.inputs import MSDeformInputs, level_start_index_from_shapes
 
 IMPLS = implementations("deformable")
 
@@ -124,3 +125,25 @@ def test_triton_edges_under_the_interpreter_in_a_fresh_process():
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
     tail = (proc.stdout + proc.stderr)[-4000:]
     assert proc.returncode == 0 and " passed" in proc.stdout and "failed" not in proc.stdout, tail
+
+
+def test_computed_level_start_index_is_made_once_per_shapes():
+    """A call with list shapes and no level_start_index creates no host tensor per call: the
+    offsets computed for the same shapes and device are the same (cached) tensor, and right;
+    the public helper still returns a fresh tensor each time (a caller may write to it)."""
+    shapes = [(3, 4), (2, 2), (1, 3)]
+    value = torch.randn(2, 19, 2, 4)
+    loc = torch.rand(2, 5, 2, 3, 2, 2)
+    attn = torch.rand(2, 5, 2, 3, 2)
+    first = MSDeformInputs.validate(value, shapes, None, loc, attn).level_start_index
+    again = MSDeformInputs.validate(value, [list(p) for p in shapes], None, loc, attn).level_start_index
+    assert first is again and first.tolist() == [0, 12, 16]
+    other = MSDeformInputs.validate(
+        torch.randn(2, 17, 2, 4), [(3, 4), (1, 5)], None, loc[:, :, :, :2], attn[:, :, :, :2]
+    )
+    assert other.level_start_index.tolist() == [0, 12]
+    a, b = (
+        level_start_index_from_shapes(shapes, torch.device("cpu")),
+        level_start_index_from_shapes(shapes, torch.device("cpu")),
+    )
+    assert a is not b and a.tolist() == b.tolist() == [0, 12, 16]

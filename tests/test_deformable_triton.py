@@ -271,6 +271,37 @@ def test_op_autograd_matches_reference(cpu_kernel):
             torch.testing.assert_close(got, want, atol=1e-11, rtol=1e-9)
 
 
+@needs_interpreter
+def test_eager_route_skips_the_op_and_matches_it_bitwise(monkeypatch):
+    """Outside compile and dispatch modes the registry function calls the launchers through its
+    own autograd.Function (no custom-op dispatch on the host path); under FlopCounterMode it takes
+    the op. Both give the same bits, forward and backward."""
+    c = CASES["odd_d5_L3_P3"]
+    value, loc, attn = make_inputs(**c)
+    grad_out = torch.randn(c["B"], c["Q"], c["M"] * c["D"], dtype=F64)
+    eager_calls = []
+    real_apply = triton_impl._EagerTritonMSDeformAttn.apply
+    monkeypatch.setattr(
+        triton_impl._EagerTritonMSDeformAttn, "apply", lambda *a: eager_calls.append(1) or real_apply(*a)
+    )
+    results = {}
+    for route in ("eager", "op"):
+        v, l, a = (t.clone().requires_grad_() for t in (value, loc, attn))
+        if route == "eager":
+            out = triton_impl.ms_deform_attn_triton(v, c["shapes"], None, l, a, cpu_kernel="triton")
+        else:
+            out = torch.ops.attnops.ms_deform_attn(v, torch.tensor(c["shapes"]), l, a, "triton", True)
+        results[route] = (out, *torch.autograd.grad(out, (v, l, a), grad_out))
+    assert eager_calls == [1]
+    for got, want in zip(results["eager"], results["op"]):
+        assert torch.equal(got, want)
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False):
+        triton_impl.ms_deform_attn_triton(value, c["shapes"], None, loc, attn, cpu_kernel="triton")
+    assert eager_calls == [1]  # the op, which the counter sees
+
+
 def test_gradcheck_fp64(cpu_kernel):
     """torch.autograd.gradcheck of the op in float64, float-atomic and fixed-point grad_value."""
     shapes = torch.tensor([[2, 2], [1, 3]])

@@ -169,13 +169,35 @@ def _starts_of_tensor(spatial_shapes: torch.Tensor, device: torch.device) -> tor
     return torch.cat([areas.new_zeros(1), areas.cumsum(0)[:-1]]).to(device)
 
 
-def _starts_of_pairs(pairs: tuple[tuple[int, int], ...], device: torch.device) -> torch.Tensor:
-    """Level offsets of validated (H, W) pairs (no second validation)."""
+_STARTS_CACHE: dict[tuple, torch.Tensor] = {}
+
+
+def _starts_of_pairs(pairs: tuple[tuple[int, int], ...], device: torch.device, cached: bool = False) -> torch.Tensor:
+    """Level offsets of validated (H, W) pairs (no second validation).
+
+    ``cached=True`` (what :meth:`MSDeformInputs.validate` passes): created once per (pairs,
+    device) and kept, like :func:`shapes_on_device`'s tensors: a decoder calls with the same
+    shapes every layer, and a host tensor plus its pinned copy per call is host time the call
+    doesn't need (no implementation here reads the offsets; a plugin may, and must not write to
+    them). Under ``torch.compile`` a constant of the graph."""
+    if not cached or torch.compiler.is_compiling():
+        return to_device_without_sync(torch.tensor(_offsets(pairs), dtype=torch.int64), device)
+    key = (pairs, device)
+    starts = _STARTS_CACHE.get(key)
+    if starts is None:
+        starts = to_device_without_sync(torch.tensor(_offsets(pairs), dtype=torch.int64), device)
+        if len(_STARTS_CACHE) >= _SHAPES_CACHE_SIZE:
+            _STARTS_CACHE.pop(next(iter(_STARTS_CACHE)))
+        _STARTS_CACHE[key] = starts
+    return starts
+
+
+def _offsets(pairs: tuple[tuple[int, int], ...]) -> list[int]:
     starts, offset = [], 0
     for h, w in pairs:
         starts.append(offset)
         offset += h * w
-    return to_device_without_sync(torch.tensor(starts, dtype=torch.int64), device)
+    return starts
 
 
 def _check_level_start_index(
@@ -336,5 +358,5 @@ class MSDeformInputs(Inputs):
             if isinstance(shapes, torch.Tensor):
                 level_start_index = _starts_of_tensor(shapes, value.device)
             else:
-                level_start_index = _starts_of_pairs(shapes, value.device)
+                level_start_index = _starts_of_pairs(shapes, value.device, cached=True)
         return cls(value, shapes, level_start_index, sampling_locations, attention_weights)

@@ -11,6 +11,17 @@ first imported; slow, for tests), or the ``"torch"`` implementation's kernels wi
 The registry function :func:`ms_deform_attn_triton` accepts the full functional signature
 and turns a Python list of shapes into a cached device tensor (created once per shapes and
 device, without a sync).
+
+Two routes to the same kernels:
+
+* **eager** (no ``torch.compile``, no dispatch mode such as ``FlopCounterMode`` or fake tensors
+  active): :class:`_EagerTritonMSDeformAttn`, an ``autograd.Function`` that calls the launchers
+  directly. A small decoder call is host-bound, and the custom op's dispatch, its generated
+  autograd node and the backward op's own dispatch are most of that host time;
+* **everything else**: the ``attnops::ms_deform_attn`` op, which ``torch.compile`` (one node,
+  ``fullgraph=True``), ``FlopCounterMode`` (its formula), fake tensors and ``opcheck`` need.
+
+Both launch the same kernels with the same arguments, so they agree bit for bit (tested).
 """
 
 from __future__ import annotations
@@ -20,9 +31,11 @@ import os
 
 import torch
 from torch import Tensor
+from torch.utils._python_dispatch import _get_current_dispatch_mode
 
 from ..registry import implementation
 from .inputs import SpatialShapes, shapes_on_device
+from .op import _check_cpu_kernel, _kernels
 
 __all__ = ["kernels_interpreted", "ms_deform_attn_triton", "triton_unavailable_reason"]
 
@@ -63,6 +76,40 @@ def kernels_interpreted() -> bool:
     from .triton_forward import _ms_deform_attn_fwd_kernel
 
     return all(type(fn).__name__ == "InterpretedFunction" for fn in (_ms_deform_attn_fwd_kernel, tl.sum, tl.zeros))
+
+
+# ----------------------------------------------------------------------------- eager route
+class _EagerTritonMSDeformAttn(torch.autograd.Function):
+    """The launchers without the op around them (see the module docstring): forward saves its
+    inputs, backward runs the backward kernels once (deterministic under
+    ``torch.use_deterministic_algorithms``, as the op's backward); no double backward."""
+
+    @staticmethod
+    def forward(ctx, value, spatial_shapes, sampling_locations, attention_weights):
+        ctx.save_for_backward(value, spatial_shapes, sampling_locations, attention_weights)
+        return _kernels().ms_deform_attn_forward_triton(value, spatial_shapes, sampling_locations, attention_weights)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_output):
+        value, spatial_shapes, sampling_locations, attention_weights = ctx.saved_tensors
+        grad_value, grad_loc, grad_attn = _kernels().ms_deform_attn_backward_triton(
+            grad_output,
+            value,
+            spatial_shapes,
+            sampling_locations,
+            attention_weights,
+            deterministic=torch.are_deterministic_algorithms_enabled(),
+        )
+        return grad_value, None, grad_loc, grad_attn
+
+
+def _eager(value: Tensor, cpu_kernel: str) -> bool:
+    """Whether a call may skip the op: Triton kernels run it (CUDA, or CPU under the
+    interpreter), and nothing that needs to see the op is tracing or intercepting."""
+    if value.device.type == "cpu" and cpu_kernel != "triton":
+        return False
+    return not (torch.compiler.is_compiling() or torch.jit.is_tracing() or _get_current_dispatch_mode() is not None)
 
 
 # ----------------------------------------------------------------------------- registry
@@ -109,4 +156,8 @@ def ms_deform_attn_triton(
     (``"torch"``); CUDA tensors always run the Triton kernels.
     """
     shapes = shapes_on_device(spatial_shapes, value.device)
+    if _eager(value, cpu_kernel):
+        if value.device.type == "cpu":
+            _check_cpu_kernel(cpu_kernel)  # the interpreter must be on
+        return _EagerTritonMSDeformAttn.apply(value, shapes, sampling_locations, attention_weights)
     return torch.ops.attnops.ms_deform_attn(value, shapes, sampling_locations, attention_weights, cpu_kernel, True)
