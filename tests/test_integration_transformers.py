@@ -244,12 +244,13 @@ def test_family_matches_transformers_and_undo_restores_it(name, spy):
 
 
 def test_named_implementation_is_the_one_that_runs(spy):
-    model, inputs = build("deformable_detr")
+    # float64: an elementwise comparison of two float32 models is rounding (see assert_as_accurate)
+    model, inputs = build("deformable_detr", torch.float64)
     ref = run(model, inputs)
     with use_attnops(model, impl="reference"):
         got = run(model, inputs)
     assert spy.attnops and set(spy.attnops) == {"reference"}
-    assert_same(got, ref, **tolerance("deformable", "reference", torch.float32))
+    assert_same(got, ref, **tolerance("deformable", "reference", torch.float64))
 
 
 @pytest.mark.parametrize("name", ["deformable_detr", "mask2former", "d_fine"])
