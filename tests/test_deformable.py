@@ -9,10 +9,12 @@ from deformable_cases import forward_and_grads, make_inputs, problems, supported
 from hypothesis import given, settings
 from registry_cases import implementations
 from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils.flop_counter import FlopCounterMode
 
 import attnops
 from attnops.deformable import MSDeformAttn, ms_deform_attn, ms_deform_attn_reference
 from attnops.deformable.inputs import check_ms_deform_inputs
+from attnops.flops import ms_deform_attn_flops
 
 IMPLS = implementations("deformable")  # every registered implementation, plugins included
 
@@ -325,3 +327,28 @@ def test_near_bilinear_kink_marks_samples_at_integer_pixel_coordinates():
     assert got.flatten().tolist() == [True, False, False, True, False, False]
     with pytest.raises(ValueError, match=r"\(B, Q, M, L, P, 2\) with L = 2 levels, got shape \(1, 3, 1, 1, 1, 2\)"):
         near_bilinear_kink(loc[:, :, :, :1], shapes)
+
+
+def test_torch_kernels_op_for_accelerators():
+    """``attnops::ms_deform_attn_torch``, the op the ``"torch"`` implementation runs on CUDA (the
+    main op's CUDA kernels being Triton's), checked on CPU tensors: reference values, gradcheck,
+    opcheck (schema, fake kernel, autograd), FlopCounterMode's formula, one graph under compile."""
+    shapes = [(3, 4), (2, 2), (1, 3)]
+    gen = torch.Generator().manual_seed(3)
+    value = torch.randn(2, 19, 2, 4, dtype=torch.float64, generator=gen).requires_grad_()
+    loc = (torch.rand(2, 5, 2, 3, 2, 2, dtype=torch.float64, generator=gen) * 1.2 - 0.1).requires_grad_()
+    attn = torch.rand(2, 5, 2, 3, 2, dtype=torch.float64, generator=gen).requires_grad_()
+    shapes_t = torch.tensor(shapes)
+
+    def op(v, l, a):
+        return torch.ops.attnops.ms_deform_attn_torch(v, shapes_t, l, a)
+
+    ref = ms_deform_attn(value, shapes, None, loc, attn, impl="reference")
+    torch.testing.assert_close(op(value, loc, attn), ref, atol=1e-12, rtol=1e-10)
+    assert torch.autograd.gradcheck(op, (value, loc, attn))
+    torch.library.opcheck(torch.ops.attnops.ms_deform_attn_torch.default, (value, shapes_t, loc, attn))
+    with FlopCounterMode(display=False) as counter:
+        op(value, loc, attn).sum().backward()
+    assert counter.get_total_flops() == 3 * ms_deform_attn_flops(2, 5, 2, 3, 2, 4)  # forward + 2x backward
+    compiled = torch.compile(op, fullgraph=True, backend="aot_eager")
+    torch.testing.assert_close(compiled(value, loc, attn), ref, atol=1e-12, rtol=1e-10)

@@ -82,11 +82,7 @@ def hand_forward_backward_flops(family: str, p: dict, fused: bool, B: int = BATC
 
 #: (family, impl, device) → why plain FlopCounterMode counts 0 there, and whose fix it is
 #: (device "*": every device).
-NOT_COUNTED_BY_FLOPCOUNTERMODE = {
-    ("deformable", "torch", "cuda"): "on CUDA the 'torch' implementation runs under an autograd.Function (the "
-    "op's CUDA kernels are Triton's), whose embedding_bag gathers are not counted (the bench uses "
-    "attnops.flops instead)",
-}
+NOT_COUNTED_BY_FLOPCOUNTERMODE: dict[tuple[str, str, str], str] = {}
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 

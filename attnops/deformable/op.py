@@ -1,8 +1,9 @@
 """The ``torch.library`` operators of multi-scale deformable attention, shared by the
 ``"torch"`` and ``"triton"`` implementations.
 
-Two operators, so ``torch.compile`` (``fullgraph=True``), ``FlopCounterMode`` and
-``torch.library.opcheck`` all see one op per call::
+Two operators (and a second pair for the ``"torch"`` kernels on accelerators, at the end), so
+``torch.compile`` (``fullgraph=True``), ``FlopCounterMode`` and ``torch.library.opcheck`` all
+see one op per call::
 
     attnops::ms_deform_attn(Tensor value, Tensor spatial_shapes, Tensor sampling_locations,
                             Tensor attention_weights, str cpu_kernel="torch",
@@ -249,3 +250,74 @@ def _register_flop_formulas() -> None:
 
 
 _register_flop_formulas()
+
+
+# ----------------------------------------------------------------------------- the "torch" kernels on every device
+# The ``"torch"`` implementation on an accelerator: the op above runs the Triton kernels on CUDA,
+# so the same plain-PyTorch kernels get an op of their own there, with the same autograd, fake
+# kernels and FLOP formulas, and torch.compile and FlopCounterMode see it like the other.
+
+
+@torch.library.custom_op("attnops::ms_deform_attn_torch", mutates_args=())
+def _ms_deform_attn_torch_op(
+    value: Tensor, spatial_shapes: Tensor, sampling_locations: Tensor, attention_weights: Tensor
+) -> Tensor:
+    """The ``"torch"`` forward on any device, on validated inputs (``spatial_shapes`` is read
+    back to the host: a sync on an accelerator, as the ``"torch"`` implementation always did)."""
+    return ms_deform_attn_torch_forward(value, _pairs(spatial_shapes, value), sampling_locations, attention_weights)
+
+
+@_ms_deform_attn_torch_op.register_fake
+def _ms_deform_attn_torch_fake(value, spatial_shapes, sampling_locations, attention_weights):
+    return _ms_deform_attn_fake(value, spatial_shapes, sampling_locations, attention_weights)
+
+
+@torch.library.custom_op("attnops::ms_deform_attn_torch_backward", mutates_args=())
+def _ms_deform_attn_torch_backward_op(
+    grad_output: Tensor, value: Tensor, spatial_shapes: Tensor, sampling_locations: Tensor, attention_weights: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
+    grads = ms_deform_attn_torch_backward(
+        grad_output, value, _pairs(spatial_shapes, value), sampling_locations, attention_weights
+    )
+    return grads  # type: ignore[return-value]  # every gradient is computed (needs defaults to all)
+
+
+@_ms_deform_attn_torch_backward_op.register_fake
+def _ms_deform_attn_torch_backward_fake(grad_output, value, spatial_shapes, sampling_locations, attention_weights):
+    return _ms_deform_attn_backward_fake(
+        grad_output, value, spatial_shapes, sampling_locations, attention_weights, False
+    )
+
+
+def _torch_setup_context(ctx, inputs, output) -> None:
+    ctx.save_for_backward(*inputs)
+
+
+def _torch_backward(ctx, grad_output):
+    value, spatial_shapes, sampling_locations, attention_weights = ctx.saved_tensors
+    grad_value, grad_loc, grad_attn = _ms_deform_attn_torch_backward_op(
+        grad_output, value, spatial_shapes, sampling_locations, attention_weights
+    )
+    return grad_value, None, grad_loc, grad_attn
+
+
+_ms_deform_attn_torch_op.register_autograd(_torch_backward, setup_context=_torch_setup_context)
+
+
+def _register_torch_op_flop_formulas() -> None:
+    from torch.utils.flop_counter import register_flop_formula
+
+    @register_flop_formula(torch.ops.attnops.ms_deform_attn_torch)
+    def _forward_flops(value_shape, spatial_shapes_shape, loc_shape, *args, **kwargs) -> int:
+        B, _, M, D = value_shape
+        _, Q, _, L, P, _ = loc_shape
+        return ms_deform_attn_flops(B, Q, M, L, P, D)
+
+    @register_flop_formula(torch.ops.attnops.ms_deform_attn_torch_backward)
+    def _backward_flops(grad_shape, value_shape, spatial_shapes_shape, loc_shape, *args, **kwargs) -> int:
+        B, _, M, D = value_shape
+        _, Q, _, L, P, _ = loc_shape
+        return ms_deform_attn_flops(B, Q, M, L, P, D, backward=True)
+
+
+_register_torch_op_flop_formulas()

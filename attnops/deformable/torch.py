@@ -41,10 +41,10 @@ On the CPU the two functions :func:`ms_deform_attn_torch_forward` and
 :func:`ms_deform_attn_torch_backward` are the kernels of the ``attnops::ms_deform_attn`` op and
 its backward (:mod:`.op`): ``torch.compile(fullgraph=True)`` traces one op, ``FlopCounterMode``
 counts its formula. The kernels read the spatial shapes as Python ints from the CPU tensor (to
-pad the table). On CUDA the same functions run under an ``autograd.Function`` (a
-``spatial_shapes`` tensor is read back once per call, a sync: pass a list of (H, W) pairs to
-avoid it), opaque to ``torch.compile`` (one graph break; the ``"triton"`` implementation is the
-compilable one there).
+pad the table). On CUDA the same functions are the kernels of ``attnops::ms_deform_attn_torch``
+and its backward (the main op's CUDA kernels are Triton's), compiled and counted the same way
+(a ``spatial_shapes`` CUDA tensor is read back once per call, a sync: pass a list of (H, W)
+pairs to avoid it).
 Indices are int32 while the padded table's rows and the B*Q*M*L*P*4 corners stay below
 2**31, else int64. Double backward is not supported (the backward is written by hand).
 """
@@ -61,7 +61,7 @@ import torch
 import torch.nn.functional as F
 
 from ..registry import implementation
-from .inputs import SpatialShapes, shapes_as_list, shapes_on_device, to_device_without_sync
+from .inputs import SpatialShapes, shapes_on_device, to_device_without_sync
 
 __all__ = ["TOLERANCES", "ms_deform_attn_torch", "ms_deform_attn_torch_backward", "ms_deform_attn_torch_forward"]
 
@@ -432,27 +432,6 @@ def ms_deform_attn_torch_backward(
     return grad_value, grad_loc, grad_attn
 
 
-class _MSDeformAttnTorch(torch.autograd.Function):
-    """Autograd for the ``"torch"`` implementation on accelerators (CPU tensors go through
-    the ``attnops::ms_deform_attn`` op, whose CPU kernels are the two functions above)."""
-
-    @staticmethod
-    def forward(ctx, value, shapes, sampling_locations, attention_weights):
-        ctx.save_for_backward(value, sampling_locations, attention_weights)
-        ctx.shapes = shapes
-        return ms_deform_attn_torch_forward(value, shapes, sampling_locations, attention_weights)
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, grad_out):
-        value, sampling_locations, attention_weights = ctx.saved_tensors
-        need_value, _, need_loc, need_weight = ctx.needs_input_grad
-        grads = ms_deform_attn_torch_backward(
-            grad_out, value, ctx.shapes, sampling_locations, attention_weights, (need_value, need_loc, need_weight)
-        )
-        return grads[0], None, grads[1], grads[2]
-
-
 def _point_grads(d, frac, weights, grad_pix, grad_weight) -> None:
     """d loss / d (fx, fy) and d loss / d attention weight of n output rows' points.
 
@@ -488,10 +467,11 @@ def ms_deform_attn_torch(
     """Multi-scale deformable attention via ``embedding_bag``; same contract as the reference.
 
     CPU tensors run the ``attnops::ms_deform_attn`` op (whose CPU kernels are
-    :func:`ms_deform_attn_torch_forward` and :func:`ms_deform_attn_torch_backward`), so
-    ``torch.compile`` sees one op and ``FlopCounterMode`` counts its formula. Other devices
-    run the same two functions under an ``autograd.Function`` (the op's CUDA kernels are the
-    Triton ones), opaque to ``torch.compile``.
+    :func:`ms_deform_attn_torch_forward` and :func:`ms_deform_attn_torch_backward`), other
+    devices the ``attnops::ms_deform_attn_torch`` op with the same two kernels (that op's CUDA
+    kernels being the Triton ones), so on every device ``torch.compile`` sees one op and
+    ``FlopCounterMode`` counts its formula. On an accelerator, shapes given as a device tensor
+    are read back to the host by the kernels (a sync; a list is not).
 
     Args:
         value: ``(B, S, M, D)``.
@@ -506,15 +486,10 @@ def ms_deform_attn_torch(
     if value.device.type == "cpu":
         shapes = shapes_on_device(spatial_shapes, value.device)
         return torch.ops.attnops.ms_deform_attn(value, shapes, sampling_locations, attention_weights, "torch", True)
-    return _on_accelerator(value, spatial_shapes, sampling_locations, attention_weights)
+    # The op above runs the Triton kernels on CUDA: these kernels have an op of their own there.
+    # List shapes travel as a (cached) CPU tensor, which the kernels read without a sync.
+    shapes = spatial_shapes if isinstance(spatial_shapes, torch.Tensor) else shapes_on_device(spatial_shapes, _CPU)
+    return torch.ops.attnops.ms_deform_attn_torch(value, shapes, sampling_locations, attention_weights)
 
 
-# Opaque to torch.compile (one graph break, accelerators only): the index arithmetic uses out=
-# views and host-side caches that dynamo would otherwise split into many graphs.
-@torch.compiler.disable
-def _on_accelerator(value, spatial_shapes, sampling_locations, attention_weights):
-    shapes = shapes_as_list(spatial_shapes)  # a CUDA tensor is read back here (a sync)
-    inputs = (value, sampling_locations, attention_weights)
-    if torch.is_grad_enabled() and any(t.requires_grad for t in inputs):
-        return _MSDeformAttnTorch.apply(value, shapes, sampling_locations, attention_weights)
-    return ms_deform_attn_torch_forward(value, shapes, sampling_locations, attention_weights)
+_CPU = torch.device("cpu")
