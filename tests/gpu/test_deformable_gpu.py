@@ -322,3 +322,43 @@ def test_flop_counter_cuda():
         out.sum().backward()
     fwd = ms_deform_attn_flops(B, Q, c["M"], len(c["shapes"]), c["P"], c["D"])
     assert counter.get_total_flops() == 3 * fwd
+
+
+def test_forward_backward_capture_in_a_cuda_graph_and_replay():
+    """ms_deform_attn forward + autograd.grad captured once with torch.cuda.graph, replayed on
+    new inputs copied into the captured buffers: the replay equals an eager call (no host
+    tensor creation or sync inside the call; list shapes are a cached device tensor)."""
+    shapes = [(12, 16), (6, 8), (3, 4)]
+    B, Q, M, D, P = 2, 30, 4, 16, 4
+    S, L = sum(h * w for h, w in shapes), len(shapes)
+
+    def inputs(seed):
+        g = torch.Generator(device="cuda").manual_seed(seed)
+        value = torch.randn(B, S, M, D, device="cuda", generator=g)
+        loc = torch.rand(B, Q, M, L, P, 2, device="cuda", generator=g)
+        attn = torch.rand(B, Q, M, L, P, device="cuda", generator=g).softmax(-1)
+        return value, loc, attn
+
+    value, loc, attn = (t.requires_grad_() for t in inputs(0))
+    grad = torch.randn(B, Q, M * D, device="cuda")
+
+    def step():
+        out = attnops.ms_deform_attn(value, shapes, None, loc, attn, impl="triton")
+        return (out, *torch.autograd.grad(out, (value, loc, attn), grad))
+
+    side = torch.cuda.Stream()
+    side.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(side):
+        for _ in range(3):  # warm-up: compile the kernels, fill the shape caches
+            step()
+    torch.cuda.current_stream().wait_stream(side)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        captured = step()
+    with torch.no_grad():
+        for t, new in zip((value, loc, attn), inputs(1)):
+            t.copy_(new)
+    graph.replay()
+    torch.cuda.synchronize()
+    for got, want in zip(captured, step()):
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-4)
