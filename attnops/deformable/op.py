@@ -233,25 +233,6 @@ def _backward(ctx, grad_output):
 _ms_deform_attn_op.register_autograd(_backward, setup_context=_setup_context)
 
 
-def _register_flop_formulas() -> None:
-    from torch.utils.flop_counter import register_flop_formula
-
-    @register_flop_formula(torch.ops.attnops.ms_deform_attn)
-    def _forward_flops(value_shape, spatial_shapes_shape, loc_shape, *args, **kwargs) -> int:
-        B, _, M, D = value_shape
-        _, Q, _, L, P, _ = loc_shape
-        return ms_deform_attn_flops(B, Q, M, L, P, D)
-
-    @register_flop_formula(torch.ops.attnops.ms_deform_attn_backward)
-    def _backward_flops(grad_shape, value_shape, spatial_shapes_shape, loc_shape, *args, **kwargs) -> int:
-        B, _, M, D = value_shape
-        _, Q, _, L, P, _ = loc_shape
-        return ms_deform_attn_flops(B, Q, M, L, P, D, backward=True)
-
-
-_register_flop_formulas()
-
-
 # ----------------------------------------------------------------------------- the "torch" kernels on every device
 # The ``"torch"`` implementation on an accelerator: the op above runs the Triton kernels on CUDA,
 # so the same plain-PyTorch kernels get an op of their own there, with the same autograd, fake
@@ -304,20 +285,21 @@ def _torch_backward(ctx, grad_output):
 _ms_deform_attn_torch_op.register_autograd(_torch_backward, setup_context=_torch_setup_context)
 
 
-def _register_torch_op_flop_formulas() -> None:
+def _register_flop_formulas() -> None:
+    """One forward and one backward formula, for both op pairs (same schema prefix, same work)."""
     from torch.utils.flop_counter import register_flop_formula
 
-    @register_flop_formula(torch.ops.attnops.ms_deform_attn_torch)
+    @register_flop_formula([torch.ops.attnops.ms_deform_attn, torch.ops.attnops.ms_deform_attn_torch])
     def _forward_flops(value_shape, spatial_shapes_shape, loc_shape, *args, **kwargs) -> int:
         B, _, M, D = value_shape
         _, Q, _, L, P, _ = loc_shape
         return ms_deform_attn_flops(B, Q, M, L, P, D)
 
-    @register_flop_formula(torch.ops.attnops.ms_deform_attn_torch_backward)
+    @register_flop_formula([torch.ops.attnops.ms_deform_attn_backward, torch.ops.attnops.ms_deform_attn_torch_backward])
     def _backward_flops(grad_shape, value_shape, spatial_shapes_shape, loc_shape, *args, **kwargs) -> int:
         B, _, M, D = value_shape
         _, Q, _, L, P, _ = loc_shape
         return ms_deform_attn_flops(B, Q, M, L, P, D, backward=True)
 
 
-_register_torch_op_flop_formulas()
+_register_flop_formulas()
