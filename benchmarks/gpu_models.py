@@ -71,10 +71,12 @@ def main(argv: list[str] | None = None) -> int:
     device = "cpu" if a.dry_run else "cuda"
     if device == "cuda" and not torch.cuda.is_available():
         p.error("no CUDA device; use --dry-run on a CPU")
-    modes = ["eager"] if a.dry_run else [m.strip() for m in a.modes.split(",") if m.strip()]
+    modes = [m.strip() for m in a.modes.split(",") if m.strip()]
     for m in modes:
         if m not in ("eager", "graphs"):
             p.error(f"--modes: expected eager and/or graphs, got {m!r}")
+    if a.dry_run:
+        modes = ["eager"]
     dtype = "float32" if a.dry_run else a.dtype
     seconds = 0.2 if a.dry_run else a.seconds
     name = torch.cuda.get_device_name() if device == "cuda" else platform.processor() or platform.machine()
@@ -83,6 +85,13 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     configs = {c.strip() for c in a.configs.split(",")} | {"tiny"}
     presets = {q.strip() for q in a.presets.split(",")}
+    known_configs = {name for name, _, _ in _configs(False)}
+    if configs - known_configs - {"tiny"}:
+        p.error(
+            f"--configs: expected names of {sorted(known_configs)}, got {sorted(configs - known_configs - {'tiny'})}"
+        )
+    if presets - set(PRESETS):
+        p.error(f"--presets: expected names of {list(PRESETS)}, got {sorted(presets - set(PRESETS))}")
     for cfg_name, preset, overrides in _configs(a.dry_run):
         if cfg_name not in configs or preset not in presets:
             continue

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from benchmarks import gpu_models
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -67,3 +69,17 @@ def test_gpu_shifted_window_dry_run_checks_times_and_writes_json(tmp_path):
     assert results["sweep"] and [r["impl"] for r in results["model_fps"]] == ["sdpa", "triton"]
     assert results["model_logits_rel_diff"] < 1e-5
     assert out.rstrip().splitlines()[-1].startswith("total ")
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--presets", "model_x"], "--presets: expected names of"),
+        (["--configs", "papr"], "--configs: expected names of"),
+        (["--modes", "fast"], "--modes: expected eager and/or graphs"),
+    ],
+)
+def test_gpu_models_rejects_unknown_names(argv, message, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        gpu_models.main(["--dry-run", *argv])
+    assert exit_info.value.code == 2 and message in capsys.readouterr().err
