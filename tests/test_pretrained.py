@@ -9,6 +9,7 @@ import os
 import numpy as np
 import pytest
 import torch
+from report_cases import FAST_REPORT, TINY_MODEL, set_args
 
 import posehead
 from posehead.cli import main as posehead_main
@@ -97,36 +98,18 @@ def tiny_data(tmp_path_factory):
 
 
 #: a tiny benchmark configuration for the tests (BENCHMARK with smaller widths and depths)
-TINY = {
-    **BENCHMARK,
-    "d_model": 32,
-    "n_heads": 2,
-    "ffn_dim": 32,
-    "encoder_layers": 1,
-    "decoder_layers": 1,
-    "num_objects": 4,
-    "stem_channels": 8,
-}
+TINY = {**BENCHMARK, **TINY_MODEL}
 
 
 def test_side_by_side_training_export_and_pretrained_rows(tiny_data, tmp_path, monkeypatch):
     out, weights = tmp_path / "report", tmp_path / "weights"
-    sets = [a for k, v in TINY.items() if k != "num_classes" for a in ("--set", f"{k}={json.dumps(v)}")]
+    sets = set_args({k: v for k, v in TINY.items() if k != "num_classes"})
     common = [
         "--data",
         tiny_data,
         "--presets",
         "baseline,model_c",
-        "--batch-size",
-        "2",
-        "--fps-batch",
-        "2",
-        "--fps-seconds",
-        "0.05",
-        "--threads",
-        "1",
-        "--quiet",
-        "--no-plugins",
+        *FAST_REPORT,
         "--no-onnxruntime",  # the ONNX Runtime column is tests/test_report.py's
         *sets,
     ]

@@ -10,6 +10,7 @@ import shutil
 
 import pytest
 import torch
+from report_cases import FAST_REPORT, TINY_MODEL, set_args
 
 import posehead
 from posehead.checkpoint import build_model_from_checkpoint, load_checkpoint
@@ -19,22 +20,7 @@ from posehead.measure import count_model_flops
 from posehead.report import model_specs
 from posehead.report_format import format_markdown
 
-TINY = [
-    "--set",
-    "d_model=32",
-    "--set",
-    "n_heads=2",
-    "--set",
-    "ffn_dim=32",
-    "--set",
-    "encoder_layers=1",
-    "--set",
-    "decoder_layers=1",
-    "--set",
-    "num_objects=4",
-    "--set",
-    "stem_channels=8",
-]
+TINY = set_args(TINY_MODEL)
 
 
 @pytest.fixture(scope="module")
@@ -55,16 +41,7 @@ def _report_args(data, out, *extra):
         "baseline",
         "--steps-per-model",
         "3",
-        "--batch-size",
-        "2",
-        "--fps-batch",
-        "2",
-        "--fps-seconds",
-        "0.05",
-        "--threads",
-        "1",
-        "--quiet",
-        "--no-plugins",
+        *FAST_REPORT,
         *TINY,
         *extra,
     ]
