@@ -42,30 +42,42 @@ class Inputs:
     __slots__ = ()
 
     def keys(self) -> tuple[str, ...]:
-        return tuple(f.name for f in dataclasses.fields(self))  # type: ignore[arg-type]
+        return _field_names(type(self))
 
     def values(self) -> tuple[Any, ...]:
-        return tuple(getattr(self, name) for name in self.keys())
+        return tuple(getattr(self, name) for name in _field_names(type(self)))
 
     def items(self) -> tuple[tuple[str, Any], ...]:
-        return tuple((name, getattr(self, name)) for name in self.keys())
+        return tuple((name, getattr(self, name)) for name in _field_names(type(self)))
 
     def get(self, name: str, default: Any = None) -> Any:
-        return getattr(self, name) if name in self.keys() else default
+        return getattr(self, name) if name in _field_names(type(self)) else default
 
     def __getitem__(self, name: str) -> Any:
-        if name not in self.keys():
+        if name not in _field_names(type(self)):
             raise KeyError(name)
         return getattr(self, name)
 
     def __contains__(self, name: object) -> bool:
-        return name in self.keys()
+        return name in _field_names(type(self))
 
     def __iter__(self) -> Iterator[str]:
-        return iter(self.keys())
+        return iter(_field_names(type(self)))
 
     def __len__(self) -> int:
-        return len(self.keys())
+        return len(_field_names(type(self)))
+
+
+_FIELD_NAMES: dict[type, tuple[str, ...]] = {}
+
+
+def _field_names(cls: type) -> tuple[str, ...]:
+    """An Inputs subclass's field names, in order: read from the dataclass once per class
+    (``dataclasses.fields`` builds a tuple per call; ``fn(**inputs)`` asks once per field)."""
+    names = _FIELD_NAMES.get(cls)
+    if names is None:
+        names = _FIELD_NAMES[cls] = tuple(f.name for f in dataclasses.fields(cls))
+    return names
 
 
 def is_tracing() -> bool:

@@ -210,3 +210,33 @@ def test_attnops_list_command_on_this_machine():
     for family in BUILTIN_FAMILIES:
         assert f"\n{family}:" in out or out.startswith(f"{family}:"), out
     assert "reference" in out
+
+
+def test_inputs_read_as_a_mapping_of_their_own_fields_per_class():
+    # the field names are cached per class: two subclasses must not see each other's
+    import dataclasses
+
+    from attnops.checks import Inputs
+
+    @dataclasses.dataclass(frozen=True)
+    class Two(Inputs):
+        x: torch.Tensor
+        y: int
+
+    @dataclasses.dataclass(frozen=True)
+    class Three(Inputs):
+        a: torch.Tensor
+        b: str
+        c: float
+
+    x = torch.randn(2)
+    two, three = Two(x, 5), Three(x, "s", 1.5)
+    for _ in range(2):  # the second round reads the cache
+        assert two.keys() == ("x", "y") and three.keys() == ("a", "b", "c")
+        assert list(two) == ["x", "y"] and len(three) == 3
+        assert two.values()[0] is x and three.items() == (("a", x), ("b", "s"), ("c", 1.5))
+        assert two["y"] == 5 and two.get("a", "none") == "none" and three.get("c") == 1.5
+        assert "y" in two and "y" not in three
+        with pytest.raises(KeyError):
+            three["x"]
+        assert (lambda **kw: kw)(**three) == {"a": x, "b": "s", "c": 1.5}

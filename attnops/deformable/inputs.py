@@ -139,6 +139,13 @@ def shapes_on_device(spatial_shapes: SpatialShapes, device: torch.device) -> tor
     """
     if isinstance(spatial_shapes, torch.Tensor):
         return spatial_shapes
+    if type(spatial_shapes) is tuple and not torch.compiler.is_compiling():
+        try:  # the validated pairs (a tuple of int pairs) of an earlier call: no conversion
+            cached = _SHAPES_CACHE.get((spatial_shapes, device))
+        except TypeError:  # a tuple of lists
+            cached = None
+        if cached is not None:
+            return cached
     try:
         pairs = tuple(tuple(int(v) for v in pair) for pair in spatial_shapes)
     except (TypeError, ValueError):
