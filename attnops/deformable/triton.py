@@ -26,6 +26,7 @@ Both launch the same kernels with the same arguments, so they agree bit for bit 
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import os
 
@@ -61,6 +62,7 @@ def triton_unavailable_reason() -> str | None:
     return "triton is not installed" if _TRITON_MISSING else None
 
 
+@functools.cache  # fixed once the kernel modules are imported, which the first call does
 def kernels_interpreted() -> bool:
     """Whether the Triton kernels can run under the interpreter.
 

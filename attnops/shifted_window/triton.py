@@ -41,6 +41,7 @@ gives the ``"sdpa"`` implementation's padded windows; backward twice the forward
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import math
 import os
@@ -81,6 +82,7 @@ def _kernels():
     return kernels
 
 
+@functools.cache  # fixed once the kernel modules are imported, which the first call does
 def kernels_interpreted() -> bool:
     """Whether the Triton kernels run under the interpreter (``TRITON_INTERPRET=1`` was set
     before ``triton.language`` and the kernel modules were first imported)."""
