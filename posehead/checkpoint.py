@@ -26,6 +26,7 @@ from torch import nn
 import attnops
 
 from .models import build_model
+from .models.pretrained import load_pretrained
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -34,6 +35,7 @@ __all__ = [
     "atomic_write",
     "build_model_from_checkpoint",
     "load_checkpoint",
+    "load_initial_weights",
     "load_weights",
     "model_code_fingerprint",
     "rng_state",
@@ -208,3 +210,42 @@ def set_rng_state(state: dict, device: torch.device) -> None:
     random.setstate((state["python_version"], tuple(state["python"].tolist()), state["python_gauss"]))
     if device.type == "cuda" and "cuda" in state:
         torch.cuda.set_rng_state(state["cuda"], device)
+
+
+def load_initial_weights(model: nn.Module, source: str, preset: str) -> dict:
+    """Warm start: load ``source`` into ``model`` before a new run (fresh optimiser, schedule
+    and step count); returns what the weights came from, for the run's records.
+
+    ``source`` is a reference-weights folder (``PRESET.pt`` + ``PRESET.json``, as
+    ``posehead/weights`` or ``posehead report --export-weights DIR`` writes) or a ``last.pt`` of
+    ``posehead train``. Either must have been trained at ``model``'s configuration.
+
+    Raises:
+        FileNotFoundError: ``source`` is neither a folder nor a file.
+        ValueError / CheckpointError: the weights were trained at another configuration.
+    """
+    if os.path.isdir(source):
+        record = load_pretrained(model, preset, source)
+        steps = (record.get("training") or {}).get("steps")
+        total = record.get("training", {}).get("total_steps", steps)
+        return {
+            "source": source,
+            "kind": "reference weights",
+            "command": record.get("command"),
+            "commit": record.get("commit"),
+            "steps": total,
+        }
+    if os.path.isfile(source):
+        ckpt = load_checkpoint(source)
+        load_weights(
+            model,
+            ckpt["model"],
+            f"--init-weights {source}",
+            f"start from a checkpoint of preset {preset!r} with the same --set options",
+        )
+        earlier = (ckpt.get("init") or {}).get("steps") or 0  # that run's own warm start, if any
+        return {"source": source, "kind": "checkpoint", "steps": int(ckpt["step"]) + int(earlier)}
+    raise FileNotFoundError(
+        f"--init-weights {source}: no such folder or file (give a reference-weights folder such as "
+        "posehead/weights, or a last.pt of posehead train)"
+    )

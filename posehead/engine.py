@@ -39,6 +39,7 @@ from .checkpoint import (
     CHECKPOINT_FORMAT,
     atomic_save,
     load_checkpoint,
+    load_initial_weights,
     load_weights,
     model_code_fingerprint,
     rng_state,
@@ -72,6 +73,7 @@ class TrainResult:
     interrupted: bool
     history: list
     checkpoint: str | None
+    init: dict | None = None  # where a warm start's weights came from (load_initial_weights)
 
 
 def seed_everything(seed: int) -> None:
@@ -146,6 +148,9 @@ def train(
         seed_everything(config.seed)  # identical initial weights on every rank
         if model is None:
             model = build_model(config.preset, num_classes=len(objects), **dict(config.model_overrides))
+        init = ckpt.get("init") if ckpt is not None else None  # a resumed run keeps its record
+        if ckpt is None and config.init_weights is not None:
+            init = load_initial_weights(model, config.init_weights, config.preset)
         if dinfo.rank:
             seed_everything(config.seed + 1_000_003 * dinfo.rank)  # but each rank its own dropout
         model.to(device)
@@ -255,6 +260,7 @@ def train(
                 },
                 "rng": rngs,
                 "history": history,
+                "init": init,
                 "world_size": dinfo.world,
                 "model_code": code_fingerprint,
                 "torch_version": str(torch.__version__),
@@ -414,7 +420,7 @@ def train(
                 print(f"done: {step} steps, {epoch} epochs, {elapsed / 60:.1f} min; checkpoint {ckpt_path}", flush=True)
         if dinfo.distributed:
             dist.barrier()  # leave together: no rank tears down while another still talks
-        return TrainResult(model, step, epoch, elapsed, interrupted, history, last_saved)
+        return TrainResult(model, step, epoch, elapsed, interrupted, history, last_saved, init)
     finally:
         if dinfo.initialised_here and dist.is_initialized():
             dist.destroy_process_group()

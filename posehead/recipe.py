@@ -60,6 +60,8 @@ class TrainConfig:
     ``data=None`` uses the embedded default synthetic dataset (generated once, cached).
     ``epochs`` and/or ``minutes`` bound the run; the LR schedule follows whichever ends first
     (step-based for epochs, time-based for minutes).
+    ``init_weights`` warm-starts the model from a reference-weights folder or a ``last.pt``
+    (:func:`posehead.checkpoint.load_initial_weights`); optimiser, schedule and steps start fresh.
     """
 
     out: str
@@ -86,6 +88,7 @@ class TrainConfig:
     device: str = "auto"
     workers: int = 0
     seed: int = 0
+    init_weights: str | None = None
     eval_every: int = 1
     eval_images: int | None = None
     loss_points: int = 500

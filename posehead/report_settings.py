@@ -81,6 +81,7 @@ class ReportSettings:
     train_jobs: int = 1
     holdout_seed: int | None = None
     export_weights: str | None = None
+    init_weights: str | None = None  # warm start every trained model from this reference-weights folder
     command: str | None = None  # the command line, for the exported weights' provenance
 
     def signature(self) -> dict:
@@ -107,6 +108,7 @@ class ReportSettings:
                 "pretrained",
                 "train_images",
                 "holdout_seed",
+                "init_weights",
             )
         }
 

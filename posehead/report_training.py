@@ -39,6 +39,7 @@ def _checkpoint_record(path: str, source: str = "checkpoint") -> tuple[nn.Module
         "overrides": ckpt["model_config"]["overrides"],
         "trained_on": ckpt.get("dataset", {}).get("names"),
         "final_loss": _last_loss(os.path.join(os.path.dirname(path), "train_log.jsonl")),
+        "init": ckpt.get("init"),
     }
     return build_model_from_checkpoint(ckpt, path), record
 
@@ -50,7 +51,7 @@ def _pretrained_model(spec: ModelSpec, objects) -> tuple[nn.Module, dict]:
     record = {
         "source": "pretrained",
         "weights": weights_path(spec.preset),
-        "steps": prov["training"]["steps"],
+        "steps": prov["training"].get("total_steps", prov["training"]["steps"]),
         "epochs": prov["training"].get("epochs"),
         "minutes": prov["training"]["minutes"],
         "preset": spec.preset,
@@ -89,6 +90,7 @@ def _train_config(spec: ModelSpec, s: ReportSettings, root: str) -> TrainConfig:
         compile=s.compile,
         device=s.device,
         seed=s.seed,
+        init_weights=s.init_weights,
         workers=s.workers,
         progress=s.progress,
         log_every=10,
@@ -120,6 +122,7 @@ def build_or_train(spec: ModelSpec, s: ReportSettings, root: str, previous: dict
         "epochs": result.epoch,
         "minutes": result.elapsed_s / 60.0,
         "resumed_from": resume,
+        "init": result.init,
         "budget": {"minutes": s.minutes_per_model, "max_steps": s.steps_per_model},
         "final_loss": last.get("loss", _last_loss(os.path.join(out, "train_log.jsonl"))),
         "final_loss_terms": {k: v for k, v in last.items() if k.startswith("loss")},
@@ -200,6 +203,9 @@ def export_weights(model: nn.Module, spec: ModelSpec, entry: dict, report: dict,
             "lr": s.lr,
             "warmup_steps": s.warmup_steps,
             "seed": s.seed,
+            # a warm start (--init-weights) trained these steps on top of the weights it began from
+            "initialised_from": tr.get("init"),
+            "total_steps": tr["steps"] + int((tr.get("init") or {}).get("steps") or 0),
         },
         "dataset": {k: settings["dataset"][k] for k in ("synthetic", "train_images", "test_images", "classes")},
         "metrics": {

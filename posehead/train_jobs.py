@@ -40,6 +40,7 @@ _FLAGS = {
     "data": "--data", "preset": "--preset", "out": "--out", "train_split": "--train-split",
     "test_split": "--test-split", "minutes": "--minutes", "max_steps": "--max-steps", "batch_size": "--batch-size",
     "lr": "--lr", "warmup_steps": "--warmup-steps", "compile": "--compile", "device": "--device", "seed": "--seed", "workers": "--workers",
+    "init_weights": "--init-weights",
 }  # fmt: skip
 
 

@@ -149,7 +149,19 @@ def test_side_by_side_training_export_and_pretrained_rows(tiny_data, tmp_path, m
     for m in rows:
         assert m["training"]["source"] == "pretrained" and m["training"]["steps"] == 2
         assert m["accuracy"]["auc_add_s"] == pytest.approx(trained[m["key"]]["auc_add_s"], abs=0.02)
-    # exporting needs trained models; --train needs --quick
+    # a warm start from those weights trains on top of them and its export counts both runs' steps
+    warm, weights2 = tmp_path / "warm", tmp_path / "weights2"
+    warm_args = ["--steps-per-model", "3", "--init-weights", str(weights), "--export-weights", str(weights2)]
+    assert posehead_main(["report", "--out", str(warm), *warm_args, *common]) == 0
+    for preset in ("baseline", "model_c"):
+        tr = json.loads((weights2 / f"{preset}.json").read_text())["training"]
+        assert tr["steps"] == 3 and tr["total_steps"] == 5
+        assert tr["initialised_from"]["source"] == str(weights) and tr["initialised_from"]["steps"] == 2
+    # exporting needs trained models, a warm start too; --train needs --quick
+    assert (
+        posehead_main(["report", "--out", str(tmp_path / "z"), "--pretrained", "--init-weights", str(weights), *common])
+        == 2
+    )
     assert (
         posehead_main(
             ["report", "--out", str(tmp_path / "x"), "--pretrained", "--export-weights", str(weights), *common]

@@ -340,7 +340,9 @@ def test_cuda_training_with_autocast_and_resume(data, tmp_path, amp):
 def test_side_by_side_jobs_pass_every_setting_on(tmp_path):
     """A report's side-by-side job trains with the same settings as an in-process run: the
     ``posehead train`` command line parses back to the job's config (--compile included)."""
-    config = _config(None, tmp_path / "job", max_steps=7, compile="reduce-overhead", workers=2, seed=3)
+    config = _config(
+        None, tmp_path / "job", max_steps=7, compile="reduce-overhead", workers=2, seed=3, init_weights="w/last.pt"
+    )
     cmd = train_command(TrainJob("b", config))
     assert cmd[1:4] == ["-m", "posehead", "train"] and "--compile" in cmd
     p = argparse.ArgumentParser()
@@ -348,6 +350,41 @@ def test_side_by_side_jobs_pass_every_setting_on(tmp_path):
     args = p.parse_args(cmd[4:])
     args.command_line = None
     parsed = config_from_args(args)
-    for field in ("compile", "max_steps", "batch_size", "lr", "warmup_steps", "device", "workers", "seed"):
+    for field in (
+        "compile",
+        "max_steps",
+        "batch_size",
+        "lr",
+        "warmup_steps",
+        "device",
+        "workers",
+        "seed",
+        "init_weights",
+    ):
         assert getattr(parsed, field) == getattr(config, field), field
     assert parsed.model_overrides == config.model_overrides
+
+
+def test_warm_start_begins_from_the_given_weights_with_a_fresh_schedule(data, tmp_path):
+    """``init_weights`` loads a finished run's weights (not the seed's fresh ones) and counts its
+    steps; a second warm start from that run counts both; other presets' weights are refused."""
+    first = train(_config(data, tmp_path / "first", max_steps=3, seed=1))
+    # lr so small that one step cannot move the weights measurably: they stay what was loaded
+    warm = train(_config(data, tmp_path / "warm", max_steps=1, lr=1e-12, init_weights=first.checkpoint))
+    fresh = train(_config(data, tmp_path / "fresh", max_steps=1, lr=1e-12))
+    far = 0.0
+    for (k, a), b, c in zip(
+        first.model.state_dict().items(), warm.model.state_dict().values(), fresh.model.state_dict().values()
+    ):
+        if a.is_floating_point():
+            torch.testing.assert_close(b, a, atol=1e-8, rtol=0, msg=k)
+            far = max(far, (c - a).abs().max().item())
+    assert far > 1e-3  # without the warm start the weights would be the seed's own
+    assert warm.step == 1 and warm.init == {"source": first.checkpoint, "kind": "checkpoint", "steps": 3}
+    assert load_checkpoint(warm.checkpoint)["init"] == warm.init  # kept for the run's records
+    again = train(_config(data, tmp_path / "again", max_steps=2, init_weights=warm.checkpoint))
+    assert again.init["steps"] == 1 + 3
+    with pytest.raises(CheckpointError, match="init-weights"):
+        train(_config(data, tmp_path / "other", max_steps=1, preset="model_b", init_weights=first.checkpoint))
+    with pytest.raises(FileNotFoundError, match="no such folder or file"):
+        train(_config(data, tmp_path / "none", max_steps=1, init_weights=str(tmp_path / "missing.pt")))

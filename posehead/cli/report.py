@@ -83,6 +83,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="write every trained preset as reference weights (DIR/PRESET.pt, float16, and "
         "DIR/PRESET.json, its provenance); posehead/weights is where build_model(pretrained=True) reads",
     )
+    p.add_argument(
+        "--init-weights",
+        default=None,
+        metavar="DIR",
+        help="warm start: every trained preset begins from its weights in DIR (e.g. posehead/weights) with a "
+        "fresh optimiser and schedule; exported weights record it and count its steps in total_steps",
+    )
     shared.add_data_argument(p, help="BOP dataset folder (default: the embedded synthetic benchmark)")
     p.add_argument(
         "--presets",
@@ -214,8 +221,14 @@ def settings_from_args(args: argparse.Namespace) -> ReportSettings:
         train_jobs=pick("train_jobs", 1),
         holdout_seed=pick("holdout_seed", None),
         export_weights=args.export_weights,
+        init_weights=args.init_weights,
         command=getattr(args, "command_line", None),
     )
+    if s.init_weights and s.pretrained:
+        raise ValueError(
+            "--init-weights warm-starts the models the report trains; the reference weights are evaluated "
+            "as they are (--quick without --train, or --pretrained): add --train"
+        )
     if s.export_weights and s.pretrained:
         raise ValueError(
             "--export-weights writes trained models; it cannot go with the reference weights "

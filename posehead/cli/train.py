@@ -78,6 +78,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "here replace its budget)",
     )
     p.add_argument(
+        "--init-weights",
+        default=None,
+        metavar="PATH",
+        help="warm start: begin from these weights (a reference-weights folder such as posehead/weights, "
+        "or a last.pt) with a fresh optimiser, schedule and step count; --resume continues a run instead",
+    )
+    p.add_argument(
         "--overwrite",
         action="store_true",
         help="start a new run in an --out folder that holds one, replacing its last.pt, config.json "
@@ -132,6 +139,7 @@ _CLI_FIELDS = (
     "device",
     "workers",
     "seed",
+    "init_weights",
     "image_size",
     "train_split",
     "test_split",
@@ -169,6 +177,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 def run(args: argparse.Namespace) -> int:
     try:
+        if args.resume and args.init_weights:
+            raise ValueError("--init-weights starts a new run and --resume continues one: give one of them")
         refuse_earlier_run(args.out, "train", resume=bool(args.resume), overwrite=args.overwrite)
         config = config_from_args(args)
         result = train(config, resume=args.resume)
