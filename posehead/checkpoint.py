@@ -226,14 +226,15 @@ def load_initial_weights(model: nn.Module, source: str, preset: str) -> dict:
     """
     if os.path.isdir(source):
         record = load_pretrained(model, preset, source)
-        steps = (record.get("training") or {}).get("steps")
-        total = record.get("training", {}).get("total_steps", steps)
+        training = record.get("training") or {}
         return {
             "source": source,
             "kind": "reference weights",
             "command": record.get("command"),
             "commit": record.get("commit"),
-            "steps": total,
+            "train_images": (record.get("dataset") or {}).get("train_images"),
+            "steps": training.get("total_steps", training.get("steps")),
+            "initialised_from": training.get("initialised_from"),  # the whole chain of warm starts
         }
     if os.path.isfile(source):
         ckpt = load_checkpoint(source)
