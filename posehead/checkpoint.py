@@ -234,6 +234,7 @@ def load_initial_weights(model: nn.Module, source: str, preset: str) -> dict:
             "commit": record.get("commit"),
             "train_images": (record.get("dataset") or {}).get("train_images"),
             "steps": training.get("total_steps", training.get("steps")),
+            "minutes": training.get("total_minutes", training.get("minutes")),
             "initialised_from": training.get("initialised_from"),  # the whole chain of warm starts
         }
     if os.path.isfile(source):
@@ -245,7 +246,8 @@ def load_initial_weights(model: nn.Module, source: str, preset: str) -> dict:
             f"start from a checkpoint of preset {preset!r} with the same --set options",
         )
         earlier = (ckpt.get("init") or {}).get("steps") or 0  # that run's own warm start, if any
-        return {"source": source, "kind": "checkpoint", "steps": int(ckpt["step"]) + int(earlier)}
+        minutes = float(ckpt["elapsed_s"]) / 60.0 + float((ckpt.get("init") or {}).get("minutes") or 0.0)
+        return {"source": source, "kind": "checkpoint", "steps": int(ckpt["step"]) + int(earlier), "minutes": minutes}
     raise FileNotFoundError(
         f"--init-weights {source}: no such folder or file (give a reference-weights folder such as "
         "posehead/weights, or a last.pt of posehead train)"

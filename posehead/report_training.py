@@ -53,7 +53,7 @@ def _pretrained_model(spec: ModelSpec, objects) -> tuple[nn.Module, dict]:
         "weights": weights_path(spec.preset),
         "steps": prov["training"].get("total_steps", prov["training"]["steps"]),
         "epochs": prov["training"].get("epochs"),
-        "minutes": prov["training"]["minutes"],
+        "minutes": prov["training"].get("total_minutes", prov["training"]["minutes"]),
         "preset": spec.preset,
         "trained_on": prov.get("device"),
         "final_loss": prov["training"].get("final_loss"),
@@ -206,6 +206,7 @@ def export_weights(model: nn.Module, spec: ModelSpec, entry: dict, report: dict,
             # a warm start (--init-weights) trained these steps on top of the weights it began from
             "initialised_from": tr.get("init"),
             "total_steps": tr["steps"] + int((tr.get("init") or {}).get("steps") or 0),
+            "total_minutes": tr["minutes"] + float((tr.get("init") or {}).get("minutes") or 0.0),
         },
         "dataset": {k: settings["dataset"][k] for k in ("synthetic", "train_images", "test_images", "classes")},
         "metrics": {

@@ -156,6 +156,7 @@ def test_side_by_side_training_export_and_pretrained_rows(tiny_data, tmp_path, m
     for preset in ("baseline", "model_c"):
         tr = json.loads((weights2 / f"{preset}.json").read_text())["training"]
         assert tr["steps"] == 3 and tr["total_steps"] == 5
+        assert tr["total_minutes"] == pytest.approx(tr["minutes"] + tr["initialised_from"]["minutes"])
         assert tr["initialised_from"]["source"] == str(weights) and tr["initialised_from"]["steps"] == 2
         assert tr["initialised_from"]["initialised_from"] is None  # those weights were trained from scratch
     # exporting needs trained models, a warm start too; --train needs --quick

@@ -380,7 +380,11 @@ def test_warm_start_begins_from_the_given_weights_with_a_fresh_schedule(data, tm
             torch.testing.assert_close(b, a, atol=1e-8, rtol=0, msg=k)
             far = max(far, (c - a).abs().max().item())
     assert far > 1e-3  # without the warm start the weights would be the seed's own
-    assert warm.step == 1 and warm.init == {"source": first.checkpoint, "kind": "checkpoint", "steps": 3}
+    assert warm.step == 1 and warm.init["source"] == first.checkpoint and warm.init["steps"] == 3
+    assert (
+        warm.init["kind"] == "checkpoint"
+        and warm.init["minutes"] == load_checkpoint(first.checkpoint)["elapsed_s"] / 60
+    )
     assert load_checkpoint(warm.checkpoint)["init"] == warm.init  # kept for the run's records
     again = train(_config(data, tmp_path / "again", max_steps=2, init_weights=warm.checkpoint))
     assert again.init["steps"] == 1 + 3
