@@ -38,6 +38,7 @@ __all__ = [
     "load_initial_weights",
     "load_weights",
     "model_code_fingerprint",
+    "warm_start_totals",
     "rng_state",
     "set_rng_state",
     "warn_if_code_changed",
@@ -212,6 +213,13 @@ def set_rng_state(state: dict, device: torch.device) -> None:
         torch.cuda.set_rng_state(state["cuda"], device)
 
 
+def warm_start_totals(steps: int, minutes: float, init: dict | None) -> tuple[int, float]:
+    """(steps, minutes) of a run plus those of the warm start it began from: ``init`` as
+    :func:`load_initial_weights` returns it (which counts its own chain), None from scratch."""
+    init = init or {}
+    return steps + int(init.get("steps") or 0), minutes + float(init.get("minutes") or 0.0)
+
+
 def load_initial_weights(model: nn.Module, source: str, preset: str) -> dict:
     """Warm start: load ``source`` into ``model`` before a new run (fresh optimiser, schedule
     and step count); returns what the weights came from, for the run's records.
@@ -245,9 +253,8 @@ def load_initial_weights(model: nn.Module, source: str, preset: str) -> dict:
             f"--init-weights {source}",
             f"start from a checkpoint of preset {preset!r} with the same --set options",
         )
-        earlier = (ckpt.get("init") or {}).get("steps") or 0  # that run's own warm start, if any
-        minutes = float(ckpt["elapsed_s"]) / 60.0 + float((ckpt.get("init") or {}).get("minutes") or 0.0)
-        return {"source": source, "kind": "checkpoint", "steps": int(ckpt["step"]) + int(earlier), "minutes": minutes}
+        steps, minutes = warm_start_totals(int(ckpt["step"]), float(ckpt["elapsed_s"]) / 60.0, ckpt.get("init"))
+        return {"source": source, "kind": "checkpoint", "steps": steps, "minutes": minutes}
     raise FileNotFoundError(
         f"--init-weights {source}: no such folder or file (give a reference-weights folder such as "
         "posehead/weights, or a last.pt of posehead train)"

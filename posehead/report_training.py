@@ -16,7 +16,7 @@ from collections.abc import Sequence
 
 from torch import nn
 
-from .checkpoint import build_model_from_checkpoint, load_checkpoint
+from .checkpoint import build_model_from_checkpoint, load_checkpoint, warm_start_totals
 from .engine import train
 from .models import build_model, check_classes, save_pretrained, weights_path
 from .recipe import TrainConfig
@@ -185,6 +185,7 @@ def train_side_by_side(specs: Sequence[ModelSpec], s: ReportSettings, root: str,
 def export_weights(model: nn.Module, spec: ModelSpec, entry: dict, report: dict, s: ReportSettings) -> dict:
     """Write ``model`` as ``spec.preset``'s reference weights into ``s.export_weights``."""
     settings, tr = report["settings"], entry["training"]
+    total_steps, total_minutes = warm_start_totals(tr["steps"], tr["minutes"], tr.get("init"))
     cuda = settings.get("cuda") or {}
     device = cuda.get("device_name") if settings["train_device"] == "cuda" else settings["environment"]["device_name"]
     summary = ("auc_add_s", "auc_add_or_add_s", "accuracy_add_or_add_s_01d", "detected_fraction", "instances")
@@ -205,8 +206,8 @@ def export_weights(model: nn.Module, spec: ModelSpec, entry: dict, report: dict,
             "seed": s.seed,
             # a warm start (--init-weights) trained these steps on top of the weights it began from
             "initialised_from": tr.get("init"),
-            "total_steps": tr["steps"] + int((tr.get("init") or {}).get("steps") or 0),
-            "total_minutes": tr["minutes"] + float((tr.get("init") or {}).get("minutes") or 0.0),
+            "total_steps": total_steps,
+            "total_minutes": total_minutes,
         },
         "dataset": {k: settings["dataset"][k] for k in ("synthetic", "train_images", "test_images", "classes")},
         "metrics": {
