@@ -254,7 +254,13 @@ def load_initial_weights(model: nn.Module, source: str, preset: str) -> dict:
             f"start from a checkpoint of preset {preset!r} with the same --set options",
         )
         steps, minutes = warm_start_totals(int(ckpt["step"]), float(ckpt["elapsed_s"]) / 60.0, ckpt.get("init"))
-        return {"source": source, "kind": "checkpoint", "steps": steps, "minutes": minutes}
+        return {
+            "source": source,
+            "kind": "checkpoint",
+            "steps": steps,
+            "minutes": minutes,
+            "initialised_from": ckpt.get("init"),  # the whole chain, as for reference weights
+        }
     raise FileNotFoundError(
         f"--init-weights {source}: no such folder or file (give a reference-weights folder such as "
         "posehead/weights, or a last.pt of posehead train)"

@@ -387,7 +387,7 @@ def test_warm_start_begins_from_the_given_weights_with_a_fresh_schedule(data, tm
     )
     assert load_checkpoint(warm.checkpoint)["init"] == warm.init  # kept for the run's records
     again = train(_config(data, tmp_path / "again", max_steps=2, init_weights=warm.checkpoint))
-    assert again.init["steps"] == 1 + 3
+    assert again.init["steps"] == 1 + 3 and again.init["initialised_from"] == warm.init
     with pytest.raises(CheckpointError, match="init-weights"):
         train(_config(data, tmp_path / "other", max_steps=1, preset="model_b", init_weights=first.checkpoint))
     with pytest.raises(FileNotFoundError, match="no such folder or file"):
