@@ -16,7 +16,7 @@ import inspect
 import os
 import random
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import BinaryIO, cast
 
 import numpy as np
@@ -220,20 +220,24 @@ def warm_start_totals(steps: int, minutes: float, init: dict | None) -> tuple[in
     return steps + int(init.get("steps") or 0), minutes + float(init.get("minutes") or 0.0)
 
 
-def load_initial_weights(model: nn.Module, source: str, preset: str) -> dict:
+def load_initial_weights(model: nn.Module, source: str, preset: str, class_names: Sequence[str] | None = None) -> dict:
     """Warm start: load ``source`` into ``model`` before a new run (fresh optimiser, schedule
     and step count); returns what the weights came from, for the run's records.
 
     ``source`` is a reference-weights folder (``PRESET.pt`` + ``PRESET.json``, as
     ``posehead/weights`` or ``posehead report --export-weights DIR`` writes) or a ``last.pt`` of
-    ``posehead train``. Either must have been trained at ``model``'s configuration.
+    ``posehead train``. Either must have been trained at ``model``'s configuration and, when
+    ``class_names`` (the new run's classes) is given, on those classes in that order: class ``i``
+    of the classification head must mean the same object.
 
     Raises:
         FileNotFoundError: ``source`` is neither a folder nor a file.
-        ValueError / CheckpointError: the weights were trained at another configuration.
+        ValueError / CheckpointError: the weights were trained at another configuration or on
+            other classes.
     """
     if os.path.isdir(source):
         record = load_pretrained(model, preset, source)
+        _check_init_classes(source, (record.get("dataset") or {}).get("classes"), class_names)
         training = record.get("training") or {}
         return {
             "source": source,
@@ -247,6 +251,7 @@ def load_initial_weights(model: nn.Module, source: str, preset: str) -> dict:
         }
     if os.path.isfile(source):
         ckpt = load_checkpoint(source)
+        _check_init_classes(source, (ckpt.get("dataset") or {}).get("names"), class_names)
         load_weights(
             model,
             ckpt["model"],
@@ -264,4 +269,16 @@ def load_initial_weights(model: nn.Module, source: str, preset: str) -> dict:
     raise FileNotFoundError(
         f"--init-weights {source}: no such folder or file (give a reference-weights folder such as "
         "posehead/weights, or a last.pt of posehead train)"
+    )
+
+
+def _check_init_classes(source: str, trained: Sequence[str] | None, names: Sequence[str] | None) -> None:
+    """Raise ``ValueError`` when a warm start's weights were trained on other classes than ``names``
+    (nothing to check when either list is unknown)."""
+    if names is None or trained is None or list(trained) == list(names):
+        return
+    raise ValueError(
+        f"--init-weights {source}: these weights were trained on the classes {list(trained)}, but this run's "
+        f"data has {list(names)}; a warm start needs the same classes in the same order (class i of the "
+        "head is one object), so train this data from scratch (leave out --init-weights)"
     )

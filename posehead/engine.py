@@ -150,7 +150,7 @@ def train(
             model = build_model(config.preset, num_classes=len(objects), **dict(config.model_overrides))
         init = ckpt.get("init") if ckpt is not None else None  # a resumed run keeps its record
         if ckpt is None and config.init_weights is not None:
-            init = load_initial_weights(model, config.init_weights, config.preset)
+            init = load_initial_weights(model, config.init_weights, config.preset, objects.names)
         if dinfo.rank:
             seed_everything(config.seed + 1_000_003 * dinfo.rank)  # but each rank its own dropout
         model.to(device)

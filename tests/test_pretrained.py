@@ -178,3 +178,15 @@ def test_weights_of_other_classes_are_a_clear_error():
     pretrained_mod.check_classes(record, ["mug", "can"], "here")  # same classes, same order: fine
     with pytest.raises(ValueError, match=r"trained on the classes \['mug', 'can'\], but here has \['can', 'mug'\]"):
         pretrained_mod.check_classes(record, ["can", "mug"], "here")
+
+
+def test_warm_start_from_weights_of_other_classes_is_a_clear_error(weights_dir):
+    """``--init-weights DIR`` loads reference weights only when their classes are the run's own."""
+    from posehead.checkpoint import load_initial_weights
+
+    _export("model_b", weights_dir)  # trained on the classes a..h
+    model = posehead.build_model("model_b", **BENCHMARK)
+    record = load_initial_weights(model, str(weights_dir), "model_b", list("abcdefgh"))
+    assert record["kind"] == "reference weights" and record["command"] == "test"
+    with pytest.raises(ValueError, match=r"trained on the classes \['a'.*'h'\], but this run's data has \['h'"):
+        load_initial_weights(model, str(weights_dir), "model_b", list("hgfedcba"))

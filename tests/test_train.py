@@ -15,7 +15,7 @@ import torch
 import torch.multiprocessing as mp
 from train_cases import TINY_MODEL, tiny_config, tiny_dataset, train_args
 
-from posehead.checkpoint import CheckpointError, load_checkpoint
+from posehead.checkpoint import CheckpointError, load_checkpoint, load_initial_weights
 from posehead.cli.train import add_arguments, config_from_args
 from posehead.data import SynthConfig, generate_dataset
 from posehead.engine import train
@@ -392,3 +392,8 @@ def test_warm_start_begins_from_the_given_weights_with_a_fresh_schedule(data, tm
         train(_config(data, tmp_path / "other", max_steps=1, preset="model_b", init_weights=first.checkpoint))
     with pytest.raises(FileNotFoundError, match="no such folder or file"):
         train(_config(data, tmp_path / "none", max_steps=1, init_weights=str(tmp_path / "missing.pt")))
+    # a checkpoint of other classes (here: the same objects in another order) would start every
+    # class from another object's head; refused before any weight is loaded
+    names = list(load_checkpoint(first.checkpoint)["dataset"]["names"])
+    with pytest.raises(ValueError, match="a warm start needs the same classes in the same order"):
+        load_initial_weights(warm.model, first.checkpoint, "baseline", names[::-1])
