@@ -1,18 +1,9 @@
 """The Triton deformable-attention kernels and their ``torch.library`` ops, on CPU.
 
-The Triton kernels run on CPU tensors under the interpreter, which ``@triton.jit`` chooses
-when a module is *imported*: ``TRITON_INTERPRET=1`` must be set before ``triton.language``
-(``tl.sum`` and ``tl.zeros`` are jit functions too) and the kernel module are first
-imported. So:
-
-* run on its own (``pytest tests/test_deformable_triton.py``), this file sets the variable
-  before anything imports triton and runs every test in-process;
-* collected after something imported triton (``import attnops`` does, through
-  ``torch.compiler``), it leaves the environment alone, the interpreter tests skip here, and
-  ``test_interpreter_tests_in_a_fresh_process`` runs them in one child pytest that sets the
-  variable first (the child runs only those tests);
-* with a GPU present it never sets the variable (the GPU tests, tests/gpu, need compiled
-  kernels in the same session); the fresh-process test still covers the interpreter.
+The kernels run on CPU tensors under the Triton interpreter, which must be chosen before
+triton is first imported: run on its own, this file does so and runs every test in-process;
+collected after something imported triton, ``test_interpreter_tests_in_a_fresh_process`` runs
+the interpreter tests in a child pytest (tests/interpreter_cases.py says how).
 
 The registry lists ``triton`` on CPU only if the variable was set before ``attnops`` was
 imported (read once); the registry test checks whichever behaviour applies.
@@ -24,16 +15,9 @@ and sample chunks, and points outside the maps.
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
+from interpreter_cases import CHILD, NOT_USABLE, run_in_fresh_process, use_interpreter_if_possible
 
-_CHILD = os.environ.get("_ATTNOPS_INTERPRETER_CHILD") == "1"
-if "triton" not in sys.modules and "triton.language" not in sys.modules:
-    import torch
-
-    if not torch.cuda.is_available():
-        os.environ.setdefault("TRITON_INTERPRET", "1")
+use_interpreter_if_possible()  # before anything imports triton
 
 import pytest  # noqa: E402
 import torch  # noqa: E402
@@ -41,6 +25,7 @@ import torch  # noqa: E402
 pytest.importorskip("triton")
 
 import attnops  # noqa: E402,F401
+from attnops import triton_support  # noqa: E402
 from attnops.deformable import triton as triton_impl  # noqa: E402  (registers "triton")
 from attnops.deformable import triton_common  # noqa: E402
 from attnops.deformable import triton_kernels as kernels  # noqa: E402
@@ -50,11 +35,7 @@ from attnops.flops import ms_deform_attn_flops  # noqa: E402
 from attnops.registry import registry  # noqa: E402
 
 INTERPRETED = triton_impl.kernels_interpreted()
-_interpreter_usable = pytest.mark.skipif(
-    not INTERPRETED,
-    reason="the Triton interpreter is not usable in this process (triton was imported before "
-    "TRITON_INTERPRET=1, or a GPU is present): test_interpreter_tests_in_a_fresh_process runs these",
-)
+_interpreter_usable = pytest.mark.skipif(not INTERPRETED, reason=NOT_USABLE)
 
 
 def needs_interpreter(test):
@@ -62,7 +43,7 @@ def needs_interpreter(test):
     return pytest.mark.slow(_interpreter_usable(test))
 
 
-not_in_child = pytest.mark.skipif(_CHILD, reason="ran in the parent process")
+not_in_child = pytest.mark.skipif(CHILD, reason="ran in the parent process")
 
 F64 = torch.float64
 
@@ -251,7 +232,7 @@ def cpu_kernel(request):
     PyTorch, or the Triton kernels under the interpreter (what ``impl="triton"`` runs)."""
     if request.param == "triton" and not INTERPRETED:
         pytest.skip("the Triton interpreter is not usable in this process (see the module docstring)")
-    if request.param == "torch" and _CHILD:
+    if request.param == "torch" and CHILD:
         pytest.skip("ran in the parent process")
     return request.param
 
@@ -427,7 +408,7 @@ def test_registry_entry():
     value, loc, attn = make_inputs(**c)
     inputs = dict(value=value, sampling_locations=loc, attention_weights=attn)
     assert attnops.select("deformable", "auto", inputs).name != "triton"
-    if triton_impl._INTERPRET:
+    if triton_support.INTERPRET:
         assert impl.devices == ("cuda", "cpu")
         out = attnops.ms_deform_attn(value, c["shapes"], None, loc, attn, impl="triton")
         torch.testing.assert_close(out, ms_deform_attn_reference(value, c["shapes"], None, loc, attn))
@@ -440,7 +421,7 @@ def test_registry_entry():
 @not_in_child
 def test_unavailable_without_triton(monkeypatch):
     """Without the triton package the op module still imports; the registry says why."""
-    monkeypatch.setattr(triton_impl, "_TRITON_MISSING", True)
+    monkeypatch.setattr(triton_support, "_TRITON_MISSING", True)  # the state both families read
     assert triton_impl.triton_unavailable_reason() == "triton is not installed"
     c = CASES["one_head_d8"]
     value, loc, attn = make_inputs(**c)
@@ -450,19 +431,11 @@ def test_unavailable_without_triton(monkeypatch):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(INTERPRETED or _CHILD, reason="the interpreter tests ran in this process")
+@pytest.mark.skipif(INTERPRETED or CHILD, reason="the interpreter tests ran in this process")
 def test_interpreter_tests_in_a_fresh_process():
     """Runs this file's interpreter tests in a child pytest that sets TRITON_INTERPRET=1
     before anything imports triton (see the module docstring)."""
-    env = dict(os.environ, TRITON_INTERPRET="1", _ATTNOPS_INTERPRETER_CHILD="1")
-    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rs", os.path.abspath(__file__)]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
-    tail = (proc.stdout + proc.stderr)[-6000:]
-    assert proc.returncode == 0, f"child pytest failed (rc {proc.returncode}):\n{tail}"
-    summary = proc.stdout.strip().splitlines()[-1]
-    assert " passed" in summary and "failed" not in summary, tail
-    # every interpreter test ran there (none skipped for want of the interpreter)
-    assert "interpreter is not usable" not in proc.stdout, tail
+    run_in_fresh_process([__file__])
 
 
 @pytest.mark.parametrize("field, bad", [("block_q", 3), ("block_p", 0), ("num_warps", -4), ("block_q", 2.0)])

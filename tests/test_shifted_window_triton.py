@@ -1,17 +1,13 @@
 """The Triton shifted-window kernels and their ``torch.library`` ops, on CPU.
 
-The kernels run on CPU tensors under the Triton interpreter, which ``@triton.jit`` chooses when
-a module is *imported* (see tests/test_deformable_triton.py, which this file follows):
-
-* run on its own (``pytest tests/test_shifted_window_triton.py``) it sets
-  ``TRITON_INTERPRET=1`` before anything imports triton and runs every test in-process;
-* collected after something imported triton, the interpreter tests skip here and
-  ``test_interpreter_tests_in_a_fresh_process`` runs them in one child pytest that sets the
-  variable first, together with the registry-generated cases of tests/test_shifted_window.py
-  (equivalence with the reference and the per-position definition, padding, gradcheck) and
-  tests/test_flops.py for the ``triton`` implementation, which only exists on CPU there (with
-  the ``interpreter`` hypothesis profile, 10 examples a test; run
-  ``TRITON_INTERPRET=1 pytest tests/test_shifted_window.py`` for the full 25).
+The kernels run on CPU tensors under the Triton interpreter (tests/interpreter_cases.py says
+how the file chooses it): run on its own, every test runs in-process; collected after something
+imported triton, ``test_interpreter_tests_in_a_fresh_process`` runs them in one child pytest,
+together with the registry-generated ``triton`` cases of tests/test_shifted_window.py
+(equivalence with the reference and the per-position definition, padding, gradcheck) and
+tests/test_flops.py, which only exist on CPU there (with the ``interpreter`` hypothesis
+profile, 10 examples a test; run ``TRITON_INTERPRET=1 pytest tests/test_shifted_window.py``
+for the full 25).
 
 Shapes are tiny (the interpreter runs every program in Python) and cover shifts 0 and w // 2,
 maps not divisible by the window, windows larger than the map, several heads, odd head dims,
@@ -22,15 +18,10 @@ from __future__ import annotations
 
 import math
 import os
-import subprocess
-import sys
 
-_CHILD = os.environ.get("_ATTNOPS_INTERPRETER_CHILD") == "1"
-if "triton" not in sys.modules and "triton.language" not in sys.modules:
-    import torch
+from interpreter_cases import CHILD, NOT_USABLE, run_in_fresh_process, use_interpreter_if_possible
 
-    if not torch.cuda.is_available():
-        os.environ.setdefault("TRITON_INTERPRET", "1")
+use_interpreter_if_possible()  # before anything imports triton
 
 import pytest  # noqa: E402
 import torch  # noqa: E402
@@ -38,6 +29,7 @@ import torch  # noqa: E402
 pytest.importorskip("triton")
 
 import attnops  # noqa: E402
+from attnops import triton_support  # noqa: E402
 from attnops.flops import shifted_window_attention_flops  # noqa: E402
 from attnops.registry import registry  # noqa: E402
 from attnops.shifted_window import triton as triton_impl  # noqa: E402
@@ -46,11 +38,7 @@ from attnops.shifted_window import triton_kernels as kernels  # noqa: E402
 from attnops.shifted_window.reference import shifted_window_attention_reference  # noqa: E402
 
 INTERPRETED = triton_impl.kernels_interpreted()
-_interpreter_usable = pytest.mark.skipif(
-    not INTERPRETED,
-    reason="the Triton interpreter is not usable in this process (triton was imported before "
-    "TRITON_INTERPRET=1, or a GPU is present): test_interpreter_tests_in_a_fresh_process runs these",
-)
+_interpreter_usable = pytest.mark.skipif(not INTERPRETED, reason=NOT_USABLE)
 
 
 def needs_interpreter(test):
@@ -58,7 +46,7 @@ def needs_interpreter(test):
     return pytest.mark.slow(_interpreter_usable(test))
 
 
-not_in_child = pytest.mark.skipif(_CHILD, reason="ran in the parent process")
+not_in_child = pytest.mark.skipif(CHILD, reason="ran in the parent process")
 
 F64 = torch.float64
 
@@ -244,7 +232,7 @@ def cpu_kernel(request):
     kernels under the interpreter (what ``impl="triton"`` runs)."""
     if request.param == "triton" and not INTERPRETED:
         pytest.skip("the Triton interpreter is not usable in this process (see the module docstring)")
-    if request.param == "torch" and _CHILD:
+    if request.param == "torch" and CHILD:
         pytest.skip("ran in the parent process")
     return request.param
 
@@ -398,7 +386,7 @@ def test_registry_entry_and_limits():
     assert any("head dim d=129" in r for r in impl.not_supported_reasons(dict(q=wide, window_size=2)))
     half = q.to(torch.bfloat16)
     assert any("interpreter" in r for r in impl.not_supported_reasons(dict(q=half, window_size=3)))
-    if triton_impl._INTERPRET:
+    if triton_support.INTERPRET:
         assert impl.devices == ("cuda", "cpu")
     else:
         assert impl.devices == ("cuda",)
@@ -409,7 +397,7 @@ def test_registry_entry_and_limits():
 @not_in_child
 def test_unavailable_without_triton(monkeypatch):
     """Without the triton package the op module still imports; the registry says why."""
-    monkeypatch.setattr(triton_impl, "_TRITON_MISSING", True)
+    monkeypatch.setattr(triton_support, "_TRITON_MISSING", True)  # the state both families read
     assert triton_impl.triton_unavailable_reason() == "triton is not installed"
     q, k, v, table = make_inputs(1, 2, 5, 6, 4, 3)
     with pytest.raises(ValueError, match="triton is not installed"):
@@ -417,21 +405,14 @@ def test_unavailable_without_triton(monkeypatch):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(INTERPRETED or _CHILD, reason="the interpreter tests ran in this process")
+@pytest.mark.skipif(INTERPRETED or CHILD, reason="the interpreter tests ran in this process")
 def test_interpreter_tests_in_a_fresh_process():
     """This file's interpreter tests, and the registry-generated ``triton`` cases of
     tests/test_shifted_window.py and tests/test_flops.py, in a child pytest that sets
     TRITON_INTERPRET=1 before anything imports triton (see the module docstring)."""
     here = os.path.dirname(os.path.abspath(__file__))
+    files = [__file__] + [os.path.join(here, f) for f in ("test_shifted_window.py", "test_flops.py")]
     # fewer hypothesis examples than the "ci" profile: every example runs interpreted kernels
-    env = dict(os.environ, TRITON_INTERPRET="1", _ATTNOPS_INTERPRETER_CHILD="1", HYPOTHESIS_PROFILE="interpreter")
-    files = [os.path.abspath(__file__)] + [os.path.join(here, f) for f in ("test_shifted_window.py", "test_flops.py")]
-    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rs"]
-    cmd += ["-k", "triton and not fresh_process", "-m", "not gpu", *files]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900, cwd=os.path.dirname(here))
-    tail = (proc.stdout + proc.stderr)[-6000:]
-    assert proc.returncode == 0, f"child pytest failed (rc {proc.returncode}):\n{tail}"
-    summary = proc.stdout.strip().splitlines()[-1]
-    assert " passed" in summary and "failed" not in summary, tail
-    # every interpreter test ran there (none skipped for want of the interpreter)
-    assert "interpreter is not usable" not in proc.stdout and "device 'cpu' not supported" not in proc.stdout, tail
+    run_in_fresh_process(
+        files, ["-k", "triton and not fresh_process", "-m", "not gpu"], {"HYPOTHESIS_PROFILE": "interpreter"}
+    )

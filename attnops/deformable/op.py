@@ -58,12 +58,11 @@ from torch import Tensor
 
 from ..checks import check_ndim
 from ..flops import ms_deform_attn_flops
+from ..triton_support import CPU_KERNELS, check_cpu_kernel
 from .inputs import check_ms_deform_inputs
 from .torch import ms_deform_attn_torch_backward, ms_deform_attn_torch_forward
 
 __all__ = ["CPU_KERNELS"]
-
-CPU_KERNELS = ("torch", "triton")
 
 
 def _kernels():
@@ -73,15 +72,9 @@ def _kernels():
 
 
 def _check_cpu_kernel(cpu_kernel: str) -> None:
-    if cpu_kernel not in CPU_KERNELS:
-        raise ValueError(f"cpu_kernel must be 'torch' or 'triton', got {cpu_kernel!r}")
-    from .triton import kernels_interpreted
+    from .triton import kernels_interpreted  # triton.py imports this module
 
-    if cpu_kernel == "triton" and not kernels_interpreted():
-        raise ValueError(
-            "cpu_kernel='triton' needs the Triton interpreter: TRITON_INTERPRET=1 in the "
-            "environment before the kernels are first used"
-        )
+    check_cpu_kernel(cpu_kernel, kernels_interpreted)
 
 
 def _pairs(spatial_shapes: Tensor, value: Tensor) -> tuple[tuple[int, int], ...]:

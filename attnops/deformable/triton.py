@@ -27,14 +27,13 @@ Both launch the same kernels with the same arguments, so they agree bit for bit 
 from __future__ import annotations
 
 import functools
-import importlib.util
-import os
 
 import torch
 from torch import Tensor
 from torch.utils._python_dispatch import _get_current_dispatch_mode
 
 from ..registry import implementation
+from ..triton_support import INTERPRET, interpreted, interpreter_dtype_reasons, triton_unavailable_reason
 from .inputs import SpatialShapes, shapes_on_device
 from .op import _check_cpu_kernel, _kernels
 
@@ -49,35 +48,17 @@ TOLERANCES = {
     torch.bfloat16: (1e-2, 2e-2),
 }
 
-_INTERPRET = os.environ.get("TRITON_INTERPRET") == "1"  # read once, at import
-
-
-#: Whether the ``triton`` package is missing (checked once, without importing it).
-_TRITON_MISSING = importlib.util.find_spec("triton") is None
-
-
-def triton_unavailable_reason() -> str | None:
-    """Why the Triton kernels can't run on this machine, or None. (A constant: cheap, and
-    traceable by ``torch.compile``, since dispatch asks on every call.)"""
-    return "triton is not installed" if _TRITON_MISSING else None
-
 
 @functools.cache  # fixed once the kernel modules are imported, which the first call does
 def kernels_interpreted() -> bool:
-    """Whether the Triton kernels can run under the interpreter.
-
-    ``@triton.jit`` picks compiled or interpreted when a module is imported, so this needs
-    ``TRITON_INTERPRET=1`` set before ``triton.language`` (whose ``tl.sum``, ``tl.zeros``
-    are jit functions too) and before the kernel modules (:mod:`attnops.deformable.triton_common`,
-    ``triton_forward``, ``triton_backward``) were first imported.
-    """
+    """Whether the Triton kernels run under the interpreter (:mod:`attnops.triton_support`:
+    ``TRITON_INTERPRET=1`` before ``triton.language`` and :mod:`.triton_common`,
+    ``triton_forward`` and ``triton_backward`` were first imported)."""
     if triton_unavailable_reason() is not None:
         return False
-    import triton.language as tl
-
     from .triton_forward import _ms_deform_attn_fwd_kernel
 
-    return all(type(fn).__name__ == "InterpretedFunction" for fn in (_ms_deform_attn_fwd_kernel, tl.sum, tl.zeros))
+    return interpreted(_ms_deform_attn_fwd_kernel)
 
 
 # ----------------------------------------------------------------------------- eager route
@@ -120,18 +101,13 @@ def _interpreter_dtypes(inputs) -> list[str]:
     value = inputs.get("value")
     if not isinstance(value, Tensor) or value.device.type != "cpu":
         return []
-    return [
-        f"the Triton interpreter (CPU tensors) computes float32/float64 only, got {name} "
-        + str(t.dtype).replace("torch.", "")
-        for name, t in inputs.items()
-        if isinstance(t, Tensor) and t.dtype in (torch.float16, torch.bfloat16)
-    ]
+    return interpreter_dtype_reasons(inputs.items())
 
 
 @implementation(
     "deformable",
     "triton",
-    devices=("cuda", "cpu") if _INTERPRET else ("cuda",),
+    devices=("cuda", "cpu") if INTERPRET else ("cuda",),
     priority={"cuda": 20},
     available=triton_unavailable_reason,
     check=_interpreter_dtypes,

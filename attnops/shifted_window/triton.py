@@ -42,9 +42,7 @@ gives the ``"sdpa"`` implementation's padded windows; backward twice the forward
 from __future__ import annotations
 
 import functools
-import importlib.util
 import math
-import os
 
 import torch
 from torch import Tensor
@@ -52,6 +50,13 @@ from torch import Tensor
 from ..flops import shifted_window_attention_flops
 from ..registry import implementation
 from ..tolerances import SDPA_TOLERANCES
+from ..triton_support import (
+    INTERPRET,
+    check_cpu_kernel,
+    interpreted,
+    interpreter_dtype_reasons,
+    triton_unavailable_reason,
+)
 from .inputs import ShiftedWindowInputs
 from .reference import from_windows, relative_position_index, to_windows, window_attention_allowed
 
@@ -62,18 +67,9 @@ __all__ = [
     "triton_unavailable_reason",
 ]
 
-#: Read once, at import: whether Triton kernels may run on CPU tensors (the interpreter).
-_INTERPRET = os.environ.get("TRITON_INTERPRET") == "1"
-_TRITON_MISSING = importlib.util.find_spec("triton") is None
-
 #: The kernels' limits: a window's w*w tokens fill one tile of at most MAX_TOKENS slots
 #: (w <= 11), and the q, k, v and dO tiles, [tile, d] each, live together (d <= MAX_HEAD_DIM).
 MAX_TOKENS, MAX_HEAD_DIM = 128, 128
-
-
-def triton_unavailable_reason() -> str | None:
-    """Why the Triton kernels can't run on this machine, or None (a constant: traceable)."""
-    return "triton is not installed" if _TRITON_MISSING else None
 
 
 def _kernels():
@@ -84,25 +80,17 @@ def _kernels():
 
 @functools.cache  # fixed once the kernel modules are imported, which the first call does
 def kernels_interpreted() -> bool:
-    """Whether the Triton kernels run under the interpreter (``TRITON_INTERPRET=1`` was set
-    before ``triton.language`` and the kernel modules were first imported)."""
+    """Whether the Triton kernels run under the interpreter (:mod:`attnops.triton_support`:
+    ``TRITON_INTERPRET=1`` before ``triton.language`` and the kernel modules were first imported)."""
     if triton_unavailable_reason() is not None:
         return False
-    import triton.language as tl
-
     from .triton_forward import _swin_attn_fwd_kernel
 
-    return all(type(fn).__name__ == "InterpretedFunction" for fn in (_swin_attn_fwd_kernel, tl.sum, tl.zeros))
+    return interpreted(_swin_attn_fwd_kernel)
 
 
 def _check_cpu_kernel(cpu_kernel: str) -> None:
-    if cpu_kernel not in ("torch", "triton"):
-        raise ValueError(f"cpu_kernel must be 'torch' or 'triton', got {cpu_kernel!r}")
-    if cpu_kernel == "triton" and not kernels_interpreted():
-        raise ValueError(
-            "cpu_kernel='triton' needs the Triton interpreter: TRITON_INTERPRET=1 in the "
-            "environment before the kernels are first used"
-        )
+    check_cpu_kernel(cpu_kernel, kernels_interpreted)
 
 
 def _token_major_like(q: Tensor) -> Tensor:
@@ -292,18 +280,15 @@ def _check(inputs) -> list[str]:
         )
     if q.shape[-1] > MAX_HEAD_DIM:
         reasons.append(f"head dim d={q.shape[-1]}: the Triton kernels take d <= {MAX_HEAD_DIM}")
-    if q.device.type == "cpu" and q.dtype in (torch.float16, torch.bfloat16):
-        reasons.append(
-            "the Triton interpreter (CPU tensors) computes float32/float64 only, got q "
-            + str(q.dtype).replace("torch.", "")
-        )
+    if q.device.type == "cpu":
+        reasons.extend(interpreter_dtype_reasons([("q", q)]))
     return reasons
 
 
 @implementation(
     "shifted_window",
     "triton",
-    devices=("cuda", "cpu") if _INTERPRET else ("cuda",),
+    devices=("cuda", "cpu") if INTERPRET else ("cuda",),
     priority={"cuda": 20},
     available=triton_unavailable_reason,
     check=_check,
