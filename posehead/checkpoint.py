@@ -38,9 +38,9 @@ __all__ = [
     "load_initial_weights",
     "load_weights",
     "model_code_fingerprint",
-    "warm_start_totals",
     "rng_state",
     "set_rng_state",
+    "warm_start_totals",
     "warn_if_code_changed",
 ]
 

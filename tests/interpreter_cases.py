@@ -19,7 +19,9 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+
+import pytest
 
 #: This process is the child pytest of :func:`run_in_fresh_process`.
 CHILD = os.environ.get("_ATTNOPS_INTERPRETER_CHILD") == "1"
@@ -39,6 +41,27 @@ def use_interpreter_if_possible() -> None:
 
     if not torch.cuda.is_available():
         os.environ.setdefault("TRITON_INTERPRET", "1")
+
+
+def interpreter_marks(interpreted: bool) -> tuple[Callable, pytest.MarkDecorator]:
+    """``(needs_interpreter, not_in_child)`` for a file whose kernels run interpreted here or not:
+    a decorator for tests that run the kernels under the interpreter (slow; skipped where this
+    process can't have it), and a mark that skips a test in the child (the parent ran it)."""
+    usable = pytest.mark.skipif(not interpreted, reason=NOT_USABLE)
+
+    def needs_interpreter(test):
+        return pytest.mark.slow(usable(test))
+
+    return needs_interpreter, pytest.mark.skipif(CHILD, reason="ran in the parent process")
+
+
+def skip_cpu_kernel_not_run_here(cpu_kernel: str, interpreted: bool) -> None:
+    """Skip a test of an op's ``cpu_kernel`` that this process does not run: ``"triton"`` without
+    the interpreter, ``"torch"`` in the child (the parent ran it)."""
+    if cpu_kernel == "triton" and not interpreted:
+        pytest.skip(NOT_USABLE)
+    if cpu_kernel == "torch" and CHILD:
+        pytest.skip("ran in the parent process")
 
 
 def run_in_fresh_process(files: Sequence[str], args: Sequence[str] = (), env: dict | None = None) -> None:

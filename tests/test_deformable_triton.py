@@ -15,7 +15,13 @@ and sample chunks, and points outside the maps.
 
 from __future__ import annotations
 
-from interpreter_cases import CHILD, NOT_USABLE, run_in_fresh_process, use_interpreter_if_possible
+from interpreter_cases import (
+    CHILD,
+    interpreter_marks,
+    run_in_fresh_process,
+    skip_cpu_kernel_not_run_here,
+    use_interpreter_if_possible,
+)
 
 use_interpreter_if_possible()  # before anything imports triton
 
@@ -35,15 +41,7 @@ from attnops.flops import ms_deform_attn_flops  # noqa: E402
 from attnops.registry import registry  # noqa: E402
 
 INTERPRETED = triton_impl.kernels_interpreted()
-_interpreter_usable = pytest.mark.skipif(not INTERPRETED, reason=NOT_USABLE)
-
-
-def needs_interpreter(test):
-    """Runs the Triton kernels under the interpreter: slow (every program in Python)."""
-    return pytest.mark.slow(_interpreter_usable(test))
-
-
-not_in_child = pytest.mark.skipif(CHILD, reason="ran in the parent process")
+needs_interpreter, not_in_child = interpreter_marks(INTERPRETED)
 
 F64 = torch.float64
 
@@ -230,10 +228,7 @@ def test_fixed_point_scale_bounds_grad_value():
 def cpu_kernel(request):
     """The ops' CPU kernels, the op's ``cpu_kernel`` argument (no global switch): plain
     PyTorch, or the Triton kernels under the interpreter (what ``impl="triton"`` runs)."""
-    if request.param == "triton" and not INTERPRETED:
-        pytest.skip("the Triton interpreter is not usable in this process (see the module docstring)")
-    if request.param == "torch" and CHILD:
-        pytest.skip("ran in the parent process")
+    skip_cpu_kernel_not_run_here(request.param, INTERPRETED)
     return request.param
 
 
