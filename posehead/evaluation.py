@@ -46,6 +46,10 @@ class EvaluationResult:
     predictions: list  # dicts: scene_id, im_id, obj_id, score, R (3,3), t (3,) metres, time
     images: int
     seconds_per_image: float
+    #: (T,) arrays of what the error is made of (``metrics.instance_errors``' keys
+    #: ``add_or_add_s_true_rotation``, ``add_or_add_s_true_translation``, ``rotation_deg``,
+    #: ``translation_xy``, ``translation_z``); empty when not computed.
+    breakdown: dict = dataclasses.field(default_factory=dict)
 
     def summary(self) -> dict:
         mean = self.rows[-1] if self.rows else None
@@ -57,10 +61,57 @@ class EvaluationResult:
             "instances": int(self.labels.size),
             "detected_fraction": float(found.mean()) if found.size else math.nan,
             "images": self.images,
+            **self.breakdown_summary(),
+        }
+
+    def breakdown_summary(self) -> dict:
+        """What the error is made of: the class-mean AUC of ADD(-S) with the true rotation or
+        the true translation put in, the median rotation error of the non-symmetric classes
+        (degrees) and the median translation error across / along the optical axis (mm), over
+        the detected instances. Empty without :attr:`breakdown`."""
+        b = self.breakdown
+        if not b:
+            return {}
+
+        def class_mean_auc(errors: np.ndarray) -> float:
+            classes = np.unique(self.labels)
+            return (
+                float(np.mean([metrics.auc(errors[self.labels == c]) for c in classes])) if classes.size else math.nan
+            )
+
+        def median(values: np.ndarray, scale: float = 1.0) -> float:
+            v = values[np.isfinite(values)]
+            return float(np.median(v) * scale) if v.size else math.nan
+
+        return {
+            "auc_add_or_add_s_true_rotation": class_mean_auc(b["add_or_add_s_true_rotation"]),
+            "auc_add_or_add_s_true_translation": class_mean_auc(b["add_or_add_s_true_translation"]),
+            "median_rotation_error_deg": median(b["rotation_deg"]),
+            "median_translation_error_xy_mm": median(b["translation_xy"], 1000.0),
+            "median_translation_error_z_mm": median(b["translation_z"], 1000.0),
         }
 
     def table(self) -> str:
         return metrics.format_markdown_table(self.rows)
+
+    def breakdown_table(self) -> str:
+        """:meth:`breakdown_summary` as a markdown table ("" without :attr:`breakdown`)."""
+        b = self.breakdown_summary()
+        if not b:
+            return ""
+        mean = self.rows[-1].auc_add_or_add_s if self.rows else math.nan
+        return "\n".join(
+            [
+                "| what the error is made of | value |",
+                "|:--|--:|",
+                f"| AUC ADD(-S) as predicted | {100 * mean:.1f} |",
+                f"| AUC ADD(-S) with the true rotation put in | {100 * b['auc_add_or_add_s_true_rotation']:.1f} |",
+                f"| AUC ADD(-S) with the true translation put in | {100 * b['auc_add_or_add_s_true_translation']:.1f} |",
+                f"| median rotation error, non-symmetric objects (°) | {b['median_rotation_error_deg']:.1f} |",
+                f"| median translation error across / along the optical axis (mm) | "
+                f"{b['median_translation_error_xy_mm']:.1f} / {b['median_translation_error_z_mm']:.1f} |",
+            ]
+        )
 
     def to_json(self) -> dict:
         return {
@@ -92,6 +143,8 @@ def write_evaluation(result: EvaluationResult, out_dir: str, extra: dict | None 
             f"# {title}\n\n{result.table()}\n\nAUC over 0-10 cm; * = symmetric (ADD-S inside ADD(-S)); "
             f"{result.summary()['instances']} instances in {result.images} images.\n"
         )
+        if result.breakdown:
+            f.write(f"\n{result.breakdown_table()}\n")
     return paths
 
 
@@ -181,6 +234,15 @@ def _loader(dataset, batch_size: int, workers: int):
     )  # leaves the global RNG alone
 
 
+_BREAKDOWN_KEYS = (
+    "add_or_add_s_true_rotation",
+    "add_or_add_s_true_translation",
+    "rotation_deg",
+    "translation_xy",
+    "translation_z",
+)
+
+
 @torch.no_grad()
 def evaluate_model(
     model: nn.Module,
@@ -209,6 +271,7 @@ def evaluate_model(
     was_training = model.training
     model.eval()
     labels, add_s, add_or, predictions = [], [], [], []
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in _BREAKDOWN_KEYS}
     total_time = 0.0
     for images, K, targets in tqdm(
         _loader(subset, batch_size, workers), desc="evaluate", disable=not progress, leave=False, dynamic_ncols=True
@@ -228,6 +291,8 @@ def evaluate_model(
         labels.append(errs["labels"].numpy())
         add_s.append(errs["add_s"].numpy())
         add_or.append(errs["add_or_add_s"].numpy())
+        for k in _BREAKDOWN_KEYS:
+            parts[k].append(errs[k].numpy())
         predictions += _top_per_class(out, targets, objects.obj_ids, per_image, score_threshold)
     if was_training:
         model.train()
@@ -247,6 +312,7 @@ def evaluate_model(
         predictions,
         n,
         total_time / max(n, 1),
+        {k: np.concatenate(v) if v else np.zeros(0) for k, v in parts.items()},
     )
 
 

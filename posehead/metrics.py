@@ -40,6 +40,7 @@ __all__ = [
     "instance_errors",
     "match_by_class",
     "per_class_table",
+    "rotation_error_deg",
 ]
 
 #: Elements of one chunk's ``(c, P, P)`` distance matrix (64 MiB in float32).
@@ -106,6 +107,19 @@ def add(R_gt: Tensor, t_gt: Tensor, R_pred: Tensor, t_pred: Tensor, points: Tens
         diff = points[e] @ dR[e].transpose(-1, -2) + dt[e].unsqueeze(-2)  # [c, P, 3]
         out[e] = diff.norm(dim=-1).mean(-1)
     return out.reshape(lead)
+
+
+@torch.no_grad()
+def rotation_error_deg(R_gt: Tensor, R_pred: Tensor) -> Tensor:
+    """Geodesic angle ``(...)`` in degrees between rotations ``(..., 3, 3)``: ``arccos((tr(R_gtᵀ R_pred) − 1) / 2)``.
+
+    The angle ignores symmetries: for a symmetric object it is an upper bound of the error that
+    matters, so :func:`instance_errors` reports it for non-symmetric classes only.
+    """
+    if R_gt.shape[-2:] != (3, 3) or R_pred.shape[-2:] != (3, 3):
+        raise ValueError(f"rotations must be (..., 3, 3), got {tuple(R_gt.shape)} and {tuple(R_pred.shape)}")
+    cos = ((R_gt.transpose(-1, -2) @ R_pred).diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
+    return torch.rad2deg(torch.acos(cos.clamp(-1.0, 1.0)))
 
 
 @torch.no_grad()
@@ -361,7 +375,13 @@ def instance_errors(
     Returns:
         CPU tensors over the ``T = Σ n_i`` instances: ``labels (T,)``, ``image (T,)`` (index in
         the batch), ``score (T,)`` (``nan`` if missing), ``add``, ``add_s``, ``add_or_add_s``
-        ``(T,)`` in metres, ``inf`` for a missing detection.
+        ``(T,)`` in metres, ``inf`` for a missing detection. And what the error is made of:
+        ``add_or_add_s_true_rotation`` / ``add_or_add_s_true_translation`` ``(T,)``, the
+        ADD(-S) of the prediction with its rotation / its translation replaced by the ground
+        truth's (``inf`` if missing); ``rotation_deg (T,)``, the geodesic rotation error of
+        non-symmetric classes (``nan`` for symmetric ones and missing detections);
+        ``translation_xy`` and ``translation_z`` ``(T,)``, the camera-frame translation error
+        across and along the optical axis, metres (``nan`` if missing).
     """
     logits = outputs["pred_logits"]
     scores, labels = logits.float().softmax(-1)[..., :-1].max(-1)  # [B, N]
@@ -370,7 +390,9 @@ def instance_errors(
     symmetric = torch.as_tensor(symmetric, dtype=torch.bool)
     if len(targets) != logits.shape[0]:
         raise ValueError(f"expected one target dict per image ({logits.shape[0]}), got {len(targets)}")
-    rows: dict[str, list[Tensor]] = {k: [] for k in ("labels", "image", "score", "add", "add_s", "add_or_add_s")}
+    inf_keys = ("add", "add_s", "add_or_add_s", "add_or_add_s_true_rotation", "add_or_add_s_true_translation")
+    nan_keys = ("rotation_deg", "translation_xy", "translation_z")
+    rows: dict[str, list[Tensor]] = {k: [] for k in ("labels", "image", "score", *inf_keys, *nan_keys)}
     for b, t in enumerate(targets):
         gl = t["labels"].cpu().long()
         n = len(gl)
@@ -379,7 +401,8 @@ def instance_errors(
         match = match_by_class(labels[b].cpu()[kept], scores[b].cpu()[kept], gl)
         found = match >= 0
         idx = kept[match.clamp_min(0)]
-        errs = {k: torch.full((n,), math.inf, dtype=torch.float64) for k in ("add", "add_s", "add_or_add_s")}
+        errs = {k: torch.full((n,), math.inf, dtype=torch.float64) for k in inf_keys}
+        errs.update({k: torch.full((n,), math.nan, dtype=torch.float64) for k in nan_keys})
         if bool(found.any()):
             # distances on the predictions' device, in their precision (at least float32)
             dev, dt = R_all.device, torch.promote_types(R_all.dtype, torch.float32)
@@ -391,9 +414,25 @@ def instance_errors(
                 t_all[b].to(dt)[i],
                 model_points.to(dev, dt)[gl[found].to(dev)],  # [n_f, P, 3]
             )
+            sym_f = symmetric[gl[found]]
+            R_gt, t_gt, R_p, t_p, pts = args
             a, s = add(*args).cpu().double(), add_s(*args).cpu().double()
             errs["add"][found], errs["add_s"][found] = a, s
-            errs["add_or_add_s"][found] = torch.where(symmetric[gl[found]], s, a)
+            errs["add_or_add_s"][found] = torch.where(sym_f, s, a)
+            for key, (R_use, t_use) in (
+                ("add_or_add_s_true_rotation", (R_gt, t_p)),
+                ("add_or_add_s_true_translation", (R_p, t_gt)),
+            ):
+                a, s = (
+                    add(R_gt, t_gt, R_use, t_use, pts).cpu().double(),
+                    add_s(R_gt, t_gt, R_use, t_use, pts).cpu().double(),
+                )
+                errs[key][found] = torch.where(sym_f, s, a)
+            angle = rotation_error_deg(R_gt, R_p).cpu().double()
+            errs["rotation_deg"][found] = torch.where(sym_f, torch.full_like(angle, math.nan), angle)
+            t_err = (t_p - t_gt).cpu().double()
+            errs["translation_xy"][found] = t_err[:, :2].norm(dim=-1)
+            errs["translation_z"][found] = t_err[:, 2].abs()
         score = torch.full((n,), math.nan, dtype=torch.float64)
         score[found] = scores[b].cpu().double()[idx[found]]
         rows["labels"].append(gl)

@@ -16,6 +16,7 @@ from .report_settings import QUICK, jsonable
 __all__ = [
     "METRICS_TEXT",
     "PAPER_RANKING",
+    "breakdown_lines",
     "floor_ratio",
     "format_markdown",
     "main_fps",
@@ -260,6 +261,9 @@ def format_markdown(report: dict) -> str:
             "fps columns: device, dtype, batch; CPU threads as above. Every number with its settings is "
             "in report.json.",
             "",
+        ]
+        lines += breakdown_lines(done, report.get("floor"))
+        lines += [
             "![accuracy vs fps](accuracy_vs_fps.png)",
             "",
             "![FLOPs and parameters](flops_params.png)",
@@ -270,6 +274,36 @@ def format_markdown(report: dict) -> str:
     for note in s.get("notes") or []:
         lines.append(f"- note: {note}")
     return "\n".join(lines).rstrip() + "\n"
+
+
+def breakdown_lines(done: list, floor: dict | None) -> list[str]:
+    """The table of what each model's error is made of (``EvaluationResult.breakdown_summary``),
+    or nothing for records written before it existed."""
+    rows = [(m["key"], m["accuracy"]) for m in done] + ([("*mean training pose*", floor)] if floor else [])
+    rows = [(k, a) for k, a in rows if a and "auc_add_or_add_s_true_rotation" in a]
+    if not rows:
+        return []
+
+    def num(v: float | None) -> str:
+        return "-" if v is None else f"{v:.1f}"
+
+    lines = [
+        "## What the error is made of",
+        "",
+        "AUC ADD(-S) as predicted, then with the ground-truth rotation or translation put in its place; "
+        "median errors over the detected instances (rotation: non-symmetric objects only).",
+        "",
+        "| model | AUC ADD(-S) | with true rotation | with true translation | rotation error (°) | "
+        "translation error across / along the axis (mm) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for key, a in rows:
+        lines.append(
+            f"| {key} | {pct_text(a['auc_add_or_add_s'])} | {pct_text(a.get('auc_add_or_add_s_true_rotation'))} | "
+            f"{pct_text(a.get('auc_add_or_add_s_true_translation'))} | {num(a.get('median_rotation_error_deg'))} | "
+            f"{num(a.get('median_translation_error_xy_mm'))} / {num(a.get('median_translation_error_z_mm'))} |"
+        )
+    return lines + [""]
 
 
 def floor_ratio(entry: dict, floor: dict | None) -> float | None:

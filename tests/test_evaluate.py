@@ -81,6 +81,29 @@ def test_oracle_scores_perfectly_and_a_2cm_shift_scores_0_8(data):
         assert row.auc_add_s >= expect - 1e-3  # ADD-S <= ADD
 
 
+def test_breakdown_puts_the_error_where_it_was_made(data, tmp_path):
+    """A pure 2 cm shift across the optical axis: the true translation makes it perfect, the
+    true rotation changes nothing, the rotation error is 0 and the translation error 20 mm / 0."""
+    test = BOPDataset(data, "test")
+    shifted = evaluate_model(Oracle(test, offset=(0.0, 0.02, 0.0)), test, batch_size=2, progress=False)
+    s = shifted.summary()
+    assert s["auc_add_or_add_s_true_translation"] == pytest.approx(1.0, abs=1e-4)
+    assert s["auc_add_or_add_s"] < 0.99  # the 2 cm shift costs ADD(-S)
+    assert s["auc_add_or_add_s_true_rotation"] == pytest.approx(s["auc_add_or_add_s"], abs=1e-9)
+    assert s["median_rotation_error_deg"] == pytest.approx(0.0, abs=0.05)  # float32 rotations
+    assert s["median_translation_error_xy_mm"] == pytest.approx(20.0, abs=1e-3)
+    assert s["median_translation_error_z_mm"] == pytest.approx(0.0, abs=1e-3)
+    sym = test.objects.symmetric.numpy()[shifted.labels]
+    assert np.isnan(shifted.breakdown["rotation_deg"][sym]).all()  # not reported for symmetric classes
+    assert np.isfinite(shifted.breakdown["rotation_deg"][~sym]).all()
+    table = shifted.breakdown_table()
+    assert "| AUC ADD(-S) with the true translation put in | 100.0 |" in table
+    assert "| median translation error across / along the optical axis (mm) | 20.0 / 0.0 |" in table
+    write_evaluation(shifted, str(tmp_path))
+    assert "what the error is made of" in (tmp_path / "table.md").read_text()
+    assert json.loads((tmp_path / "metrics.json").read_text())["median_translation_error_xy_mm"] == pytest.approx(20.0)
+
+
 def test_written_csv_is_bop_format_in_millimetres(data, tmp_path):
     test = BOPDataset(data, "test")
     result = evaluate_model(Oracle(test), test, batch_size=4, progress=False)

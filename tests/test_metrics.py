@@ -224,6 +224,49 @@ def test_match_by_class():
     assert M.match_by_class(pred_labels, scores, torch.tensor([], dtype=torch.long)).shape == (0,)
 
 
+def test_rotation_error_is_the_geodesic_angle():
+    axis = torch.tensor([0.3, -0.5, 0.8], dtype=torch.float64)
+    angles = torch.tensor([0.0, 10.0, 90.0, 179.0], dtype=torch.float64)
+    rel = torch.from_numpy(
+        Rotation.from_rotvec((torch.deg2rad(angles)[:, None] * axis / axis.norm()).numpy()).as_matrix()
+    )
+    R_gt = rotations(4, 3)
+    torch.testing.assert_close(M.rotation_error_deg(R_gt, R_gt @ rel), angles, atol=1e-6, rtol=0)
+    torch.testing.assert_close(M.rotation_error_deg(R_gt @ rel, R_gt), angles, atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="must be"):
+        M.rotation_error_deg(R_gt[..., :2], R_gt)
+
+
+def test_instance_errors_breakdown_separates_rotation_from_translation():
+    """One non-symmetric instance rotated 30° and shifted by (3, 4, 12) mm, one symmetric, one missed."""
+    gen = torch.Generator().manual_seed(1)
+    pts = torch.randn(3, 80, 3, generator=gen, dtype=torch.float64) * 0.05
+    R_gt = rotations(3, 5)
+    t_gt = torch.tensor([[0.1, 0.0, 1.0], [-0.1, 0.1, 0.9], [0.0, 0.0, 1.2]], dtype=torch.float64)
+    rel = torch.from_numpy(Rotation.from_rotvec([0.0, 0.0, math.radians(30)]).as_matrix())
+    R_p, t_p = R_gt.clone(), t_gt.clone()
+    R_p[0], t_p[0] = R_gt[0] @ rel, t_gt[0] + torch.tensor([0.003, 0.004, -0.012], dtype=torch.float64)
+    R_p[1] = R_gt[1] @ rel
+    logits = torch.full((1, 3, 4), -5.0, dtype=torch.float64)
+    logits[0, 0, 0], logits[0, 1, 1] = 5.0, 5.0  # nothing predicts class 2
+    out = {"pred_logits": logits, "pred_rotation": R_p[None], "pred_translation": t_p[None]}
+    tgt = [{"labels": torch.tensor([0, 1, 2]), "rotation": R_gt, "translation": t_gt}]
+    res = M.instance_errors(out, tgt, pts, symmetric=[False, True, False])
+    assert res["rotation_deg"][0].item() == pytest.approx(30.0, abs=1e-6)
+    assert math.isnan(res["rotation_deg"][1].item()) and math.isnan(res["rotation_deg"][2].item())
+    assert res["translation_xy"][0].item() == pytest.approx(0.005, abs=1e-12)
+    assert res["translation_z"][0].item() == pytest.approx(0.012, abs=1e-12)
+    assert res["translation_xy"][1].item() == pytest.approx(0.0, abs=1e-12)
+    args0 = (R_gt[:1], t_gt[:1])
+    only_t = M.add(*args0, R_gt[:1], t_p[:1], pts[:1])  # the shift alone: |dt| = 13 mm
+    only_R = M.add(*args0, R_p[:1], t_gt[:1], pts[:1])
+    assert only_t.item() == pytest.approx(0.013, abs=1e-9)
+    assert res["add_or_add_s_true_rotation"][0].item() == pytest.approx(only_t.item(), abs=1e-12)
+    assert res["add_or_add_s_true_translation"][0].item() == pytest.approx(only_R.item(), abs=1e-12)
+    assert res["add_or_add_s_true_translation"][1].item() < res["add"][1].item()  # ADD-S for the symmetric one
+    assert math.isinf(res["add_or_add_s_true_rotation"][2].item()) and math.isnan(res["translation_z"][2].item())
+
+
 def test_instance_errors_end_to_end():
     C, N = 3, 5
     gen = torch.Generator().manual_seed(0)

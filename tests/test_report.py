@@ -18,7 +18,7 @@ from posehead.cli import main as posehead_main
 from posehead.data import SynthConfig, generate_dataset
 from posehead.measure import count_model_flops
 from posehead.report import model_specs
-from posehead.report_format import format_markdown
+from posehead.report_format import format_markdown, pct_text
 
 TINY = set_args(TINY_MODEL)
 
@@ -81,6 +81,14 @@ def test_writes_markdown_json_and_plots(tiny_report):
     assert "**ADD-S** the mean distance from each predicted point to the nearest true one" in md  # the definitions
     row = next(line for line in md.splitlines() if line.startswith("| baseline |"))
     report = json.loads((tiny_report / "report.json").read_text())
+    # what the error is made of: one row per model and the floor, from report.json's numbers
+    acc = report["models"][0]["accuracy"]
+    breakdown = md.split("## What the error is made of", 1)[1]
+    b_row = next(line for line in breakdown.splitlines() if line.startswith("| baseline |"))
+    assert b_row.startswith(
+        f"| baseline | {pct_text(acc['auc_add_or_add_s'])} | {pct_text(acc['auc_add_or_add_s_true_rotation'])} |"
+    )
+    assert "| *mean training pose* |" in breakdown
     model_auc, floor_auc = report["models"][0]["accuracy"]["auc_add_s"], report["floor"]["auc_add_s"]
     if floor_auc > 0:
         assert f"| {model_auc / floor_auc:.1f}× |" in row and (("below the floor" in row) == (model_auc <= floor_auc))

@@ -156,6 +156,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"posehead evaluate: error: {e}", file=sys.stderr)
         return 2
     print(result.table())
+    if result.breakdown:
+        print("\n" + result.breakdown_table())
     s = result.summary()
     print(
         f"\nmean AUC ADD-S {100 * s['auc_add_s']:.1f}, AUC ADD(-S) {100 * s['auc_add_or_add_s']:.1f} over "
