@@ -48,6 +48,9 @@ class PoseHeadConfig:
             ``{"deformable": "torch"}``), families not named using ``"auto"``. The early-fusion
             blocks use the ``"early_fusion"`` entry for their patch attention too.
         normalize_input: the model normalises ``[0, 1]`` images with ImageNet mean/std.
+        box_readout: ``k > 0`` adds the encoder's first-level features at a ``k×k`` grid in
+            each predicted box to the embedding the keypoint, rotation and translation heads
+            read (``posehead.models.box_readout``); 0 (the paper's model): no readout.
     """
 
     encoder: str = "global"
@@ -72,6 +75,7 @@ class PoseHeadConfig:
     memory_stages: tuple[int, ...] = (1, 2, 3)
     impl: str | Mapping[str, str] = "auto"
     normalize_input: bool = True
+    box_readout: int = 0
 
     def __post_init__(self) -> None:
         # One small check per topic, in this order (the first problem found is reported).
@@ -125,6 +129,8 @@ class PoseHeadConfig:
         object.__setattr__(self, "image_size", tuple(self.image_size))
         if not self.strides or any(isinstance(s, bool) or not isinstance(s, int) or s <= 0 for s in self.strides):
             raise ValueError(f"strides must be a non-empty tuple of positive ints, got {self.strides!r}")
+        if isinstance(self.box_readout, bool) or not isinstance(self.box_readout, int) or self.box_readout < 0:
+            raise ValueError(f"box_readout must be an int >= 0 (0 = off), got {self.box_readout!r}")
         if self.stem_channels < 0:
             raise ValueError(f"stem_channels must be >= 0, got {self.stem_channels}")
         if self.stem_channels and any(s % 4 for s in self.strides):

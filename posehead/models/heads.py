@@ -34,6 +34,7 @@ import torch
 from torch import Tensor, nn
 
 from ..geometry import NUM_BOX_KEYPOINTS, backproject, rot6d_to_matrix
+from .box_readout import BoxReadout
 
 __all__ = ["MLP", "PoseHeadSet", "PoseHeads", "decode_predictions"]
 
@@ -157,7 +158,14 @@ class PoseHeads(nn.Module):
     """
 
     def __init__(
-        self, num_layers: int, d_in: int, hidden: int, num_classes: int, refine: bool = False, anchored: bool = False
+        self,
+        num_layers: int,
+        d_in: int,
+        hidden: int,
+        num_classes: int,
+        refine: bool = False,
+        anchored: bool = False,
+        readout: BoxReadout | None = None,
     ) -> None:
         super().__init__()
         self.num_layers, self.refine, self.anchored = num_layers, refine, anchored
@@ -165,14 +173,26 @@ class PoseHeads(nn.Module):
         self.sets = nn.ModuleList(
             PoseHeadSet(d_in, hidden, num_classes, delta=refine and i > 0, anchored=anchored) for i in range(n_sets)
         )
+        self.readout = readout
 
     def forward(
-        self, embeddings: Sequence[Tensor], image_size: tuple[int, int], K: Tensor, anchors: Tensor | None = None
+        self,
+        embeddings: Sequence[Tensor],
+        image_size: tuple[int, int],
+        K: Tensor,
+        anchors: Tensor | None = None,
+        feature_map: Tensor | None = None,
+        valid: tuple[float, float] = (1.0, 1.0),
     ) -> list[dict[str, Tensor]]:
         """``num_layers`` object embeddings ``(B, N, d_in)`` → one prediction dict per layer.
 
         ``anchors`` ``(B, N, 2)`` in ``[0, 1]`` (x, y), required when built ``anchored``: each
         object's reference point; predictions that are not refinement Δs are made relative to it.
+
+        With a ``readout``, ``feature_map (B, d, H_f, W_f)`` (and ``valid``, see
+        :class:`BoxReadout`) is required: each layer's class and box come from its embedding,
+        its keypoints, rotation and translation from the embedding plus the readout of the
+        features inside that layer's box.
 
         The heads run in their parameters' dtype (float32 unless the model was cast) even
         under autocast: a bf16 log-depth or 6D vector would cost millimetres of translation
@@ -184,15 +204,30 @@ class PoseHeads(nn.Module):
             raise ValueError(
                 f"anchors must be given exactly when the heads are anchored ({self.anchored}), got {anchors is not None}"
             )
-        outputs, previous = [], None
+        if (self.readout is not None) != (feature_map is not None):
+            raise ValueError(
+                f"feature_map must be given exactly when the heads have a box readout "
+                f"({self.readout is not None}), got {feature_map is not None}"
+            )
+        outputs: list[dict[str, Tensor]] = []
+        previous: dict[str, Tensor] | None = None
+
+        def finish(raw: dict[str, Tensor]) -> dict[str, Tensor]:  # refinement Δ or anchor
+            if self.refine and previous is not None:
+                return {k: previous[k].detach() + v for k, v in raw.items()}
+            if anchors is not None:
+                return _add_anchor(raw, anchors.to(raw["box"].dtype))
+            return raw
+
         for i, x in enumerate(embeddings):
             head = cast(PoseHeadSet, self.sets[i if self.refine else 0])
             with torch.autocast(device_type=x.device.type, enabled=False):
-                raw = head(x.to(torch.promote_types(x.dtype, head.class_embed.weight.dtype)))
-            if self.refine and previous is not None:
-                raw = {k: previous[k].detach() + v for k, v in raw.items()}
-            elif anchors is not None:
-                raw = _add_anchor(raw, anchors.to(raw["box"].dtype))
+                x = x.to(torch.promote_types(x.dtype, head.class_embed.weight.dtype))
+                raw = finish(head(x))
+                if self.readout is not None and feature_map is not None:
+                    x = x + self.readout(feature_map, raw["box"].sigmoid(), valid)
+                    pose = finish(head(x))
+                    raw = {**pose, "logits": raw["logits"], "box": raw["box"]}
             previous = raw
             outputs.append(decode_predictions(raw, image_size, K))
         return outputs

@@ -7,12 +7,14 @@ starts from a preset (``posehead.models.presets``).
 
 from __future__ import annotations
 
-from typing import Any
+import math
+from typing import Any, cast
 
 import torch
 from torch import Tensor, nn
 
 from .aggregation import QueryAggregation
+from .box_readout import BoxReadout
 from .config import PoseHeadConfig
 from .decoder import PoseDecoder
 from .encoders import build_encoder
@@ -101,7 +103,12 @@ class PoseHeadModel(nn.Module):
         anchors = None
         if ref is not None:  # an object's anchor: the mean reference point of its m queries
             anchors = self.aggregation.mean(ref)  # [B, N, 2]
-        outs = self.heads(list(objects.unbind(0)), (H, W), K, anchors)
+        feature_map, valid = None, (1.0, 1.0)
+        if self.heads.readout is not None:  # the first memory level as a map, and how much of it the image covers
+            (h0, w0), pm = memory.shapes[0], cast(int, self.patch_embed.pad_multiple)
+            feature_map = memory.tokens[:, : h0 * w0].unflatten(1, (h0, w0)).permute(0, 3, 1, 2)
+            valid = (H / (math.ceil(H / pm) * pm), W / (math.ceil(W / pm) * pm))
+        outs = self.heads(list(objects.unbind(0)), (H, W), K, anchors, feature_map, valid)
         result: dict[str, object] = dict(outs[-1])
         result["aux_outputs"] = outs[:-1]
         return result
@@ -135,7 +142,10 @@ def build_from_config(config: PoseHeadConfig) -> PoseHeadModel:
     )
     aggregation = QueryAggregation(c.aggregation)
     anchored = c.decoder_cross_attention == "deformable"  # predictions relative to reference points
-    heads = PoseHeads(c.decoder_layers, aggregation.out_dim(d), d, c.num_classes, c.refine, anchored=anchored)
+    readout = BoxReadout(d, aggregation.out_dim(d), c.box_readout) if c.box_readout else None
+    heads = PoseHeads(
+        c.decoder_layers, aggregation.out_dim(d), d, c.num_classes, c.refine, anchored=anchored, readout=readout
+    )
     return PoseHeadModel(c, patch_embed, encoder, decoder, aggregation, heads)
 
 

@@ -113,7 +113,10 @@ def load_pretrained(model: nn.Module, preset: str, weights_dir: str | None = Non
     record = pretrained_provenance(preset, weights_dir)
     trained = record["config"]
     given = architecture(cast(PoseHeadConfig, model.config))
-    diff = {k: (trained.get(k), v) for k, v in given.items() if trained.get(k) != v}
+    # a field the record does not name was added to the config later: the weights had its default
+    defaults = {f.name: f.default for f in dataclasses.fields(PoseHeadConfig) if f.default is not dataclasses.MISSING}
+    defaults = {k: list(v) if isinstance(v, tuple) else v for k, v in defaults.items()}
+    diff = {k: (trained.get(k, defaults.get(k)), v) for k, v in given.items() if trained.get(k, defaults.get(k)) != v}
     if diff:
         text = ", ".join(f"{k}: weights {a!r}, model {b!r}" for k, (a, b) in sorted(diff.items()))
         raise ValueError(

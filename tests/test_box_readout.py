@@ -1,0 +1,87 @@
+"""The box readout: where it samples, that a fresh one changes nothing, and what it trains."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from test_model import inputs, tiny
+
+import posehead
+from posehead.models.box_readout import BoxReadout
+from posehead.models.presets import PRESET_ORDER
+
+
+def coordinate_map(B: int, H: int, W: int) -> torch.Tensor:
+    """``(B, 2, H, W)`` float64: channel 0 the pixel centre's x in [0, 1], channel 1 its y."""
+    x = (torch.arange(W, dtype=torch.float64) + 0.5) / W
+    y = (torch.arange(H, dtype=torch.float64) + 0.5) / H
+    return torch.stack((x[None].expand(H, W), y[:, None].expand(H, W)))[None].expand(B, 2, H, W).clone()
+
+
+def test_samples_are_the_cell_centres_row_major():
+    readout = BoxReadout(2, 8, grid=3)
+    fmap = coordinate_map(2, 12, 16)
+    boxes = torch.tensor([[[0.5, 0.5, 0.3, 0.6]], [[0.4, 0.35, 0.45, 0.3]]], dtype=torch.float64)
+    got = readout.sample(fmap, boxes)  # [2, 1, 9, 2]
+    assert got.shape == (2, 1, 9, 2)
+    for b in range(2):
+        cx, cy, w, h = boxes[b, 0].tolist()
+        cells = [(i + 0.5) / 3 - 0.5 for i in range(3)]
+        want = torch.tensor([[cx + u * w, cy + v * h] for v in cells for u in cells], dtype=torch.float64)
+        # bilinear interpolation of a linear map is exact away from the border
+        torch.testing.assert_close(got[b, 0], want, atol=1e-12, rtol=0)
+
+
+def test_padded_map_and_outside_samples():
+    readout = BoxReadout(2, 4, grid=2)
+    H, W, Hp, Wp = 12, 16, 16, 16  # the image covers the top 12 of 16 rows
+    fmap = torch.zeros(1, 2, Hp, Wp, dtype=torch.float64)
+    fmap[:, :, :H] = coordinate_map(1, H, W)
+    boxes = torch.tensor([[[0.5, 0.5, 0.5, 0.5], [2.0, 2.0, 0.1, 0.1]]], dtype=torch.float64)
+    got = readout.sample(fmap, boxes, valid=(H / Hp, W / Wp))
+    torch.testing.assert_close(got[0, 0, :, 0], torch.tensor([0.375, 0.625, 0.375, 0.625], dtype=torch.float64))
+    torch.testing.assert_close(got[0, 0, :, 1], torch.tensor([0.375, 0.375, 0.625, 0.625], dtype=torch.float64))
+    assert (got[0, 1] == 0).all()  # a box outside the image reads zeros
+    with pytest.raises(ValueError, match="expected feature_map"):
+        readout.sample(fmap[0], boxes)
+    with pytest.raises(ValueError, match="grid"):
+        BoxReadout(2, 4, grid=0)
+
+
+def test_gradient_reaches_the_features_and_the_projection_but_not_the_boxes():
+    readout = BoxReadout(3, 5, grid=2).double()
+    torch.nn.init.normal_(readout.proj.weight)
+    fmap = torch.randn(1, 3, 6, 8, dtype=torch.float64, requires_grad=True)
+    boxes = torch.tensor([[[0.5, 0.5, 0.4, 0.4]]], dtype=torch.float64, requires_grad=True)
+    readout(fmap, boxes).sum().backward()
+    assert fmap.grad is not None and fmap.grad.abs().sum() > 0
+    assert readout.proj.weight.grad is not None and readout.proj.weight.grad.abs().sum() > 0
+    assert boxes.grad is None
+    torch.autograd.gradcheck(lambda f: readout(f, boxes.detach()), (fmap.detach().requires_grad_(),))
+
+
+@pytest.mark.parametrize("preset", PRESET_ORDER)
+def test_a_fresh_readout_changes_nothing_then_trains(preset):
+    plain, with_readout = tiny(preset).eval(), tiny(preset, box_readout=3).eval()
+    missing, unexpected = with_readout.load_state_dict(plain.state_dict(), strict=False)
+    assert not unexpected and sorted(missing) == [
+        f"heads.readout.{m}.{p}" for m in ("norm", "proj") for p in ("bias", "weight")
+    ]
+    images, K = inputs()
+    with torch.no_grad():
+        a, b = plain(images, K), with_readout(images, K)
+    for key in ("pred_logits", "pred_boxes", "pred_keypoints", "pred_rotation", "pred_translation"):
+        torch.testing.assert_close(a[key], b[key], atol=0, rtol=0)
+    # the rotation's gradient reaches the readout (and through it the encoder's first level);
+    # with refinement the first layer's heads carry it (a later layer's Δ heads start at zero)
+    with_readout.train()
+    out = with_readout(images, K)
+    sum(o["pred_rotation"].sum() for o in [out, *out["aux_outputs"]]).backward()
+    grad = with_readout.heads.readout.proj.weight.grad
+    assert grad is not None and grad.abs().sum() > 0
+
+
+def test_box_readout_config_errors():
+    for bad in (-1, True, 2.5):
+        with pytest.raises(ValueError, match="box_readout"):
+            posehead.build_model("baseline", box_readout=bad)
