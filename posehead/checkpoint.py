@@ -16,7 +16,7 @@ import inspect
 import os
 import random
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from typing import BinaryIO, cast
 
 import numpy as np
@@ -26,7 +26,7 @@ from torch import nn
 import attnops
 
 from .models import build_model
-from .models.pretrained import load_pretrained
+from .models.pretrained import grown_keys, load_pretrained
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -112,13 +112,15 @@ def build_model_from_checkpoint(ckpt: dict, what: str = "checkpoint") -> nn.Modu
     return model.eval()
 
 
-def load_weights(model: nn.Module, state: dict, what: str, fix: str) -> None:
+def load_weights(model: nn.Module, state: dict, what: str, fix: str, optional: Collection[str] = ()) -> list[str]:
     """``model.load_state_dict(state)``, but weights that do not fit the model are a short
     ``CheckpointError`` naming the first few missing, unexpected and misshapen keys (instead of
     ``load_state_dict``'s line per key): ``what`` says where weights and settings came from,
-    ``fix`` what to do."""
+    ``fix`` what to do. Keys in ``optional`` may be missing from ``state`` (they keep the model's
+    values); returns those that were."""
     own = model.state_dict()
-    missing = [k for k in own if k not in state]
+    kept = [k for k in own if k not in state and k in optional]
+    missing = [k for k in own if k not in state and k not in optional]
     unexpected = [k for k in state if k not in own]
     misshapen = [
         f"{k} {list(state[k].shape)} vs {list(v.shape)}"
@@ -126,8 +128,8 @@ def load_weights(model: nn.Module, state: dict, what: str, fix: str) -> None:
         if k in state and isinstance(state[k], torch.Tensor) and state[k].shape != v.shape
     ]
     if not (missing or unexpected or misshapen):
-        model.load_state_dict(state)
-        return
+        model.load_state_dict({**{k: own[k] for k in kept}, **state})
+        return kept
     parts = [
         f"{name}: {', '.join(keys[:3])}{f' (+{len(keys) - 3} more)' if len(keys) > 3 else ''}"
         for name, keys in (("missing", missing), ("unexpected", unexpected), ("shape saved vs model", misshapen))
@@ -228,7 +230,10 @@ def load_initial_weights(model: nn.Module, source: str, preset: str, class_names
     ``posehead/weights`` or ``posehead report --export-weights DIR`` writes) or a ``last.pt`` of
     ``posehead train``. Either must have been trained at ``model``'s configuration and, when
     ``class_names`` (the new run's classes) is given, on those classes in that order: class ``i``
-    of the classification head must mean the same object.
+    of the classification head must mean the same object. The one exception: ``model`` may turn
+    on a :data:`~posehead.models.pretrained.GROWABLE` field (``box_readout``) the weights were
+    trained without; the modules it adds start at their zero-output initialisation, so the
+    warm-started model first computes what the weights computed (the record's ``"grown"``).
 
     Raises:
         FileNotFoundError: ``source`` is neither a folder nor a file.
@@ -236,10 +241,11 @@ def load_initial_weights(model: nn.Module, source: str, preset: str, class_names
             other classes.
     """
     if os.path.isdir(source):
-        record = load_pretrained(model, preset, source)
+        record = load_pretrained(model, preset, source, grow=True)
         _check_init_classes(source, (record.get("dataset") or {}).get("classes"), class_names)
         training = record.get("training") or {}
         return {
+            **({"grown": record["grown"]} if "grown" in record else {}),
             "source": source,
             "kind": "reference weights",
             "command": record.get("command"),
@@ -252,14 +258,16 @@ def load_initial_weights(model: nn.Module, source: str, preset: str, class_names
     if os.path.isfile(source):
         ckpt = load_checkpoint(source)
         _check_init_classes(source, (ckpt.get("dataset") or {}).get("names"), class_names)
-        load_weights(
+        kept = load_weights(
             model,
             ckpt["model"],
             f"--init-weights {source}",
             f"start from a checkpoint of preset {preset!r} with the same --set options",
+            optional=grown_keys(model),
         )
         steps, minutes = warm_start_totals(int(ckpt["step"]), float(ckpt["elapsed_s"]) / 60.0, ckpt.get("init"))
         return {
+            **({"grown": {"initialised modules": sorted({k.rsplit(".", 1)[0] for k in kept})}} if kept else {}),
             "source": source,
             "kind": "checkpoint",
             "steps": steps,

@@ -190,3 +190,45 @@ def test_warm_start_from_weights_of_other_classes_is_a_clear_error(weights_dir):
     assert record["kind"] == "reference weights" and record["command"] == "test"
     with pytest.raises(ValueError, match=r"trained on the classes \['a'.*'h'\], but this run's data has \['h'"):
         load_initial_weights(model, str(weights_dir), "model_b", list("hgfedcba"))
+
+
+def test_warm_start_may_grow_a_box_readout_and_computes_what_the_weights_did(weights_dir, tmp_path):
+    """``--init-weights`` into a model with ``box_readout`` on loads weights trained without it
+    (folder or ``last.pt``): the added modules start at zero output, so the outputs are the
+    weights' own; ``pretrained=True`` stays strict, and any other difference is still refused."""
+    from posehead.checkpoint import load_initial_weights
+
+    saved = _export("model_b", weights_dir).eval()
+    grown = posehead.build_model("model_b", **BENCHMARK, box_readout=2).eval()
+    record = load_initial_weights(grown, str(weights_dir), "model_b", list("abcdefgh"))
+    assert record["grown"] == {"box_readout": {"weights": 0, "model": 2}}
+    plain = posehead.build_model("model_b", pretrained=True).eval()  # the same float16-rounded weights
+    images, K = saved.example_inputs(2)
+    images = images + torch.rand_like(images)  # random input, not the example's constant
+    with torch.no_grad():
+        a, b = plain(images, K), grown(images, K)
+    for key in ("pred_logits", "pred_boxes", "pred_keypoints", "pred_rotation", "pred_translation"):
+        torch.testing.assert_close(b[key], a[key], rtol=0, atol=0)
+    assert grown.heads.readout.proj.weight.abs().sum() == 0 and grown.heads.readout.norm.weight.eq(1).all()
+    with pytest.raises(ValueError, match=r"overrides \['box_readout'\] would change the architecture"):
+        posehead.build_model("model_b", pretrained=True, box_readout=2)
+    with pytest.raises(ValueError, match="box_readout: weights 0, model 2"):
+        pretrained_mod.load_pretrained(posehead.build_model("model_b", **BENCHMARK, box_readout=2), "model_b")
+    other = posehead.build_model("model_b", **BENCHMARK, box_readout=2, n_points=2)
+    with pytest.raises(ValueError, match="n_points: weights 4, model 2") as e:
+        load_initial_weights(other, str(weights_dir), "model_b", list("abcdefgh"))
+    assert "box_readout" not in str(e.value)
+    # weights trained with a readout do not shrink into a model without one
+    _export("model_b", weights_dir, box_readout=2)
+    with pytest.raises(ValueError, match="box_readout: weights 2, model 0"):
+        load_initial_weights(posehead.build_model("model_b", **BENCHMARK), str(weights_dir), "model_b")
+    # a last.pt of a run without the readout grows the same way
+    ckpt = tmp_path / "last.pt"
+    from posehead.checkpoint import CHECKPOINT_FORMAT
+
+    state = {"format": CHECKPOINT_FORMAT, "model": saved.state_dict(), "step": 3, "elapsed_s": 6.0, "init": None}
+    torch.save({**state, "dataset": {}}, ckpt)
+    grown2 = posehead.build_model("model_b", **BENCHMARK, box_readout=2)
+    record = load_initial_weights(grown2, str(ckpt), "model_b")
+    assert record["grown"] == {"initialised modules": ["heads.readout.norm", "heads.readout.proj"]}
+    assert record["steps"] == 3

@@ -19,10 +19,12 @@ from typing import Any, cast
 import torch
 from torch import nn
 
+from .box_readout import BoxReadout
 from .config import PoseHeadConfig
 
 __all__ = [
     "ARCHITECTURE_FREE",
+    "GROWABLE",
     "WEIGHTS_DIR",
     "WEIGHTS_FORMAT",
     "check_classes",
@@ -39,6 +41,21 @@ WEIGHTS_FORMAT = "posehead-weights-v1"
 
 #: Config fields that do not change the parameters: a pretrained model may set these.
 ARCHITECTURE_FREE = ("impl",)
+
+#: Config fields a warm start may turn on, with their "off" value: weights trained with the field
+#: off load into a model with it on, and the modules it adds output zeros until trained (their
+#: last projection is zero-initialised), so the model starts out computing what the weights did.
+GROWABLE = {"box_readout": 0}
+
+
+def grown_keys(model: nn.Module) -> set[str]:
+    """The ``state_dict`` keys of the modules a :data:`GROWABLE` field adds to ``model``."""
+    return {
+        f"{name}.{key}"
+        for name, module in model.named_modules()
+        if isinstance(module, BoxReadout)
+        for key in module.state_dict()
+    }
 
 
 def _paths(preset: str, weights_dir: str | None = None) -> tuple[str, str]:
@@ -101,9 +118,15 @@ def pretrained_provenance(preset: str, weights_dir: str | None = None) -> dict[s
     return record
 
 
-def load_pretrained(model: nn.Module, preset: str, weights_dir: str | None = None) -> dict[str, Any]:
+def load_pretrained(
+    model: nn.Module, preset: str, weights_dir: str | None = None, *, grow: bool = False
+) -> dict[str, Any]:
     """Load ``preset``'s reference weights into ``model`` (built at the config they were trained
     at); returns the provenance record.
+
+    ``grow=True`` (a warm start) also accepts a ``model`` that turns on :data:`GROWABLE` fields the
+    weights were trained without; the modules they add keep their initial (zero-output) weights
+    and the returned record names them under ``"grown"``.
 
     Raises:
         FileNotFoundError: no weights for ``preset``.
@@ -117,6 +140,8 @@ def load_pretrained(model: nn.Module, preset: str, weights_dir: str | None = Non
     defaults = {f.name: f.default for f in dataclasses.fields(PoseHeadConfig) if f.default is not dataclasses.MISSING}
     defaults = {k: list(v) if isinstance(v, tuple) else v for k, v in defaults.items()}
     diff = {k: (trained.get(k, defaults.get(k)), v) for k, v in given.items() if trained.get(k, defaults.get(k)) != v}
+    grown = {k: d for k, d in diff.items() if grow and k in GROWABLE and d[0] == GROWABLE[k]}
+    diff = {k: d for k, d in diff.items() if k not in grown}
     if diff:
         text = ", ".join(f"{k}: weights {a!r}, model {b!r}" for k, (a, b) in sorted(diff.items()))
         raise ValueError(
@@ -127,13 +152,20 @@ def load_pretrained(model: nn.Module, preset: str, weights_dir: str | None = Non
     reference = model.state_dict()
     state = {k: v.to(reference[k].dtype) if k in reference else v for k, v in state.items()}
     try:
-        model.load_state_dict(state)
+        missing, unexpected = model.load_state_dict(state, strict=False)
+        added = grown_keys(model) if grown else set()
+        if unexpected or set(missing) - added:
+            raise RuntimeError(
+                f"missing keys {sorted(set(missing) - added)[:3]}, unexpected keys {sorted(unexpected)[:3]}"
+            )
     except RuntimeError as e:
         first = str(e).splitlines()[0]
         raise ValueError(
             f"the {preset} reference weights do not fit this model's code: {first} "
             "(the model code changed since they were trained; retrain them)"
         ) from None
+    if grown:
+        record = {**record, "grown": {k: {"weights": a, "model": b} for k, (a, b) in grown.items()}}
     return record
 
 
