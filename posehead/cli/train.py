@@ -82,7 +82,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         metavar="PATH",
         help="warm start: begin from these weights (a reference-weights folder such as posehead/weights, "
-        "or a last.pt) with a fresh optimiser, schedule and step count; --resume continues a run instead",
+        "or a last.pt) with a fresh optimiser, schedule and step count; the model must have their "
+        "configuration, except that --set box_readout=K may add a readout (it starts at zero output); "
+        "--resume continues a run instead",
     )
     p.add_argument(
         "--overwrite",
