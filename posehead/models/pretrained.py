@@ -151,13 +151,10 @@ def load_pretrained(
     state = torch.load(weights_path(preset, weights_dir), map_location="cpu", weights_only=True)
     reference = model.state_dict()
     state = {k: v.to(reference[k].dtype) if k in reference else v for k, v in state.items()}
+    if grown:  # the added modules keep their own initial weights
+        state = {**{k: reference[k] for k in grown_keys(model) if k not in state}, **state}
     try:
-        missing, unexpected = model.load_state_dict(state, strict=False)
-        added = grown_keys(model) if grown else set()
-        if unexpected or set(missing) - added:
-            raise RuntimeError(
-                f"missing keys {sorted(set(missing) - added)[:3]}, unexpected keys {sorted(unexpected)[:3]}"
-            )
+        model.load_state_dict(state)
     except RuntimeError as e:
         first = str(e).splitlines()[0]
         raise ValueError(
