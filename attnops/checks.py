@@ -6,19 +6,20 @@ Each check reads tensor metadata only (never values, so no GPU→CPU sync) and r
 Each family validates its public call's arguments once, into one small frozen
 :class:`Inputs` object (xformers' ``Inputs.validate_inputs()``); ``select()`` reads the
 capabilities it needs from that object, and the implementation is called with its fields
-(``fn(**inputs)``) and trusts them.
+(``fn(**inputs.kwargs())``) and trusts them.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from collections.abc import Iterator, Sequence
-from typing import Any
+from typing import Any, TypeVar
 
 import torch
 
 __all__ = [
     "Inputs",
+    "inputs_dataclass",
     "check_channels",
     "check_floating",
     "check_heads",
@@ -30,54 +31,67 @@ __all__ = [
 ]
 
 
+_I = TypeVar("_I", bound="Inputs")
+
+
 class Inputs:
     """Base of a family's validated inputs: subclasses are frozen dataclasses whose fields are
     the functional core's arguments, in its order (the first tensor decides device and dtype).
 
     Read like a read-only mapping of argument name to value (``inputs["value"]``,
     ``inputs.values()``, ``fn(**inputs)``), so ``select()``, implementation checks and the
-    implementations take it where they took a dict of the same names.
+    implementations take it where they took a dict of the same names. Declare subclasses with
+    :func:`inputs_dataclass`.
     """
 
     __slots__ = ()
+    #: the field names in order, set by :func:`inputs_dataclass`
+    FIELDS: tuple[str, ...] = ()
 
     def keys(self) -> tuple[str, ...]:
-        return _field_names(type(self))
+        return _field_names(self)
 
     def values(self) -> tuple[Any, ...]:
-        return tuple(getattr(self, name) for name in _field_names(type(self)))
+        return tuple(getattr(self, name) for name in _field_names(self))
 
     def items(self) -> tuple[tuple[str, Any], ...]:
-        return tuple((name, getattr(self, name)) for name in _field_names(type(self)))
+        return tuple((name, getattr(self, name)) for name in _field_names(self))
+
+    def kwargs(self) -> dict[str, Any]:
+        """The fields as a plain dict, for ``fn(**inputs.kwargs())``: TorchDynamo (torch 2.11)
+        unpacks ``**inputs`` of a mapping that is not a dict as a sequence of pairs and fails."""
+        return {name: getattr(self, name) for name in _field_names(self)}
 
     def get(self, name: str, default: Any = None) -> Any:
-        return getattr(self, name) if name in _field_names(type(self)) else default
+        return getattr(self, name) if name in _field_names(self) else default
 
     def __getitem__(self, name: str) -> Any:
-        if name not in _field_names(type(self)):
+        if name not in _field_names(self):
             raise KeyError(name)
         return getattr(self, name)
 
     def __contains__(self, name: object) -> bool:
-        return name in _field_names(type(self))
+        return name in _field_names(self)
 
     def __iter__(self) -> Iterator[str]:
-        return iter(_field_names(type(self)))
+        return iter(_field_names(self))
 
     def __len__(self) -> int:
-        return len(_field_names(type(self)))
+        return len(_field_names(self))
 
 
-_FIELD_NAMES: dict[type, tuple[str, ...]] = {}
+def inputs_dataclass(cls: type[_I]) -> type[_I]:
+    """Make an :class:`Inputs` subclass a frozen dataclass and store its field names, in order,
+    on the class (``FIELDS``): a constant that ``torch.compile`` reads without a guard on a
+    cache, and that ``fn(**inputs.kwargs())`` reads without building a tuple per call."""
+    cls = dataclasses.dataclass(frozen=True, eq=False)(cls)
+    cls.FIELDS = tuple(f.name for f in dataclasses.fields(cls))  # type: ignore[attr-defined]
+    return cls
 
 
-def _field_names(cls: type) -> tuple[str, ...]:
-    """An Inputs subclass's field names, in order: read from the dataclass once per class
-    (``dataclasses.fields`` builds a tuple per call; ``fn(**inputs)`` asks once per field)."""
-    names = _FIELD_NAMES.get(cls)
-    if names is None:
-        names = _FIELD_NAMES[cls] = tuple(f.name for f in dataclasses.fields(cls))
-    return names
+def _field_names(inputs: Inputs) -> tuple[str, ...]:
+    # a subclass made a dataclass without inputs_dataclass has no FIELDS of its own: read them
+    return type(inputs).FIELDS or tuple(f.name for f in dataclasses.fields(inputs))  # type: ignore[arg-type]
 
 
 def is_tracing() -> bool:

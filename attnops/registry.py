@@ -19,7 +19,7 @@ decorator (timm's ``@register_model``)::
     def ms_deform_attn_torch(value, spatial_shapes, level_start_index, sampling_locations,
                              attention_weights): ...
 
-It is called with the family's validated inputs as keyword arguments (``fn(**inputs)``).
+It is called with the family's validated inputs as keyword arguments (``fn(**inputs.kwargs())``).
 
 Third-party packages add operators or implementations through the entry-point group
 ``attnops.operators``: each entry point is a ``register(registry)`` callable; it declares its
@@ -85,7 +85,7 @@ class Implementation:
         operator: the family name this implements.
         name: short name used for ``impl=...`` (``"reference"``, ``"sdpa"``, ``"triton"``).
         fn: the functional core; called with the family's validated inputs as keyword
-            arguments, ``fn(**inputs)`` (it trusts them: no second validation).
+            arguments, ``fn(**inputs.kwargs())`` (it trusts them: no second validation).
         devices: device types it can run on (``"cpu"``, ``"cuda"``).
         dtypes: floating dtypes of the main input it accepts.
         priority: ``{device_type: priority}`` for ``impl="auto"``: the highest wins; a device
@@ -223,7 +223,13 @@ class Registry:
 
     # ----------------------------------------------------------------- plugins
     def load_plugins(self) -> None:
-        """Load the entry-point plugins once. Failures are recorded and warned, never raised."""
+        """Load the entry-point plugins once. Failures are recorded and warned, never raised.
+
+        Not while ``torch.compile`` traces (TorchDynamo can trace neither the lock nor the
+        imports): a process whose first call is compiled sees the built-in implementations
+        there, and the first eager call loads the plugins."""
+        if self._plugins_loaded or torch.compiler.is_compiling():
+            return
         with self._lock:
             if self._plugins_loaded:
                 return

@@ -94,6 +94,36 @@ def _module_inputs(seed: int, shapes_as: str):
     return query, reference_points, flatten, spatial, starts
 
 
+FRESH_PROCESS = """
+import torch, attnops
+graphs = []
+def backend(gm, example_inputs):
+    graphs.append(gm)
+    return gm.forward
+f = torch.compile(attnops.shifted_window_attention, fullgraph=True, backend=backend)
+calls = []
+for seed in (0, 1):  # compiled calls only: the first eager call loads the plugins, a recompile
+    g = torch.Generator().manual_seed(seed)
+    q, k, v = (torch.randn(1, 2, 5, 6, 4, generator=g) for _ in range(3))
+    calls.append((f(q, k, v, 3, 1, None, impl="sdpa"), q, k, v))
+print(len(graphs))
+for out, q, k, v in calls:
+    torch.testing.assert_close(out, attnops.shifted_window_attention(q, k, v, 3, 1, None, impl="reference"))
+"""
+
+
+def test_compiles_in_a_fresh_process_before_any_eager_call():
+    """The first call of a process compiled (no eager call before it to fill a cache): one graph,
+    reused. A lazily filled cache of the Inputs field names once made this fail, and only when
+    no earlier test in the process had filled it."""
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", FRESH_PROCESS], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.split() == ["1"]
+
+
 @pytest.mark.parametrize("shapes_as", ["list", "tensor"])
 @pytest.mark.parametrize("impl", [p.values[0] for p in implementations("deformable")])
 def test_msdeformattn_compiles_fullgraph(impl, shapes_as):

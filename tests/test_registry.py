@@ -213,12 +213,13 @@ def test_attnops_list_command_on_this_machine():
 
 
 def test_inputs_read_as_a_mapping_of_their_own_fields_per_class():
-    # the field names are cached per class: two subclasses must not see each other's
+    # the field names are stored per class: two subclasses must not see each other's; a plain
+    # dataclass subclass (no inputs_dataclass) reads its fields too
     import dataclasses
 
-    from attnops.checks import Inputs
+    from attnops.checks import Inputs, inputs_dataclass
 
-    @dataclasses.dataclass(frozen=True)
+    @inputs_dataclass
     class Two(Inputs):
         x: torch.Tensor
         y: int
@@ -240,3 +241,4 @@ def test_inputs_read_as_a_mapping_of_their_own_fields_per_class():
         with pytest.raises(KeyError):
             three["x"]
         assert (lambda **kw: kw)(**three) == {"a": x, "b": "s", "c": 1.5}
+        assert three.kwargs() == {"a": x, "b": "s", "c": 1.5} and two.kwargs() == {"x": x, "y": 5}

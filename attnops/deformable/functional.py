@@ -68,7 +68,7 @@ def ms_deform_attn(
     """
     inputs = MSDeformInputs.validate(value, spatial_shapes, level_start_index, sampling_locations, attention_weights)
     # Inputs reads as a mapping (keys, values, [name]) without subclassing Mapping
-    return select(OPERATOR, impl, cast(Mapping[str, Any], inputs)).fn(**inputs)
+    return select(OPERATOR, impl, cast(Mapping[str, Any], inputs)).fn(**inputs.kwargs())
 
 
 register_operator(

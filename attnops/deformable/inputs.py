@@ -32,13 +32,12 @@ implementations, the custom op and the launchers trust it.
 
 from __future__ import annotations
 
-import dataclasses
 import operator
 from collections.abc import Sequence
 
 import torch
 
-from ..checks import Inputs, check_floating, check_ndim, check_same_device, check_shape, is_tracing
+from ..checks import Inputs, check_floating, check_ndim, check_same_device, check_shape, inputs_dataclass, is_tracing
 
 __all__ = [
     "MSDeformInputs",
@@ -332,7 +331,7 @@ def check_ms_deform_inputs(
     return shapes
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
+@inputs_dataclass
 class MSDeformInputs(Inputs):
     """Validated, normalised inputs of one deformable-attention call (shapes in the module doc).
 

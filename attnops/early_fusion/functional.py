@@ -45,7 +45,7 @@ def early_fusion_attention(
     """
     inputs = EarlyFusionInputs.validate(q_obj, k_patch, v_patch, k_obj, v_obj, patch_padding_mask)
     # Inputs reads as a mapping (keys, values, [name]) without subclassing Mapping
-    return select(OPERATOR, impl, cast(Mapping[str, Any], inputs)).fn(**inputs)
+    return select(OPERATOR, impl, cast(Mapping[str, Any], inputs)).fn(**inputs.kwargs())
 
 
 register_operator(

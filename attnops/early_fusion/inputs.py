@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import torch
 
-from ..checks import Inputs, check_floating, check_ndim, check_same_device, check_shape
+from ..checks import Inputs, check_floating, check_ndim, check_same_device, check_shape, inputs_dataclass
 
 __all__ = ["EarlyFusionInputs"]
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
+@inputs_dataclass
 class EarlyFusionInputs(Inputs):
     """Validated inputs of one early-fusion call: q_obj, k_obj, v_obj (B, heads, No, d),
     k_patch, v_patch (B, heads, Np, d), one dtype and device; patch_padding_mask (B, Np)

@@ -43,7 +43,7 @@ def global_attention(
     """
     inputs = GlobalInputs.validate(q, k, v, key_padding_mask)
     # Inputs reads as a mapping (keys, values, [name]) without subclassing Mapping
-    return select(OPERATOR, impl, cast(Mapping[str, Any], inputs)).fn(**inputs)
+    return select(OPERATOR, impl, cast(Mapping[str, Any], inputs)).fn(**inputs.kwargs())
 
 
 register_operator(

@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import torch
 
-from ..checks import Inputs, check_floating, check_ndim, check_same_device, check_shape
+from ..checks import Inputs, check_floating, check_ndim, check_same_device, check_shape, inputs_dataclass
 
 __all__ = ["GlobalInputs"]
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
+@inputs_dataclass
 class GlobalInputs(Inputs):
     """Validated inputs of one global-attention call: q (B, heads, Nq, d), k and v
     (B, heads, Nk, d) of q's dtype and device, key_padding_mask (B, Nk) bool or None."""

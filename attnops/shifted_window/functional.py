@@ -45,7 +45,7 @@ def shifted_window_attention(
     """
     inputs = ShiftedWindowInputs.validate(q, k, v, window_size, shift_size, rel_pos_bias)
     # Inputs reads as a mapping (keys, values, [name]) without subclassing Mapping
-    return select(OPERATOR, impl, cast(Mapping[str, Any], inputs)).fn(**inputs)
+    return select(OPERATOR, impl, cast(Mapping[str, Any], inputs)).fn(**inputs.kwargs())
 
 
 register_operator(

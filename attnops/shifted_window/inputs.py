@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import torch
 
-from ..checks import Inputs, check_floating, check_ndim, check_positive_int, check_same_device, check_shape
+from ..checks import (
+    Inputs,
+    check_floating,
+    check_ndim,
+    check_positive_int,
+    check_same_device,
+    check_shape,
+    inputs_dataclass,
+)
 
 __all__ = ["ShiftedWindowInputs", "check_window_args"]
 
@@ -22,7 +28,7 @@ def check_window_args(window_size: object, shift_size: object) -> None:
         )
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
+@inputs_dataclass
 class ShiftedWindowInputs(Inputs):
     """Validated inputs of one shifted-window call: q, k, v (B, heads, H, W, d) of one dtype
     and device, the window and shift sizes, and rel_pos_bias (heads, (2w-1)**2) cast to q's

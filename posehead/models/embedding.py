@@ -17,6 +17,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from attnops.deformable.inputs import shapes_on_device, to_device_without_sync
+
 __all__ = [
     "EncoderMemory",
     "PatchEmbedding",
@@ -72,13 +74,6 @@ def sine_position_encoding(
     return pos.to(dtype)  # [H, W, d]
 
 
-def _to_device(t: Tensor, device: torch.device) -> Tensor:
-    """A small host tensor on ``device`` without waiting for the device's queue (pinned copy)."""
-    if device.type == "cuda":
-        return t.pin_memory().to(device, non_blocking=True)
-    return t.to(device)
-
-
 def flatten_levels(levels: Sequence[Tensor], pad_masks: Sequence[Tensor | None], level_embed: Tensor) -> EncoderMemory:
     """Flatten ``L`` maps ``(B, H_l, W_l, d)`` into an :class:`EncoderMemory` with positions.
 
@@ -93,8 +88,9 @@ def flatten_levels(levels: Sequence[Tensor], pad_masks: Sequence[Tensor | None],
         pos.append((sine_position_encoding(H, W, d, device, dtype) + level_embed[lvl].to(dtype)).flatten(0, 1))
         masks.append(m.flatten() if m is not None else torch.zeros(H * W, dtype=torch.bool, device=device))
     hw = tuple((int(x.shape[1]), int(x.shape[2])) for x in levels)
-    shapes = _to_device(torch.tensor(hw, dtype=torch.long), device)
-    starts = _to_device(torch.tensor([sum(h * w for h, w in hw[:i]) for i in range(len(hw))], dtype=torch.long), device)
+    # cached per (shapes, device), no sync; graph constants under torch.compile
+    shapes = shapes_on_device(hw, device)
+    starts = to_device_without_sync(torch.tensor([sum(h * w for h, w in hw[:i]) for i in range(len(hw))]), device)
     any_pad = any(m is not None for m in pad_masks)
     mask = torch.cat(masks)[None].expand(B, -1) if any_pad else None
     return EncoderMemory(torch.cat(tokens, 1), torch.cat(pos, 0)[None], shapes, starts, mask, hw)
