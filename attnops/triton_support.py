@@ -14,11 +14,13 @@ import os
 from collections.abc import Callable, Iterable
 
 import torch
+from torch.utils._python_dispatch import _get_current_dispatch_mode
 
 __all__ = [
     "CPU_KERNELS",
     "INTERPRET",
     "check_cpu_kernel",
+    "eager_route",
     "interpreted",
     "interpreter_dtype_reasons",
     "triton_unavailable_reason",
@@ -57,6 +59,17 @@ def check_cpu_kernel(cpu_kernel: str, kernels_interpreted: Callable[[], bool]) -
             "cpu_kernel='triton' needs the Triton interpreter: TRITON_INTERPRET=1 in the "
             "environment before the kernels are first used"
         )
+
+
+def eager_route(t: torch.Tensor, cpu_kernel: str) -> bool:
+    """Whether a call may launch a family's Triton kernels through its ``autograd.Function``
+    instead of its ``torch.library`` op: Triton kernels run it (CUDA, or CPU tensors with
+    ``cpu_kernel="triton"``) and nothing that must see the op (``torch.compile``, tracing, a
+    dispatch mode such as ``FlopCounterMode`` or fake tensors) is active. At small shapes the
+    op's dispatch and generated autograd node are most of a call's host time."""
+    if t.device.type == "cpu" and cpu_kernel != "triton":
+        return False
+    return not (torch.compiler.is_compiling() or torch.jit.is_tracing() or _get_current_dispatch_mode() is not None)
 
 
 def interpreter_dtype_reasons(tensors: Iterable[tuple[str, object]]) -> list[str]:

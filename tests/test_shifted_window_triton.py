@@ -248,6 +248,40 @@ def test_op_autograd_matches_reference(cpu_kernel, bias):
         torch.testing.assert_close(got, want, atol=1e-11, rtol=1e-9)
 
 
+@needs_interpreter
+@pytest.mark.parametrize("bias", [True, False], ids=["bias", "no_bias"])
+def test_eager_route_skips_the_op_and_matches_it_bitwise(monkeypatch, bias):
+    """Outside compile and dispatch modes the registry function launches the kernels through its
+    own autograd.Function (no custom-op dispatch on the host path); under FlopCounterMode it takes
+    the op. Both give the same bits, forward and every gradient."""
+    B, heads, H, W, d, w, s = CASES["w7_s3_pad"]
+    q, k, v, table = make_inputs(B, heads, H, W, d, w, bias=bias)
+    grad_out = torch.randn_like(q)
+    eager_calls = []
+    real_apply = triton_impl._EagerTritonShiftedWindow.apply
+    monkeypatch.setattr(
+        triton_impl._EagerTritonShiftedWindow, "apply", lambda *a: eager_calls.append(1) or real_apply(*a)
+    )
+    results = {}
+    for route in ("eager", "op"):
+        leaves = [t.clone().requires_grad_() for t in (q, k, v)] + ([table.clone().requires_grad_()] if bias else [])
+        tb = leaves[3] if bias else None
+        if route == "eager":
+            out = triton_impl.shifted_window_attention_triton(*leaves[:3], w, s, tb, cpu_kernel="triton")
+        else:
+            out = torch.ops.attnops.shifted_window_attention(*leaves[:3], w, s, tb, "triton", True)
+        results[route] = (out, *torch.autograd.grad(out, leaves, grad_out))
+    assert eager_calls == [1]
+    assert len(results["eager"]) == (5 if bias else 4)
+    for got, want in zip(results["eager"], results["op"]):
+        assert torch.equal(got, want)
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False):
+        triton_impl.shifted_window_attention_triton(q, k, v, w, s, table, cpu_kernel="triton")
+    assert eager_calls == [1]  # the op, which the counter sees
+
+
 def test_gradcheck_fp64(cpu_kernel):
     """torch.autograd.gradcheck of the op in float64, a shifted, padded map with bias."""
     q, k, v, table = make_inputs(1, 2, 3, 4, 2, 2, seed=7)

@@ -30,10 +30,9 @@ import functools
 
 import torch
 from torch import Tensor
-from torch.utils._python_dispatch import _get_current_dispatch_mode
 
 from ..registry import implementation
-from ..triton_support import INTERPRET, interpreted, interpreter_dtype_reasons, triton_unavailable_reason
+from ..triton_support import INTERPRET, eager_route, interpreted, interpreter_dtype_reasons, triton_unavailable_reason
 from .inputs import SpatialShapes, shapes_on_device
 from .op import _check_cpu_kernel, _kernels
 
@@ -87,14 +86,6 @@ class _EagerTritonMSDeformAttn(torch.autograd.Function):
         return grad_value, None, grad_loc, grad_attn
 
 
-def _eager(value: Tensor, cpu_kernel: str) -> bool:
-    """Whether a call may skip the op: Triton kernels run it (CUDA, or CPU under the
-    interpreter), and nothing that needs to see the op is tracing or intercepting."""
-    if value.device.type == "cpu" and cpu_kernel != "triton":
-        return False
-    return not (torch.compiler.is_compiling() or torch.jit.is_tracing() or _get_current_dispatch_mode() is not None)
-
-
 # ----------------------------------------------------------------------------- registry
 def _interpreter_dtypes(inputs) -> list[str]:
     """CPU tensors run under the Triton interpreter, which computes float32/float64 only."""
@@ -134,7 +125,7 @@ def ms_deform_attn_triton(
     (``"torch"``); CUDA tensors always run the Triton kernels.
     """
     shapes = shapes_on_device(spatial_shapes, value.device)
-    if _eager(value, cpu_kernel):
+    if eager_route(value, cpu_kernel):
         if value.device.type == "cpu":
             _check_cpu_kernel(cpu_kernel)  # the interpreter must be on
         return _EagerTritonMSDeformAttn.apply(value, shapes, sampling_locations, attention_weights)

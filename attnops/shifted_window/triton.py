@@ -27,6 +27,13 @@ Kernels:
   which needs ``TRITON_INTERPRET=1`` before triton is first imported (slow; for tests);
 * ``Meta``/fake: output shapes and strides only.
 
+Two routes to the same kernels, as the deformable family's (:mod:`attnops.deformable.triton`):
+eager calls (no ``torch.compile``, tracing or dispatch mode active) go through
+:class:`_EagerTritonShiftedWindow`, an ``autograd.Function`` around the launchers, because the
+op's dispatch and its generated autograd node cost more host time than a small window
+kernel runs; everything else goes through the op. Both launch the same kernels with the same
+arguments and agree bit for bit (tested).
+
 Validation: a direct call checks its inputs (:class:`~.inputs.ShiftedWindowInputs`,
 ``ValueError`` naming the argument); the registry function passes ``validated=True``.
 
@@ -53,6 +60,7 @@ from ..tolerances import SDPA_TOLERANCES
 from ..triton_support import (
     INTERPRET,
     check_cpu_kernel,
+    eager_route,
     interpreted,
     interpreter_dtype_reasons,
     triton_unavailable_reason,
@@ -247,6 +255,27 @@ def _backward(ctx, grad_out):
 _swin_op.register_autograd(_backward, setup_context=_setup_context)
 
 
+# ----------------------------------------------------------------------------- eager route
+class _EagerTritonShiftedWindow(torch.autograd.Function):
+    """The launchers without the op around them (module docstring): forward saves q, k, v and
+    the bias, backward runs the backward kernel once; no double backward."""
+
+    @staticmethod
+    def forward(ctx, q, k, v, window_size, shift_size, rel_pos_bias):
+        ctx.save_for_backward(q, k, v, rel_pos_bias)
+        ctx.window_size, ctx.shift_size = window_size, shift_size
+        return _kernels().shifted_window_attention_forward_triton(q, k, v, window_size, shift_size, rel_pos_bias)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out):
+        q, k, v, rel_pos_bias = ctx.saved_tensors
+        dq, dk, dv, dbias = _kernels().shifted_window_attention_backward_triton(
+            grad_out, q, k, v, ctx.window_size, ctx.shift_size, rel_pos_bias
+        )
+        return dq, dk, dv, None, None, dbias
+
+
 # ----------------------------------------------------------------------------- FLOPs
 def _register_flop_formulas() -> None:
     from torch.utils.flop_counter import register_flop_formula
@@ -307,10 +336,15 @@ def shifted_window_attention_triton(
     rel_pos_bias: Tensor | None = None,
     cpu_kernel: str = "triton",
 ) -> Tensor:
-    """Shifted-window attention through the ``attnops::shifted_window_attention`` op.
+    """Shifted-window attention through the Triton kernels: the eager route or the
+    ``attnops::shifted_window_attention`` op (module docstring).
 
     Same contract as the reference, on inputs validated by the caller; ``cpu_kernel`` picks
     what runs CPU tensors: the Triton kernels under the interpreter (``"triton"``, what
     ``impl="triton"`` means) or the op's plain PyTorch kernels (``"torch"``).
     """
+    if eager_route(q, cpu_kernel):
+        if q.device.type == "cpu":
+            _check_cpu_kernel(cpu_kernel)  # the interpreter must be on
+        return _EagerTritonShiftedWindow.apply(q, k, v, window_size, shift_size, rel_pos_bias)
     return torch.ops.attnops.shifted_window_attention(q, k, v, window_size, shift_size, rel_pos_bias, cpu_kernel, True)
