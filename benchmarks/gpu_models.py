@@ -56,7 +56,7 @@ def _camera(B: int, H: int, W: int, device: str) -> torch.Tensor:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--batch", type=positive_int, default=8, help="the second batch size (default 8)")
+    p.add_argument("--batch", type=positive_int, default=8, help="the second batch size (default 8; 1: batch 1 only)")
     p.add_argument(
         "--seconds", type=positive_float, default=1.0, help="timed seconds per figure (default 1; a dry run 0.2)"
     )
@@ -82,6 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     name = torch.cuda.get_device_name() if device == "cuda" else platform.processor() or platform.machine()
     print(f"# posehead fps · {name} · torch {torch.__version__} · {dtype}", flush=True)
     rows = []
+    batches = (1,) if a.batch == 1 else (1, a.batch)
     t0 = time.perf_counter()
     configs = {c.strip() for c in a.configs.split(",")} | {"tiny"}
     presets = {q.strip() for q in a.presets.split(",")}
@@ -100,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
         H, W = model.config.image_size
         for mode in modes:
             runner = model if mode == "eager" else torch.compile(model, mode="reduce-overhead")
-            for B in (1, a.batch):
+            for B in batches:
                 x = torch.rand(B, 3, H, W, device=device)
                 K = _camera(B, H, W, device)
                 row = dict(config=cfg_name, preset=preset, mode=mode, batch=B, dtype=dtype, size=[H, W])
@@ -123,13 +124,14 @@ def main(argv: list[str] | None = None) -> int:
     if a.json:
         with open(a.json, "w") as f:
             json.dump(dict(device=name, torch=torch.__version__, rows=rows), f, indent=1)
-    print(f"\n| config | preset | mode | fps b1 | fps b{a.batch} |\n|---|---|---|---:|---:|")
+    print("\n| config | preset | mode | " + " | ".join(f"fps b{b}" for b in batches) + " |")
+    print("|---|---|---|" + "---:|" * len(batches))
     seen: dict[tuple, dict] = {}
     for r in rows:
         seen.setdefault((r["config"], r["preset"], r["mode"]), {})[r["batch"]] = r
     for (cfg_name, preset, mode), by_b in seen.items():
-        cells = [f"{by_b[b]['fps']:.1f}" if "fps" in by_b.get(b, {}) else "failed" for b in (1, a.batch)]
-        print(f"| {cfg_name} | {preset} | {mode} | {cells[0]} | {cells[1]} |")
+        cells = [f"{by_b[b]['fps']:.1f}" if "fps" in by_b.get(b, {}) else "failed" for b in batches]
+        print(f"| {cfg_name} | {preset} | {mode} | " + " | ".join(cells) + " |")
     return 0 if all("fps" in r for r in rows) else 1
 
 

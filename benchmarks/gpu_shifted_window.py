@@ -65,9 +65,11 @@ DEVICE = "cpu" if DRY_RUN else "cuda"
 F64 = torch.float64
 DTYPES = {"bf16": torch.bfloat16, "fp32": torch.float32} if not DRY_RUN else {"fp32": torch.float32}
 REL_TOL = {"fp32": 1e-5, "bf16": 1e-2}
-IMPLS = ("reference", "sdpa", "triton")
+#: "triton-op" is the same kernels through the torch.library op (the route torch.compile takes,
+#: and every eager call's route before the eager autograd.Function): host cost side by side
+IMPLS = ("reference", "sdpa", "triton", "triton-op")
 T0 = time.time()
-RESULTS: dict = {"correctness": [], "timings": [], "sweep": [], "model_fps": [], "errors": []}
+RESULTS: dict = {"correctness": [], "timings": [], "sweep": [], "model_fps": [], "profiles": {}, "errors": []}
 
 
 def log(msg: str) -> None:
@@ -128,6 +130,8 @@ def make_inputs(B, heads, H, W, d, w, dtype, seed=0):
 
 
 def call(impl, q, k, v, w, s, table):
+    if impl == "triton-op":
+        return torch.ops.attnops.shifted_window_attention(q, k, v, w, s, table, "torch", True)
     return attnops.shifted_window_attention(q, k, v, w, s, table, impl=impl)
 
 
@@ -297,6 +301,165 @@ def model_fps():
     log(f"model_a pred_logits sdpa vs triton: max |diff| / max |logit| {diff:.1e}")
 
 
+# ----------------------------------------------------------------------------- 5. profiles
+def _profile(fn, calls: int, top: int = 8) -> dict:
+    """Self CPU and CUDA time per call of the ``top`` costliest events of ``fn`` (torch.profiler)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    for _ in range(3):
+        fn()
+    if not DRY_RUN:
+        torch.cuda.synchronize()
+    activities = [ProfilerActivity.CPU] + ([] if DRY_RUN else [ProfilerActivity.CUDA])
+    with profile(activities=activities) as prof:
+        for _ in range(calls):
+            fn()
+        if not DRY_RUN:
+            torch.cuda.synchronize()
+    events = prof.key_averages()
+    cpu = sorted(events, key=lambda e: -e.self_cpu_time_total)[:top]
+    cuda_attr = "self_device_time_total" if hasattr(events[0], "self_device_time_total") else "self_cuda_time_total"
+    dev = sorted(events, key=lambda e: -getattr(e, cuda_attr))[:top]
+    total_dev = sum(getattr(e, cuda_attr) for e in events) / calls
+    return {
+        "self_cpu_us": [(e.key, e.self_cpu_time_total / calls) for e in cpu],
+        "self_cuda_us": [(e.key, getattr(e, cuda_attr) / calls) for e in dev if getattr(e, cuda_attr) > 0],
+        "total_cuda_us": total_dev,
+    }
+
+
+def _log_profile(name: str, prof: dict) -> None:
+    RESULTS["profiles"][name] = prof
+    log(f"profile {name}: kernels {prof['total_cuda_us']:.1f} us per call; self CPU us per call:")
+    for key, us in prof["self_cpu_us"]:
+        log(f"    {us:9.1f}  {key[:90]}")
+    log("  self CUDA us per call:")
+    for key, us in prof["self_cuda_us"]:
+        log(f"    {us:9.1f}  {key[:90]}")
+
+
+def _host_us(fn, calls: int = 300) -> float:
+    """Host microseconds per back-to-back call of ``fn`` (no sync inside the loop: while the GPU
+    keeps up, this is the Python and launch cost alone)."""
+    for _ in range(5):
+        fn()
+    if not DRY_RUN:
+        torch.cuda.synchronize()
+    start = time.perf_counter()
+    for _ in range(calls):
+        fn()
+    host = (time.perf_counter() - start) / calls * 1e6
+    if not DRY_RUN:
+        torch.cuda.synchronize()
+    return host
+
+
+def host_breakdown():
+    """Host time of each layer of a small call (model_a's stage-0 shape, bf16), so the closing
+    note can say where an eager forward+backward's host time goes."""
+    from attnops.shifted_window import triton_backward as tb
+    from attnops.shifted_window import triton_common as tc
+    from attnops.shifted_window import triton_forward as tf
+
+    label, spec = list(MODEL_A.items())[1] if not DRY_RUN else list(MODEL_A.items())[0]
+    B, heads, H, W, d, w, s = spec
+    dtype = torch.bfloat16 if not DRY_RUN else torch.float32
+    q, k, v, table = make_inputs(B, heads, H, W, d, w, dtype)
+    grad_out = torch.randn_like(q)
+    leaves = [t.clone().requires_grad_() for t in (q, k, v, table)]
+    out = kernels.shifted_window_attention_forward_triton(q, k, v, w, s, table)
+    cfg_f = tc.forward_config(B * -(-H // w) * -(-W // w), heads, w, q.dtype)
+    sizes_f, meta_f, groups_f = tc._common_args(q, w, s, (q, k, v, out), cfg_f)
+    args_f = (q, k, v, table, out, *q.stride(), *k.stride(), *v.stride(), *out.stride(), *sizes_f)
+    dq, dk, dv = (tc.token_major_empty(B, heads, H, W, d, q.dtype, q.device) for _ in range(3))
+    cfg_b = tc.backward_config(B * -(-H // w) * -(-W // w), heads, w, q.dtype)
+    sizes_b, meta_b, groups_b = tc._common_args(q, w, s, (q, k, v, grad_out, dq), cfg_b)
+    N = w * w
+    partial = torch.empty(groups_b, heads, N * N, dtype=torch.float32, device=q.device)
+    args_b = (q, k, v, table, grad_out, dq, dk, dv, partial)
+    args_b += (*q.stride(), *k.stride(), *v.stride(), *grad_out.stride(), *dq.stride(), *sizes_b)
+
+    def public_fwd():
+        with torch.no_grad():
+            return call("triton", q, k, v, w, s, table)
+
+    def fwd_bwd():
+        o = call("triton", *leaves[:3], w, s, leaves[3])
+        return torch.autograd.grad(o, leaves, grad_out)
+
+    x = torch.randn(4, device=DEVICE, requires_grad=True)
+    rows = {
+        "public forward, no_grad (validate, select, eager route)": public_fwd,
+        "public forward + autograd.grad": fwd_bwd,
+        "forward launcher": lambda: kernels.shifted_window_attention_forward_triton(q, k, v, w, s, table),
+        "forward kernel[grid](...) alone": lambda: tf._swin_attn_fwd_kernel[(groups_f * heads,)](
+            *args_f, HAS_BIAS=True, **meta_f
+        ),
+        "backward launcher": lambda: kernels.shifted_window_attention_backward_triton(grad_out, q, k, v, w, s, table),
+        "backward kernel[grid](...) alone": lambda: tb._swin_attn_bwd_kernel[(groups_b * heads,)](
+            *args_b, HAS_BIAS=True, **meta_b
+        ),
+        "bias gradient from the partial sums": lambda: tb.bias_grad_from_pairs(partial.sum(0), w),
+        "three token-major empties": lambda: [
+            tc.token_major_empty(B, heads, H, W, d, q.dtype, q.device) for _ in "qkv"
+        ],
+        "autograd.grad of x * 2 (autograd's floor)": lambda: torch.autograd.grad(x * 2, x, x),
+    }
+    # a candidate: Triton's compiled kernel launched directly (no argument binding, no
+    # specialisation key, no cache lookup per call), checked against the launcher first
+    try:
+        fn_f = tf._swin_attn_fwd_kernel
+        compiled = fn_f[(groups_f * heads,)](*args_f, HAS_BIAS=True, **meta_f)
+        constexprs = dict(meta_f, HAS_BIAS=True)
+        full = list(args_f) + [constexprs[name] for name in fn_f.arg_names[len(args_f) :]]
+        runner = compiled[(groups_f * heads, 1, 1)]
+        want = out.clone()
+        out.fill_(float("nan"))
+        runner(*full)
+        same = bool(torch.equal(out, want))
+        log(f"host {label} CompiledKernel runner writes the launcher's output bit for bit: {same}")
+        if same:
+            rows["forward CompiledKernel runner (candidate)"] = lambda: runner(*full)
+    except Exception as exc:  # a Triton version without this path: the other rows stand
+        log(f"host {label} CompiledKernel runner unavailable: {type(exc).__name__}: {exc}")
+    RESULTS["host_breakdown"] = {"shape": label, "dtype": str(dtype)}
+    for name, fn in rows.items():
+        us = _host_us(fn, 20 if DRY_RUN else 300)
+        RESULTS["host_breakdown"][name] = us
+        log(f"host {label} {name}: {us:.1f} us per call")
+
+
+def profiles():
+    """Where a small call's host time goes (the op route against the eager route), and what a
+    model_a forward spends its kernel time on."""
+    label, spec = list(MODEL_A.items())[1] if not DRY_RUN else list(MODEL_A.items())[0]
+    B, heads, H, W, d, w, s = spec
+    q, k, v, table = make_inputs(B, heads, H, W, d, w, torch.bfloat16 if not DRY_RUN else torch.float32)
+    grad_out = torch.randn_like(q)
+    leaves = [t.clone().requires_grad_() for t in (q, k, v, table)]
+    for impl in ("triton", "triton-op", "sdpa"):
+
+        def fwd_bwd(impl=impl):
+            out = call(impl, *leaves[:3], w, s, leaves[3])
+            return torch.autograd.grad(out, leaves, grad_out)
+
+        _log_profile(f"{label} fwd+bwd {impl}", _profile(fwd_bwd, 20))
+    batch, size = (1, (32, 32)) if DRY_RUN else (8, tuple(BENCHMARK["image_size"]))
+    torch.manual_seed(0)
+    model = build_model("model_a", **BENCHMARK).eval().to(DEVICE)
+    images = torch.rand(batch, 3, *size, device=DEVICE)
+    K = torch.tensor([[500.0, 0, size[1] / 2], [0, 500.0, size[0] / 2], [0, 0, 1]], device=DEVICE).expand(batch, 3, 3)
+    for m in model.modules():
+        if isinstance(m, ShiftedWindowAttention):
+            m.impl = "triton"
+
+    def forward():
+        with torch.no_grad(), torch.autocast(DEVICE, dtype=torch.bfloat16, enabled=not DRY_RUN):
+            return model(images, K)
+
+    _log_profile(f"model_a forward b{batch} bf16 triton", _profile(forward, 5, top=12))
+
+
 # ----------------------------------------------------------------------------- report
 def device_name() -> str:
     return "CPU (dry run)" if DRY_RUN else torch.cuda.get_device_name()
@@ -410,6 +573,8 @@ def main(argv=None) -> int:
                 break
             guarded(f"sweep {label} {dtype_name}", sweep, label, spec, dtype_name, args.budget_s)
     guarded("model fps", model_fps)
+    guarded("host breakdown", host_breakdown)
+    guarded("profiles", profiles)
     report = tables()
     if args.json:
         with open(args.json, "w") as f:
