@@ -25,6 +25,7 @@ from posehead.cli.args import non_negative_int, positive_float, positive_int
 __all__ = [
     "COCO_LEVELS",
     "YCBV_LEVELS",
+    "autograd_breakdown",
     "deformable_calls",
     "encoder_inputs",
     "interleaved_medians",
@@ -134,3 +135,64 @@ def interleaved_medians(
                 if repeat == 1 or i > 0:
                     times[name].append(time.perf_counter() - t0)
     return {name: statistics.median(ts) for name, ts in times.items()}
+
+
+def _host_us(fn: Callable[[], object], calls: int, device: str) -> float:
+    """Microseconds per back-to-back call, one synchronisation after the loop."""
+    for _ in range(3):
+        fn()
+    synchronize(device)
+    start = time.perf_counter()
+    for _ in range(calls):
+        fn()
+    synchronize(device)
+    return (time.perf_counter() - start) / calls * 1e6
+
+
+def autograd_breakdown(
+    forward: Callable[[], torch.Tensor],
+    leaves: Sequence[torch.Tensor],
+    grad_out: torch.Tensor,
+    device: str,
+    calls: int = 300,
+    top: int = 14,
+) -> dict:
+    """Where one small call's forward + ``autograd.grad`` host time goes.
+
+    ``forward()`` builds the output from ``leaves`` (which require grad). Rows (µs per call,
+    back-to-back): the forward with the graph recorded; ``autograd.grad`` alone on a kept graph;
+    both together; both with autograd's device threads off
+    (``torch.autograd.set_multithreading_enabled(False)``: the backward runs in the calling
+    thread); and ``autograd.grad`` of ``x * 2`` as autograd's floor. ``python_profile``: the
+    ``top`` functions by own time (cProfile, device threads off so it sees the backward),
+    per call.
+    """
+    import cProfile
+    import pstats
+
+    def fwd_bwd():
+        return torch.autograd.grad(forward(), leaves, grad_out)
+
+    kept = forward()
+    x = torch.randn(4, device=device, requires_grad=True)
+    rows = {
+        "forward, graph recorded": _host_us(forward, calls, device),
+        "autograd.grad alone (kept graph)": _host_us(
+            lambda: torch.autograd.grad(kept, leaves, grad_out, retain_graph=True), calls, device
+        ),
+        "forward + autograd.grad": _host_us(fwd_bwd, calls, device),
+        "autograd.grad of x * 2 (floor)": _host_us(lambda: torch.autograd.grad(x * 2, x, x), calls, device),
+    }
+    with torch.autograd.set_multithreading_enabled(False):
+        rows["forward + autograd.grad, device threads off"] = _host_us(fwd_bwd, calls, device)
+        profiler = cProfile.Profile()
+        n = max(10, calls // 3)
+        profiler.enable()
+        for _ in range(n):
+            fwd_bwd()
+        profiler.disable()
+        synchronize(device)
+    stats = pstats.Stats(profiler)
+    entries = sorted(stats.stats.items(), key=lambda kv: -kv[1][2])[:top]  # by own (total) time
+    python = [(f"{func[2]} ({func[0].split('/')[-1]}:{func[1]})", tt / n * 1e6) for func, (_, _, tt, _, _) in entries]
+    return {"rows_us": rows, "python_profile_us": python}

@@ -158,12 +158,35 @@ def cuda_graph() -> None:
     log(f"cuda graph: forward+backward replay {replay_us:.1f} us per call, max rel err vs eager {err:.2e}")
 
 
+def breakdown_decoder() -> None:
+    """The autograd layers and a Python profile of one decoder call (benchmarks.common)."""
+    from .common import autograd_breakdown
+
+    levels, B, Q, M, D, P, kind = SHAPES["ycbv-dec b8 Q60"]
+    value, loc, attn = (t.requires_grad_() for t in make_inputs(levels, B, Q, M, D, P, kind, DTYPE))
+    grad = torch.randn(B, loc.shape[1], M * D, device=DEVICE, dtype=DTYPE)
+    result = autograd_breakdown(
+        lambda: ms_deform_attn(value, levels, None, loc, attn, impl="triton"),
+        (value, loc, attn),
+        grad,
+        DEVICE,
+        calls=10 if DRY_RUN else 300,
+    )
+    RESULTS["breakdown"] = result
+    for name, us in result["rows_us"].items():
+        log(f"ycbv-dec b8 Q60 {name}: {us:.1f} us per call")
+    log("python profile (device threads off), own us per forward+backward call:")
+    for name, us in result["python_profile_us"]:
+        log(f"  {us:8.1f}  {name}")
+
+
 def main() -> int:
     RESULTS["device"] = device_name()
     log(f"deformable host time · {RESULTS['device']} · torch {torch.__version__} · {DTYPE}")
     for name in ("ycbv-dec b8 Q60", "ycbv-enc b8 P4"):
         guarded(f"timing {name}", measure_shape, name)
     guarded("profile", profile_decoder)
+    guarded("breakdown", breakdown_decoder)
     guarded("cuda graph", cuda_graph)
     if os.environ.get("OUT"):
         with open(os.path.join(os.environ["OUT"], "gpu_deformable_host.json"), "w") as f:

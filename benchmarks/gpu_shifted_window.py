@@ -59,7 +59,7 @@ from attnops.shifted_window import triton_kernels as kernels  # noqa: E402
 from attnops.shifted_window.reference import shifted_window_attention_reference  # noqa: E402
 from posehead.models import BENCHMARK, build_model, get_config  # noqa: E402
 
-from .common import rel_err  # noqa: E402
+from .common import autograd_breakdown, rel_err  # noqa: E402
 
 DEVICE = "cpu" if DRY_RUN else "cuda"
 F64 = torch.float64
@@ -427,6 +427,15 @@ def host_breakdown():
         us = _host_us(fn, 20 if DRY_RUN else 300)
         RESULTS["host_breakdown"][name] = us
         log(f"host {label} {name}: {us:.1f} us per call")
+    result = autograd_breakdown(
+        lambda: call("triton", *leaves[:3], w, s, leaves[3]), leaves, grad_out, DEVICE, calls=10 if DRY_RUN else 300
+    )
+    RESULTS["host_breakdown"]["autograd"] = result
+    for name, us in result["rows_us"].items():
+        log(f"host {label} {name}: {us:.1f} us per call")
+    log("python profile (device threads off), own us per forward+backward call:")
+    for name, us in result["python_profile_us"]:
+        log(f"  {us:8.1f}  {name}")
 
 
 def profiles():
@@ -529,12 +538,23 @@ def tables() -> str:
     return "\n".join(lines)
 
 
+PARTS = ("checks", "time", "sweep", "model", "host", "profiles")
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.gpu_shifted_window", description=__doc__.split("\n")[0])
     parser.add_argument("--json", metavar="PATH", help="write every result to this JSON file")
     parser.add_argument("--budget-s", type=float, default=150.0, help="skip optional work after this many seconds")
     parser.add_argument("--dry-run", action="store_true", help="smoke-test on a CPU (Triton interpreter, tiny shapes)")
+    parser.add_argument(
+        "--parts",
+        default=",".join(PARTS),
+        help=f"comma-separated subset of {','.join(PARTS)} (default all)",
+    )
     args = parser.parse_args(argv)
+    args.parts = {p.strip() for p in args.parts.split(",") if p.strip()}
+    if args.parts - set(PARTS):
+        parser.error(f"--parts: expected names of {','.join(PARTS)}, got {','.join(sorted(args.parts - set(PARTS)))}")
     if args.json:  # fail now, not after the run
         with open(args.json, "a"):
             pass
@@ -556,25 +576,31 @@ def main(argv=None) -> int:
     checks = {**SWIN_T, **dict(list(MODEL_A.items())[:2]), "odd d5 w4 s2": (2, 3, 9, 13, 5, 4, 2)}
     if DRY_RUN:
         checks["odd d5 w4 s2"] = (1, 2, 5, 7, 5, 4, 2)
-    for label, spec in checks.items():
-        for dtype_name in DTYPES:
-            guarded(f"check {label} {dtype_name}", check_case, label, spec, dtype_name)
-    guarded("determinism", determinism_check)
-    for label, spec in TIMED.items():
-        for dtype_name in DTYPES:
-            for impl in IMPLS:
-                if impl == "reference" and time.time() - T0 > args.budget_s - 60:
-                    continue
-                guarded(f"time {label} {dtype_name} {impl}", time_variant, label, spec, dtype_name, impl)
-    for label, spec in SWIN_T.items():
-        for dtype_name in DTYPES:
-            if time.time() - T0 > args.budget_s:
-                log("time budget reached: sweep skipped")
-                break
-            guarded(f"sweep {label} {dtype_name}", sweep, label, spec, dtype_name, args.budget_s)
-    guarded("model fps", model_fps)
-    guarded("host breakdown", host_breakdown)
-    guarded("profiles", profiles)
+    if "checks" in args.parts:
+        for label, spec in checks.items():
+            for dtype_name in DTYPES:
+                guarded(f"check {label} {dtype_name}", check_case, label, spec, dtype_name)
+        guarded("determinism", determinism_check)
+    if "time" in args.parts:
+        for label, spec in TIMED.items():
+            for dtype_name in DTYPES:
+                for impl in IMPLS:
+                    if impl == "reference" and time.time() - T0 > args.budget_s - 60:
+                        continue
+                    guarded(f"time {label} {dtype_name} {impl}", time_variant, label, spec, dtype_name, impl)
+    if "sweep" in args.parts:
+        for label, spec in SWIN_T.items():
+            for dtype_name in DTYPES:
+                if time.time() - T0 > args.budget_s:
+                    log("time budget reached: sweep skipped")
+                    break
+                guarded(f"sweep {label} {dtype_name}", sweep, label, spec, dtype_name, args.budget_s)
+    if "model" in args.parts:
+        guarded("model fps", model_fps)
+    if "host" in args.parts:
+        guarded("host breakdown", host_breakdown)
+    if "profiles" in args.parts:
+        guarded("profiles", profiles)
     report = tables()
     if args.json:
         with open(args.json, "w") as f:
