@@ -42,6 +42,7 @@ if DRY_RUN:
 
 # isort: split
 import argparse  # noqa: E402
+import functools  # noqa: E402
 import itertools  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
@@ -354,6 +355,38 @@ def _host_us(fn, calls: int = 300) -> float:
     return host
 
 
+@functools.cache
+def _six_op_tables(w: int, device: str):
+    N, side = w * w, 2 * w - 1
+    e = torch.arange(side * side, device=device)
+    dr, dc = e // side - (w - 1), e % side - (w - 1)
+    t = torch.arange(N, device=device)
+    key_r, key_c = (t // w)[None, :] - dr[:, None], (t % w)[None, :] - dc[:, None]
+    valid = (key_r >= 0) & (key_r < w) & (key_c >= 0) & (key_c < w)
+    return torch.where(valid, t[None, :] * N + key_r * w + key_c, 0), valid
+
+
+def _six_op_bias_grad(ds_sum, w):
+    """The bias-gradient reduction before the zero slot (for the side-by-side host row)."""
+    index, valid = _six_op_tables(w, DEVICE)
+    return torch.where(valid, ds_sum[:, index], torch.zeros((), dtype=ds_sum.dtype, device=ds_sum.device)).sum(-1)
+
+
+def _OpsInBackward(n_ops: int):
+    class OpsInBackward(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, y):
+            return y * 1
+
+        @staticmethod
+        def backward(ctx, g):
+            for _ in range(n_ops):
+                g = g + 0
+            return g
+
+    return OpsInBackward
+
+
 def host_breakdown():
     """Host time of each layer of a small call (model_a's stage-0 shape, bf16), so the closing
     note can say where an eager forward+backward's host time goes."""
@@ -375,7 +408,7 @@ def host_breakdown():
     cfg_b = tc.backward_config(B * -(-H // w) * -(-W // w), heads, w, q.dtype)
     sizes_b, meta_b, groups_b = tc._common_args(q, w, s, (q, k, v, grad_out, dq), cfg_b)
     N = w * w
-    partial = torch.empty(groups_b, heads, N * N, dtype=torch.float32, device=q.device)
+    partial = torch.zeros(groups_b, heads, N * N + 1, dtype=torch.float32, device=q.device)
     args_b = (q, k, v, table, grad_out, dq, dk, dv, partial)
     args_b += (*q.stride(), *k.stride(), *v.stride(), *grad_out.stride(), *dq.stride(), *sizes_b)
 
@@ -400,6 +433,7 @@ def host_breakdown():
             *args_b, HAS_BIAS=True, **meta_b
         ),
         "bias gradient from the partial sums": lambda: tb.bias_grad_from_pairs(partial.sum(0), w),
+        "bias gradient, the earlier six-op reduction": lambda: _six_op_bias_grad(partial[..., :-1].sum(0), w),
         "three token-major empties": lambda: [
             tc.token_major_empty(B, heads, H, W, d, q.dtype, q.device) for _ in "qkv"
         ],
@@ -433,6 +467,21 @@ def host_breakdown():
     RESULTS["host_breakdown"]["autograd"] = result
     for name, us in result["rows_us"].items():
         log(f"host {label} {name}: {us:.1f} us per call")
+    no_bias = autograd_breakdown(
+        lambda: call("triton", *leaves[:3], w, s, None), leaves[:3], grad_out, DEVICE, calls=10 if DRY_RUN else 300
+    )
+    RESULTS["host_breakdown"]["autograd_no_bias"] = no_bias
+    for name, us in no_bias["rows_us"].items():
+        log(f"host {label} no bias: {name}: {us:.1f} us per call")
+    # does a backward's host time grow with its op count only on autograd's device thread?
+    for n_ops in (1, 8):
+        y = torch.randn(64, device=DEVICE, requires_grad=True)
+        ops = _OpsInBackward(n_ops)
+        for threads in (True, False):
+            with torch.autograd.set_multithreading_enabled(threads):
+                us = _host_us(lambda ops=ops, y=y: torch.autograd.grad(ops.apply(y), y, y), 10 if DRY_RUN else 300)
+            RESULTS["host_breakdown"][f"backward of {n_ops} small ops, device threads {threads}"] = us
+            log(f"host backward of {n_ops} small torch ops, device threads {'on' if threads else 'off'}: {us:.1f} us")
     log("python profile (device threads off), own us per forward+backward call:")
     for name, us in result["python_profile_us"]:
         log(f"  {us:8.1f}  {name}")

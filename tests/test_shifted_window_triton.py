@@ -209,7 +209,7 @@ def test_bias_grad_from_pairs_sums_each_offset():
     w = 3
     N = w * w
     ds = torch.randn(2, N * N, dtype=F64)
-    got = kernels.bias_grad_from_pairs(ds, w)
+    got = kernels.bias_grad_from_pairs(torch.cat([ds, torch.zeros(2, 1, dtype=F64)], 1), w)
     index = attnops.shifted_window.reference.relative_position_index(w).flatten()
     want = torch.zeros(2, (2 * w - 1) ** 2, dtype=F64).index_add_(1, index, ds)
     torch.testing.assert_close(got, want)

@@ -7,7 +7,7 @@ FlashAttention's ``rowsum(dO * O)``), and writes dq, dk, dv of its windows direc
 token belongs to exactly one window, so no accumulation crosses programs. The bias gradient
 sums ``dS`` over every window and image, which is deterministic here: each program adds its
 windows' ``dS`` tiles, in a fixed order, into a register tile and writes it to its own slot of
-a ``(programs, heads, N * N)`` buffer; the buffer is then summed over programs
+a ``(programs, heads, N * N + 1)`` buffer (the last entry a zero); the buffer is then summed over programs
 (``torch.sum``, a fixed reduction order) and each table entry gathers its ``(t, u)`` pairs
 (:func:`bias_grad_from_pairs`). No float atomics anywhere: bitwise reproducible.
 """
@@ -42,7 +42,7 @@ __all__ = ["bias_grad_from_pairs", "shifted_window_attention_backward_triton"]
 def _swin_attn_bwd_kernel(
     q_ptr, k_ptr, v_ptr, bias_ptr, do_ptr,
     dq_ptr, dk_ptr, dv_ptr,  # written, in one layout (strides sg_*)
-    dbias_ptr,  # written: (programs // heads, heads, N * N) partial sums of dS, compute dtype
+    dbias_ptr,  # written: (programs // heads, heads, N * N + 1) partial sums of dS and a 0, compute dtype
     # strides (batch, head, row, column, channel) of q, k, v, dO and the gradients
     sq_b, sq_h, sq_i, sq_j, sq_c,
     sk_b, sk_h, sk_i, sk_j, sk_c,
@@ -99,11 +99,13 @@ def _swin_attn_bwd_kernel(
         if HAS_BIAS:
             dbias += ds
     if HAS_BIAS:
-        # this program's N x N partial sum, compact (t * N + u), into its own slot
+        # this program's N x N partial sum, compact (t * N + u), into its own slot, then a 0 at
+        # slot N * N, where the table gather sends the pairs that fall outside the window
         t = tl.arange(0, BLOCK)
         inside = (t < WINDOW * WINDOW)[:, None] & (t < WINDOW * WINDOW)[None, :]
-        slot = dbias_ptr + (group.to(tl.int64) * heads + head) * (WINDOW * WINDOW * WINDOW * WINDOW)
+        slot = dbias_ptr + (group.to(tl.int64) * heads + head) * (WINDOW * WINDOW * WINDOW * WINDOW + 1)
         tl.store(slot + t[:, None] * (WINDOW * WINDOW) + t[None, :], dbias, mask=inside)
+        tl.store(slot + WINDOW * WINDOW * WINDOW * WINDOW + t, tl.zeros([BLOCK], dtype=cdt), mask=t < 1)
 
 
 def shifted_window_attention_backward_triton(
@@ -138,7 +140,7 @@ def shifted_window_attention_backward_triton(
     sizes, meta, groups = _common_args(q, w, shift_size, (q, k, v, grad_out, dq), cfg)
     has_bias = rel_pos_bias is not None
     bias = rel_pos_bias.contiguous() if rel_pos_bias is not None else q
-    partial = torch.empty(groups if has_bias else 0, heads, N * N, dtype=compute, device=q.device)
+    partial = torch.empty(groups if has_bias else 0, heads, N * N + 1, dtype=compute, device=q.device)
     _swin_attn_bwd_kernel[(groups * heads,)](
         q, k, v, bias, grad_out, dq, dk, dv, partial,
         *q.stride(), *k.stride(), *v.stride(), *grad_out.stride(), *dq.stride(), *sizes,
@@ -151,10 +153,10 @@ def shifted_window_attention_backward_triton(
 
 
 @functools.lru_cache(maxsize=32)
-def _pair_tables(window_size: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-    """For each table entry e (an offset (dr, dc)) and each query slot t of a window: the
-    compact index ``t * N + u`` of the pair whose key slot u has offset e from t, and whether
-    u is inside the window. Both (E, N)."""
+def _pair_index(window_size: int, device: torch.device) -> torch.Tensor:
+    """(E, N): for each table entry e (an offset (dr, dc)) and each query slot t of a window,
+    the compact index ``t * N + u`` of the pair whose key slot u has offset e from t, or
+    ``N * N`` (the zero slot) where that u falls outside the window."""
     w = window_size
     N, side = w * w, 2 * w - 1
     e = torch.arange(side * side)
@@ -163,14 +165,13 @@ def _pair_tables(window_size: int, device: torch.device) -> tuple[torch.Tensor, 
     key_r = (t // w)[None, :] - dr[:, None]  # (E, N)
     key_c = (t % w)[None, :] - dc[:, None]
     valid = (key_r >= 0) & (key_r < w) & (key_c >= 0) & (key_c < w)
-    index = torch.where(valid, t[None, :] * N + key_r * w + key_c, 0)
+    index = torch.where(valid, t[None, :] * N + key_r * w + key_c, N * N)
     with torch.inference_mode(False):
-        return index.to(device), valid.to(device)
+        return index.to(device)
 
 
 def bias_grad_from_pairs(ds_sum: torch.Tensor, window_size: int) -> torch.Tensor:
-    """(heads, N*N) summed dS of every (query, key) slot pair → (heads, (2w-1)**2): each table
-    entry the sum of its pairs (a gather and a fixed-order sum: deterministic)."""
-    index, valid = _pair_tables(window_size, ds_sum.device)
-    gathered = ds_sum[:, index]  # (heads, E, N)
-    return torch.where(valid, gathered, torch.zeros((), dtype=ds_sum.dtype, device=ds_sum.device)).sum(-1)
+    """(heads, N*N + 1) summed dS of every (query, key) slot pair, then a zero → (heads,
+    (2w-1)**2): each table entry the sum of its pairs (one gather and a fixed-order sum:
+    deterministic; two ops, since a small backward's host time is its op count)."""
+    return ds_sum[:, _pair_index(window_size, ds_sum.device)].sum(-1)
