@@ -42,6 +42,7 @@ if DRY_RUN:
 
 # isort: split
 import argparse  # noqa: E402
+import contextlib  # noqa: E402
 import functools  # noqa: E402
 import itertools  # noqa: E402
 import json  # noqa: E402
@@ -69,6 +70,9 @@ REL_TOL = {"fp32": 1e-5, "bf16": 1e-2}
 #: "triton-op" is the same kernels through the torch.library op (the route torch.compile takes,
 #: and every eager call's route before the eager autograd.Function): host cost side by side
 IMPLS = ("reference", "sdpa", "triton", "triton-op")
+#: float32 only: the kernels with true-fp32 (IEEE, FMA-unit) tile products instead of the
+#: default three-pass TF32 (attnops.shifted_window.triton_common.FP32_DOTS), side by side
+FP32_ONLY_IMPLS = ("triton-ieee",)
 T0 = time.time()
 RESULTS: dict = {"correctness": [], "timings": [], "sweep": [], "model_fps": [], "profiles": {}, "errors": []}
 
@@ -130,7 +134,22 @@ def make_inputs(B, heads, H, W, d, w, dtype, seed=0):
     return q, k, v, table
 
 
+@contextlib.contextmanager
+def fp32_dots(impl):
+    """Run ``impl`` with its float32 dot precision ("triton-ieee": IEEE, else the default)."""
+    from attnops.shifted_window import triton_common
+
+    before = triton_common.FP32_DOTS
+    triton_common.FP32_DOTS = "ieee" if impl == "triton-ieee" else before
+    try:
+        yield
+    finally:
+        triton_common.FP32_DOTS = before
+
+
 def call(impl, q, k, v, w, s, table):
+    if impl == "triton-ieee":
+        impl = "triton"
     if impl == "triton-op":
         return torch.ops.attnops.shifted_window_attention(q, k, v, w, s, table, "torch", True)
     return attnops.shifted_window_attention(q, k, v, w, s, table, impl=impl)
@@ -230,7 +249,7 @@ def time_variant(label, spec, dtype_name, impl):
     row["fwd_ms"] = bench_ms(fwd, heavy)
     row["fwd_bwd_ms"] = bench_ms(fwd_bwd, heavy)
     row["fwd_extra_bytes"] = forward_peak_extra_bytes(fwd, q.numel() * q.element_size())
-    if impl == "triton":  # the launchers alone: the public call adds validation and dispatch
+    if impl in ("triton", "triton-ieee"):  # the launchers alone: the public call adds validation and dispatch
         row["kernel_fwd_ms"] = bench_ms(lambda: kernels.shifted_window_attention_forward_triton(q, k, v, w, s, table))
         row["kernel_bwd_ms"] = bench_ms(
             lambda: kernels.shifted_window_attention_backward_triton(grad_out, q, k, v, w, s, table)
@@ -242,7 +261,7 @@ def time_variant(label, spec, dtype_name, impl):
     log(
         f"time {label:<28} {dtype_name} {impl:<9} fwd {row['fwd_ms']:8.3f} ms  fwd+bwd {row['fwd_bwd_ms']:8.3f} ms"
         + (f"  fwd extra {extra / 2**20:.1f} MiB" if extra is not None else "")
-        + (f"  kernels {row['kernel_fwd_ms']:.3f} / {row['kernel_bwd_ms']:.3f} ms" if impl == "triton" else "")
+        + (f"  kernels {row['kernel_fwd_ms']:.3f} / {row['kernel_bwd_ms']:.3f} ms" if "kernel_fwd_ms" in row else "")
     )
 
 
@@ -252,8 +271,7 @@ def sweep(label, spec, dtype_name, budget_s):
     B, heads, H, W, d, w, s = spec
     q, k, v, table = make_inputs(B, heads, H, W, d, w, DTYPES[dtype_name])
     grad_out = torch.randn_like(q)
-    # float32's IEEE dots run on the FMA units with their operands in registers: 4 warps spill
-    variants = [(4, 2)] if DRY_RUN else [(4, 1), (4, 2), (8, 1), (8, 2)] if dtype_name == "bf16" else [(8, 1), (8, 2)]
+    variants = [(4, 2)] if DRY_RUN else [(4, 1), (4, 2), (8, 1), (8, 2)]
     for (warps, stages), per_program in itertools.product(variants, (1, 2, 4) if DRY_RUN else (1, 2, 4, 8, 16)):
         if time.time() - T0 > budget_s:
             log("time budget reached: sweep cut short")
@@ -387,6 +405,60 @@ def _OpsInBackward(n_ops: int):
     return OpsInBackward
 
 
+def _probe_function(backward_body):
+    """An autograd.Function: the Triton forward (no bias), and ``backward_body(q, k, v, grad)``."""
+
+    class Probe(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, q, k, v, w, s):
+            ctx.save_for_backward(q, k, v)
+            ctx.w, ctx.s = w, s
+            return kernels.shifted_window_attention_forward_triton(q, k, v, w, s, None)
+
+        @staticmethod
+        def backward(ctx, grad):
+            q, k, v = ctx.saved_tensors
+            return (*backward_body(q, k, v, grad, ctx.w, ctx.s), None, None)
+
+    return Probe
+
+
+def device_thread_probe(spec, dtype) -> None:
+    """Which part of a backward pays for autograd's device thread: the same forward, and a
+    backward that returns ready gradients, only allocates them, only launches the kernel into
+    ready buffers, or does both (the real one); each with device threads on and off."""
+    B, heads, H, W, d, w, s = spec
+    q, k, v, _ = make_inputs(B, heads, H, W, d, w, dtype)
+    grad_out = torch.randn_like(q)
+    leaves = [t.clone().requires_grad_() for t in (q, k, v)]
+    ready = kernels.shifted_window_attention_backward_triton(grad_out, q, k, v, w, s, None)[:3]
+
+    def alloc(q, k, v, g, w, s):
+        return [kernels.token_major_empty(*q.shape, q.dtype, q.device) for _ in "qkv"]
+
+    bodies = {
+        "returns ready gradients": lambda q, k, v, g, w, s: ready,
+        "allocates them only": alloc,
+        "launches into ready buffers": lambda q, k, v, g, w, s: kernels.shifted_window_attention_backward_triton(
+            g, q, k, v, w, s, None, out=ready
+        )[:3],
+        "allocates and launches (the real one)": lambda q, k, v, g, w, s: (
+            kernels.shifted_window_attention_backward_triton(g, q, k, v, w, s, None)[:3]
+        ),
+    }
+    RESULTS["device_thread_probe"] = {}
+    for name, body in bodies.items():
+        probe = _probe_function(body)
+        for threads in (True, False):
+            with torch.autograd.set_multithreading_enabled(threads):
+                us = _host_us(
+                    lambda probe=probe: torch.autograd.grad(probe.apply(*leaves, w, s), leaves, grad_out),
+                    10 if DRY_RUN else 300,
+                )
+            RESULTS["device_thread_probe"][f"{name}, device threads {threads}"] = us
+            log(f"probe: forward + a backward that {name}, device threads {'on' if threads else 'off'}: {us:.1f} us")
+
+
 def host_breakdown():
     """Host time of each layer of a small call (model_a's stage-0 shape, bf16), so the closing
     note can say where an eager forward+backward's host time goes."""
@@ -473,6 +545,7 @@ def host_breakdown():
     RESULTS["host_breakdown"]["autograd_no_bias"] = no_bias
     for name, us in no_bias["rows_us"].items():
         log(f"host {label} no bias: {name}: {us:.1f} us per call")
+    device_thread_probe(spec, dtype)
     # does a backward's host time grow with its op count only on autograd's device thread?
     for n_ops in (1, 8):
         y = torch.randn(64, device=DEVICE, requires_grad=True)
@@ -633,10 +706,11 @@ def main(argv=None) -> int:
     if "time" in args.parts:
         for label, spec in TIMED.items():
             for dtype_name in DTYPES:
-                for impl in IMPLS:
+                for impl in IMPLS + (FP32_ONLY_IMPLS if dtype_name == "fp32" else ()):
                     if impl == "reference" and time.time() - T0 > args.budget_s - 60:
                         continue
-                    guarded(f"time {label} {dtype_name} {impl}", time_variant, label, spec, dtype_name, impl)
+                    with fp32_dots(impl):
+                        guarded(f"time {label} {dtype_name} {impl}", time_variant, label, spec, dtype_name, impl)
     if "sweep" in args.parts:
         for label, spec in SWIN_T.items():
             for dtype_name in DTYPES:

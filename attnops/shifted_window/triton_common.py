@@ -223,6 +223,15 @@ def token_major_empty(
     return torch.empty(B, H, W, heads, d, dtype=dtype, device=device).permute(0, 3, 1, 2, 4)
 
 
+#: How float32 inputs' tile products run. ``"tf32x3"``: on the tensor cores, each operand split
+#: into a TF32 high and low part and three products summed (hi*hi + hi*lo + lo*hi), close to
+#: float32 accuracy (GPU tests: relative error within 1e-5 of float64); ``"ieee"``: true float32
+#: on the FMA units (what PyTorch's matmul does with TF32 off), slower. Triton's plain default
+#: would be single-pass TF32 (10-bit mantissa), which float32 callers do not expect. float64
+#: always runs IEEE; 16-bit inputs use the tensor cores directly. The interpreter ignores it.
+FP32_DOTS = "tf32x3"
+
+
 def _extent(t: torch.Tensor) -> int:
     """Largest element offset of ``t`` from its first element, plus one."""
     return 1 + sum((n - 1) * s for n, s in zip(t.shape, t.stride()) if n > 0)
@@ -243,8 +252,7 @@ def _common_args(q, window_size, shift_size, tensors, config: KernelConfig):
         BLOCK_D=max(16, triton.next_power_of_2(d)),
         IS_F64=is_f64,
         USE_INT64=max(_extent(t) for t in tensors) > _INT32_SAFE_EXTENT,
-        # float32 dots in true fp32 (Triton's default would be TF32); 16-bit inputs: the default
-        PRECISION="ieee" if q.dtype in (torch.float32, torch.float64) else "tf32",
+        PRECISION="ieee" if is_f64 else FP32_DOTS if q.dtype == torch.float32 else "tf32",
         num_warps=config.num_warps,
         num_stages=config.num_stages,
     )
