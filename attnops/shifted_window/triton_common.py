@@ -195,9 +195,10 @@ def _warps(block: int, wide: int) -> int:
 @functools.lru_cache(maxsize=256)
 def forward_config(n_windows: int, heads: int, window_size: int, dtype: torch.dtype) -> KernelConfig:
     """Forward blocking: two windows a program. 16-bit: 4 warps, 2 pipeline stages (the next
-    window's q, k, v copied asynchronously; 149 registers for w = 7, d = 32 on sm_90). float32
-    (IEEE dots on the FMA units, operands in registers): 8 warps, 1 stage (122 registers; 4
-    warps spill)."""
+    window's q, k, v copied asynchronously; 149 registers for w = 7, d = 32 on sm_90). float32:
+    8 warps, 1 stage (chosen for IEEE dots on the FMA units, where 4 warps spill; with the
+    three-pass TF32 dots of :data:`FP32_DOTS` an H100 sweep found 4 warps, 2 stages twice as
+    fast, not adopted until a GPU run checks it: benchmarks/RESULTS.md)."""
     half = dtype in (torch.float16, torch.bfloat16)
     block = _block(window_size)
     return KernelConfig(windows_per_program=2, num_warps=_warps(block, 4 if half else 8), num_stages=2 if half else 1)
