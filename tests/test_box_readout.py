@@ -85,3 +85,36 @@ def test_box_readout_config_errors():
     for bad in (-1, True, 2.5):
         with pytest.raises(ValueError, match="box_readout"):
             posehead.build_model("baseline", box_readout=bad)
+
+
+def test_an_image_readout_starts_at_zero_reads_the_pixels_and_trains():
+    """``box_readout_source="image"``: the crop CNN's readout adds nothing until trained, and the
+    rotation's gradient reaches the CNN, whose input is the normalised image (not the encoder)."""
+    plain, with_readout = tiny("model_b").eval(), tiny("model_b", box_readout=4, box_readout_source="image").eval()
+    missing, unexpected = with_readout.load_state_dict(plain.state_dict(), strict=False)
+    assert not unexpected and all(k.startswith("heads.readout.") for k in missing)
+    assert any(k.startswith("heads.readout.conv.") for k in missing)
+    images, K = inputs()
+    with torch.no_grad():
+        a, b = plain(images, K), with_readout(images, K)
+    for key in ("pred_logits", "pred_boxes", "pred_rotation", "pred_translation"):
+        torch.testing.assert_close(a[key], b[key], atol=0, rtol=0)
+    with_readout.train()
+    torch.nn.init.normal_(with_readout.heads.readout.proj.weight, std=0.1)
+    seen = []
+    hook = with_readout.heads.readout.conv[0].register_forward_hook(lambda m, args, out: seen.append(args[0].shape))
+    out = with_readout(images, K)
+    hook.remove()
+    assert seen and seen[0][1:] == (3, 4, 4)  # (B·N, RGB, k, k) crops
+    sum(o["pred_rotation"].sum() for o in [out, *out["aux_outputs"]]).backward()
+    grad = with_readout.heads.readout.conv[0].weight.grad
+    assert grad is not None and grad.abs().sum() > 0
+
+
+def test_image_readout_config_errors():
+    with pytest.raises(ValueError, match="box_readout_source"):
+        posehead.build_model("baseline", box_readout=4, box_readout_source="stem")
+    with pytest.raises(ValueError, match="multiple of 4"):
+        posehead.build_model("baseline", box_readout=6, box_readout_source="image")
+    with pytest.raises(ValueError, match="multiple of 4"):
+        BoxReadout(3, 8, grid=6, conv=True)

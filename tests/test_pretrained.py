@@ -210,6 +210,17 @@ def test_warm_start_may_grow_a_box_readout_and_computes_what_the_weights_did(wei
     for key in ("pred_logits", "pred_boxes", "pred_keypoints", "pred_rotation", "pred_translation"):
         torch.testing.assert_close(b[key], a[key], rtol=0, atol=0)
     assert grown.heads.readout.proj.weight.abs().sum() == 0 and grown.heads.readout.norm.weight.eq(1).all()
+    # the image-source readout (its crop CNN included) grows the same way
+    pixels = posehead.build_model("model_b", **BENCHMARK, box_readout=4, box_readout_source="image").eval()
+    record = load_initial_weights(pixels, str(weights_dir), "model_b", list("abcdefgh"))
+    assert record["grown"] == {
+        "box_readout": {"weights": 0, "model": 4},
+        "box_readout_source": {"weights": "memory", "model": "image"},
+    }
+    with torch.no_grad():
+        c = pixels(images, K)
+    for key in ("pred_logits", "pred_boxes", "pred_keypoints", "pred_rotation", "pred_translation"):
+        torch.testing.assert_close(c[key], a[key], rtol=0, atol=0)
     with pytest.raises(ValueError, match=r"overrides \['box_readout'\] would change the architecture"):
         posehead.build_model("model_b", pretrained=True, box_readout=2)
     with pytest.raises(ValueError, match="box_readout: weights 0, model 2"):

@@ -10,6 +10,12 @@ points in each predicted box, flattened in order (RoIAlign's idea, one sample pe
 
 The readout is added to the object embedding through a zero-initialised projection, so a
 model that gets one starts out computing exactly what it computed without it.
+
+Two sources (``box_readout_source``): ``"memory"``, the encoder's first level (stride 8 at the
+benchmark size), read as is; ``"image"``, the normalised input pixels, read through a small
+convolution stack (RoIAlign on the image, then a crop CNN): a probe on ground-truth crops
+learned the rotation from pixels (40.8° median) better than from frozen stride-8 features
+(67.7°).
 """
 
 from __future__ import annotations
@@ -28,22 +34,45 @@ class BoxReadout(nn.Module):
         d_feature: channels ``d`` of the feature map.
         d_out: width of the object embedding it is added to (``m · d_model``).
         grid: ``k``, samples per box side.
+        conv: read the ``k×k`` samples through three 3×3 convolutions (``d_feature`` → 32 → 64
+            → 64 channels, the last two of stride 2; ``k`` a multiple of 4) before the
+            projection, for a source of few channels such as the image.
     """
 
-    def __init__(self, d_feature: int, d_out: int, grid: int) -> None:
+    def __init__(self, d_feature: int, d_out: int, grid: int, conv: bool = False) -> None:
         super().__init__()
         if grid <= 0:
             raise ValueError(f"grid must be a positive int, got {grid}")
+        if conv and grid % 4:
+            raise ValueError(f"a convolutional readout needs a grid that is a multiple of 4, got {grid}")
         self.grid = grid
-        self.norm = nn.LayerNorm(grid * grid * d_feature)
-        self.proj = nn.Linear(grid * grid * d_feature, d_out)
+        self.conv = None
+        width = grid * grid * d_feature
+        if conv:
+            self.conv = nn.Sequential(
+                nn.Conv2d(d_feature, 32, 3, padding=1),
+                nn.GELU(),
+                nn.Conv2d(32, 64, 3, stride=2, padding=1),
+                nn.GELU(),
+                nn.Conv2d(64, 64, 3, stride=2, padding=1),
+                nn.GELU(),
+            )
+            width = 64 * (grid // 4) ** 2
+        self.norm = nn.LayerNorm(width)
+        self.proj = nn.Linear(width, d_out)
         nn.init.zeros_(self.proj.weight)
         nn.init.zeros_(self.proj.bias)
 
     def forward(self, feature_map: Tensor, boxes: Tensor, valid: tuple[float, float] = (1.0, 1.0)) -> Tensor:
         """Sample ``feature_map (B, d, H_f, W_f)`` in ``boxes (B, N, 4)`` (normalised cxcywh of the
         image) → ``(B, N, d_out)``; see :meth:`sample`."""
-        return self.proj(self.norm(self.sample(feature_map, boxes, valid).flatten(2).to(self.proj.weight.dtype)))
+        samples = self.sample(feature_map, boxes, valid).to(self.proj.weight.dtype)  # [B, N, k·k, d]
+        if self.conv is not None:
+            B, N, _, d = samples.shape
+            k = self.grid
+            crops = samples.reshape(B * N, k, k, d).permute(0, 3, 1, 2)  # [B·N, d, k, k]
+            samples = self.conv(crops).reshape(B, N, -1)
+        return self.proj(self.norm(samples.flatten(2)))
 
     def sample(self, feature_map: Tensor, boxes: Tensor, valid: tuple[float, float] = (1.0, 1.0)) -> Tensor:
         """The ``k×k`` bilinear samples ``(B, N, k·k, d)`` of ``feature_map (B, d, H_f, W_f)`` at the
@@ -73,4 +102,4 @@ class BoxReadout(nn.Module):
         return sampled.view(B, -1, N, k * k).permute(0, 2, 3, 1)  # [B, N, k·k, d] in row-major cell order
 
     def extra_repr(self) -> str:
-        return f"grid={self.grid}"
+        return f"grid={self.grid}, conv={self.conv is not None}"

@@ -51,6 +51,9 @@ class PoseHeadConfig:
         box_readout: ``k > 0`` adds the encoder's first-level features at a ``k×k`` grid in
             each predicted box to the embedding the keypoint, rotation and translation heads
             read (``posehead.models.box_readout``); 0 (the paper's model): no readout.
+        box_readout_source: what the readout samples: ``"memory"`` (the encoder's first level)
+            or ``"image"`` (the normalised pixels, through a small crop CNN; ``k`` a multiple
+            of 4).
     """
 
     encoder: str = "global"
@@ -76,6 +79,7 @@ class PoseHeadConfig:
     impl: str | Mapping[str, str] = "auto"
     normalize_input: bool = True
     box_readout: int = 0
+    box_readout_source: str = "memory"
 
     def __post_init__(self) -> None:
         # One small check per topic, in this order (the first problem found is reported).
@@ -131,6 +135,13 @@ class PoseHeadConfig:
             raise ValueError(f"strides must be a non-empty tuple of positive ints, got {self.strides!r}")
         if isinstance(self.box_readout, bool) or not isinstance(self.box_readout, int) or self.box_readout < 0:
             raise ValueError(f"box_readout must be an int >= 0 (0 = off), got {self.box_readout!r}")
+        if self.box_readout_source not in ("memory", "image"):
+            raise ValueError(f"box_readout_source must be 'memory' or 'image', got {self.box_readout_source!r}")
+        if self.box_readout_source == "image" and self.box_readout % 4:
+            raise ValueError(
+                f"box_readout_source='image' reads a box_readout x box_readout crop through two stride-2 "
+                f"convolutions: box_readout must be a multiple of 4, got {self.box_readout}"
+            )
         if self.stem_channels < 0:
             raise ValueError(f"stem_channels must be >= 0, got {self.stem_channels}")
         if self.stem_channels and any(s % 4 for s in self.strides):

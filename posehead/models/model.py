@@ -104,7 +104,9 @@ class PoseHeadModel(nn.Module):
         if ref is not None:  # an object's anchor: the mean reference point of its m queries
             anchors = self.aggregation.mean(ref)  # [B, N, 2]
         feature_map, valid = None, (1.0, 1.0)
-        if self.heads.readout is not None:  # the first memory level as a map, and how much of it the image covers
+        if self.heads.readout is not None and self.config.box_readout_source == "image":
+            feature_map = x  # the normalised pixels (the crop CNN reads them)
+        elif self.heads.readout is not None:  # the first memory level as a map, and how much of it the image covers
             (h0, w0), pm = memory.shapes[0], cast(int, self.patch_embed.pad_multiple)
             feature_map = memory.tokens[:, : h0 * w0].unflatten(1, (h0, w0)).permute(0, 3, 1, 2)
             valid = (H / (math.ceil(H / pm) * pm), W / (math.ceil(W / pm) * pm))
@@ -142,7 +144,10 @@ def build_from_config(config: PoseHeadConfig) -> PoseHeadModel:
     )
     aggregation = QueryAggregation(c.aggregation)
     anchored = c.decoder_cross_attention == "deformable"  # predictions relative to reference points
-    readout = BoxReadout(d, aggregation.out_dim(d), c.box_readout) if c.box_readout else None
+    readout = None
+    if c.box_readout:
+        image = c.box_readout_source == "image"
+        readout = BoxReadout(3 if image else d, aggregation.out_dim(d), c.box_readout, conv=image)
     heads = PoseHeads(
         c.decoder_layers, aggregation.out_dim(d), d, c.num_classes, c.refine, anchored=anchored, readout=readout
     )

@@ -45,7 +45,8 @@ ARCHITECTURE_FREE = ("impl",)
 #: Config fields a warm start may turn on, with their "off" value: weights trained with the field
 #: off load into a model with it on, and the modules it adds output zeros until trained (their
 #: last projection is zero-initialised), so the model starts out computing what the weights did.
-GROWABLE = {"box_readout": 0}
+#: ``box_readout_source`` only matters once ``box_readout`` is on, so it may differ with it.
+GROWABLE = {"box_readout": 0, "box_readout_source": "memory"}
 
 
 def grown_keys(model: nn.Module) -> set[str]:
