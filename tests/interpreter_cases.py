@@ -76,3 +76,12 @@ def run_in_fresh_process(files: Sequence[str], args: Sequence[str] = (), env: di
     summary = proc.stdout.strip().splitlines()[-1]
     assert " passed" in summary and "failed" not in summary, tail
     assert "interpreter is not usable" not in proc.stdout and "device 'cpu' not supported" not in proc.stdout, tail
+
+
+def count_applies(monkeypatch: pytest.MonkeyPatch, function: type) -> list[int]:
+    """Record each ``function.apply`` call (an ``autograd.Function``: a family's eager route) in
+    the returned list, still running it."""
+    calls: list[int] = []
+    real_apply = function.apply
+    monkeypatch.setattr(function, "apply", lambda *a: calls.append(1) or real_apply(*a))
+    return calls

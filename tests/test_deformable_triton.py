@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from interpreter_cases import (
     CHILD,
+    count_applies,
     interpreter_marks,
     run_in_fresh_process,
     skip_cpu_kernel_not_run_here,
@@ -255,11 +256,7 @@ def test_eager_route_skips_the_op_and_matches_it_bitwise(monkeypatch):
     c = CASES["odd_d5_L3_P3"]
     value, loc, attn = make_inputs(**c)
     grad_out = torch.randn(c["B"], c["Q"], c["M"] * c["D"], dtype=F64)
-    eager_calls = []
-    real_apply = triton_impl._EagerTritonMSDeformAttn.apply
-    monkeypatch.setattr(
-        triton_impl._EagerTritonMSDeformAttn, "apply", lambda *a: eager_calls.append(1) or real_apply(*a)
-    )
+    eager_calls = count_applies(monkeypatch, triton_impl._EagerTritonMSDeformAttn)
     results = {}
     for route in ("eager", "op"):
         v, l, a = (t.clone().requires_grad_() for t in (value, loc, attn))

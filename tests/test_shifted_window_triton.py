@@ -21,6 +21,7 @@ import os
 
 from interpreter_cases import (
     CHILD,
+    count_applies,
     interpreter_marks,
     run_in_fresh_process,
     skip_cpu_kernel_not_run_here,
@@ -257,11 +258,7 @@ def test_eager_route_skips_the_op_and_matches_it_bitwise(monkeypatch, bias):
     B, heads, H, W, d, w, s = CASES["w7_s3_pad"]
     q, k, v, table = make_inputs(B, heads, H, W, d, w, bias=bias)
     grad_out = torch.randn_like(q)
-    eager_calls = []
-    real_apply = triton_impl._EagerTritonShiftedWindow.apply
-    monkeypatch.setattr(
-        triton_impl._EagerTritonShiftedWindow, "apply", lambda *a: eager_calls.append(1) or real_apply(*a)
-    )
+    eager_calls = count_applies(monkeypatch, triton_impl._EagerTritonShiftedWindow)
     results = {}
     for route in ("eager", "op"):
         leaves = [t.clone().requires_grad_() for t in (q, k, v)] + ([table.clone().requires_grad_()] if bias else [])
