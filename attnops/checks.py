@@ -16,6 +16,7 @@ from collections.abc import Iterator, Sequence
 from typing import Any, TypeVar
 
 import torch
+from typing_extensions import dataclass_transform
 
 __all__ = [
     "Inputs",
@@ -80,12 +81,14 @@ class Inputs:
         return len(_field_names(self))
 
 
+@dataclass_transform(frozen_default=True, eq_default=False)
 def inputs_dataclass(cls: type[_I]) -> type[_I]:
     """Make an :class:`Inputs` subclass a frozen dataclass and store its field names, in order,
     on the class (``FIELDS``): a constant that ``torch.compile`` reads without a guard on a
-    cache, and that ``fn(**inputs.kwargs())`` reads without building a tuple per call."""
+    cache, and that ``fn(**inputs.kwargs())`` reads without building a tuple per call.
+    ``dataclass_transform`` tells type checkers that the class gets a dataclass ``__init__``."""
     cls = dataclasses.dataclass(frozen=True, eq=False)(cls)
-    cls.FIELDS = tuple(f.name for f in dataclasses.fields(cls))  # type: ignore[attr-defined]
+    cls.FIELDS = tuple(f.name for f in dataclasses.fields(cls))  # type: ignore[arg-type, attr-defined]
     return cls
 
 
