@@ -49,6 +49,12 @@ class Inputs:
     #: the field names in order, set by :func:`inputs_dataclass`
     FIELDS: tuple[str, ...] = ()
 
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        # every subclass starts without field names of its own, so that a subclass of a
+        # decorated class made a plain dataclass reads its own fields, not its parent's
+        super().__init_subclass__(**kwargs)
+        cls.FIELDS = ()
+
     def keys(self) -> tuple[str, ...]:
         return _field_names(self)
 

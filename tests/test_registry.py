@@ -242,3 +242,10 @@ def test_inputs_read_as_a_mapping_of_their_own_fields_per_class():
             three["x"]
         assert (lambda **kw: kw)(**three) == {"a": x, "b": "s", "c": 1.5}
         assert three.kwargs() == {"a": x, "b": "s", "c": 1.5} and two.kwargs() == {"x": x, "y": 5}
+
+    @dataclasses.dataclass(frozen=True)
+    class TwoAndMore(Two):  # a plain dataclass below a decorated one: its own fields, not Two's
+        z: float = 0.5
+
+    assert TwoAndMore(x, 5).keys() == ("x", "y", "z") and TwoAndMore(x, 5).kwargs()["z"] == 0.5
+    assert Two.FIELDS == ("x", "y")
