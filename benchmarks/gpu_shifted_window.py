@@ -43,7 +43,6 @@ if DRY_RUN:
 # isort: split
 import argparse  # noqa: E402
 import contextlib  # noqa: E402
-import functools  # noqa: E402
 import itertools  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
@@ -373,23 +372,6 @@ def _host_us(fn, calls: int = 300) -> float:
     return host
 
 
-@functools.cache
-def _six_op_tables(w: int, device: str):
-    N, side = w * w, 2 * w - 1
-    e = torch.arange(side * side, device=device)
-    dr, dc = e // side - (w - 1), e % side - (w - 1)
-    t = torch.arange(N, device=device)
-    key_r, key_c = (t // w)[None, :] - dr[:, None], (t % w)[None, :] - dc[:, None]
-    valid = (key_r >= 0) & (key_r < w) & (key_c >= 0) & (key_c < w)
-    return torch.where(valid, t[None, :] * N + key_r * w + key_c, 0), valid
-
-
-def _six_op_bias_grad(ds_sum, w):
-    """The bias-gradient reduction before the zero slot (for the side-by-side host row)."""
-    index, valid = _six_op_tables(w, DEVICE)
-    return torch.where(valid, ds_sum[:, index], torch.zeros((), dtype=ds_sum.dtype, device=ds_sum.device)).sum(-1)
-
-
 def _OpsInBackward(n_ops: int):
     class OpsInBackward(torch.autograd.Function):
         @staticmethod
@@ -505,7 +487,6 @@ def host_breakdown():
             *args_b, HAS_BIAS=True, **meta_b
         ),
         "bias gradient from the partial sums": lambda: tb.bias_grad_from_pairs(partial.sum(0), w),
-        "bias gradient, the earlier six-op reduction": lambda: _six_op_bias_grad(partial[..., :-1].sum(0), w),
         "three token-major empties": lambda: [
             tc.token_major_empty(B, heads, H, W, d, q.dtype, q.device) for _ in "qkv"
         ],
