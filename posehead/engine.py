@@ -47,6 +47,7 @@ from .checkpoint import (
     warn_if_code_changed,
 )
 from .data import BOPFormatError, collate, ensure_default_dataset
+from .data.target_batch import TargetBatch
 from .distributed import init_distributed, synced_seconds
 from .evaluation import evaluate_model
 from .models import build_model
@@ -116,6 +117,8 @@ class _StopFlag:
 
 
 def _to_device(targets: Sequence[dict], device: torch.device) -> list[dict]:
+    if isinstance(targets, TargetBatch):  # collate's: one copy a field, not one a tensor
+        return targets.to(device, non_blocking=True)
     return [{k: v.to(device, non_blocking=True) for k, v in t.items()} for t in targets]
 
 

@@ -40,6 +40,7 @@ from torch.utils.data import Dataset
 from .bop_annotations import BOPFormatError, ImageRecord, load_scene, read_keyframes
 from .bop_objects import BOPObjects
 from .png import ImageReadError, read_image
+from .target_batch import TargetBatch
 
 __all__ = ["BOPDataset", "collate"]
 
@@ -225,7 +226,9 @@ def _image_size(path: str) -> tuple[int, int]:
 
 
 def collate(batch):
-    """``[(image, K, target)] -> (images (B,3,H,W), K (B,3,3), [target])``; sizes must agree."""
+    """``[(image, K, target)] -> (images (B,3,H,W), K (B,3,3), [target])``; sizes must agree. The
+    targets are a :class:`~posehead.data.target_batch.TargetBatch` (a list that crosses from
+    DataLoader workers as one tensor a field)."""
     images, Ks, targets = zip(*batch)
     sizes = {tuple(im.shape) for im in images}
     if len(sizes) > 1:
@@ -233,4 +236,4 @@ def collate(batch):
             f"images of different sizes {sorted(sizes)} in one batch; give the dataset an "
             "image_size so they are resized to one size"
         )
-    return torch.stack(images), torch.stack(Ks), list(targets)
+    return torch.stack(images), torch.stack(Ks), TargetBatch(targets)
