@@ -194,25 +194,25 @@ def _warps(block: int, wide: int) -> int:
 
 @functools.lru_cache(maxsize=256)
 def forward_config(n_windows: int, heads: int, window_size: int, dtype: torch.dtype) -> KernelConfig:
-    """Forward blocking: two windows a program. 16-bit: 4 warps, 2 pipeline stages (the next
-    window's q, k, v copied asynchronously; 149 registers for w = 7, d = 32 on sm_90). float32:
-    8 warps, 1 stage (chosen for IEEE dots on the FMA units, where 4 warps spill; with the
-    three-pass TF32 dots of :data:`FP32_DOTS` an H100 sweep found 4 warps, 2 stages twice as
-    fast, not adopted until a GPU run checks it: benchmarks/RESULTS.md)."""
-    half = dtype in (torch.float16, torch.bfloat16)
-    block = _block(window_size)
-    return KernelConfig(windows_per_program=2, num_warps=_warps(block, 4 if half else 8), num_stages=2 if half else 1)
+    """Forward blocking: two windows a program, 4 warps, 2 pipeline stages (the next window's q,
+    k, v copied asynchronously; 149 registers for w = 7, d = 32, bf16 on sm_90). float32 takes
+    the same since its tile products became three-pass TF32 on the tensor cores (:data:`FP32_DOTS`):
+    an H100 sweep at Swin-T stage 1 gave 0.194 ms against 0.436 for the 8 warps, 1 stage that IEEE
+    dots on the FMA units had needed (benchmarks/RESULTS.md). float64 (IEEE, FMA units) keeps 8
+    warps and 1 stage, where 4 warps spill."""
+    wide, stages = (8, 1) if dtype == torch.float64 else (4, 2)
+    return KernelConfig(windows_per_program=2, num_warps=_warps(_block(window_size), wide), num_stages=stages)
 
 
 @functools.lru_cache(maxsize=256)
 def backward_config(n_windows: int, heads: int, window_size: int, dtype: torch.dtype) -> KernelConfig:
-    """Backward blocking: 8 warps (P, dP, dS, the dS sum and three gradient tiles are live: 4
-    warps spill), 2 stages for 16-bit inputs, 1 for float32; enough windows a program that the
+    """Backward blocking: 4 warps, 2 stages (an H100 sweep at Swin-T stage 1: bf16 0.206 ms
+    against 0.308 with 8 warps, float32 0.697 against 1.216 with 8 warps and 1 stage;
+    benchmarks/RESULTS.md), 8 warps and 1 stage for float64; enough windows a program that the
     bias-gradient buffer (one N x N tile a program) holds about 1024 programs' tiles."""
-    half = dtype in (torch.float16, torch.bfloat16)
     per_program = max(1, triton.cdiv(n_windows * heads, 1024))
-    block = _block(window_size)
-    return KernelConfig(windows_per_program=per_program, num_warps=_warps(block, 8), num_stages=2 if half else 1)
+    wide, stages = (8, 1) if dtype == torch.float64 else (4, 2)
+    return KernelConfig(windows_per_program=per_program, num_warps=_warps(_block(window_size), wide), num_stages=stages)
 
 
 def token_major_empty(
