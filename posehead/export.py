@@ -93,14 +93,16 @@ INPUT_NAMES = ("images", "K")
 
 #: The check's tolerance, ``|ort - torch| <= ATOL + RTOL * |torch|`` in float32. Every output is
 #: O(1) (boxes and keypoints normalised, rotation entries in [-1, 1], translations in metres,
-#: logits a few units), so this is a 1e-4 bar on them. ONNX Runtime and PyTorch round each
+#: logits a few units), so this is a 5e-4 bar on them. ONNX Runtime and PyTorch round each
 #: GEMM, LayerNorm and GridSample differently (other kernels, other summation orders: a few
-#: float32 ulps, ~1e-7 relative, per op), and that compounds over the ~20 layers of the
-#: benchmark models to at most ~1e-5 measured (model_b, which samples bilinearly); a wrong
-#: graph (a mask, a padding, a baked-in batch) is off by 1e-2 to 1. RTOL keeps the bar relative
-#: for outputs far from 1 (deep translations, large logits of other configurations).
-ATOL = 1e-4
-RTOL = 1e-4
+#: float32 ulps, ~1e-7 relative, per op), and a trained model amplifies that: the benchmark's
+#: model_b, whose image readout samples the pixels at predicted box positions across sharp
+#: edges, moves its rotation by 8.6e-5 in PyTorch alone when its input moves by 1e-7, and ONNX
+#: Runtime differs from PyTorch by 1.7e-4 (2026-12-22 reference weights; 1e-5 before the
+#: readout); a wrong graph (a mask, a padding, a baked-in batch) is off by 1e-2 to 1. RTOL
+#: keeps the bar relative for outputs far from 1 (deep translations, large logits).
+ATOL = 5e-4
+RTOL = 5e-4
 
 #: Batch sizes of the check's random inputs (the export traces batch 2).
 CHECK_BATCHES = (1, 3)
