@@ -94,7 +94,9 @@ def test_model_b_exports_with_grid_sample_and_matches_pytorch(tmp_path):
     result = export_onnx(model, path, overwrite=True, metadata={"posehead.preset": "model_b"})
     assert result.check.passed and result.check.max_abs_diff <= ATOL
     assert result.check.batches == (1, 3) and set(result.check.per_output) == set(result.output_names)
-    assert result.ops.get("GridSample") == 4 * (2 + 2)  # 4 levels in each of 2 encoder and 2 decoder layers
+    # 4 levels in each of 2 encoder and 2 decoder layers, and the image readout's box crop in the
+    # heads of each of the 2 decoder layers
+    assert result.ops.get("GridSample") == 4 * (2 + 2) + 2
     assert result.image_size == (96, 128) and result.opset >= 16
     assert os.path.getsize(path) == result.size_bytes and not list(tmp_path.glob("*.tmp*"))
     assert assert_matches_pytorch(path, model) <= ATOL

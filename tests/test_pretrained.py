@@ -36,6 +36,11 @@ def weights_dir(tmp_path, monkeypatch):
     return tmp_path / "weights"
 
 
+#: The benchmark configuration without its box readout (what the reference weights before
+#: 2026-12-22 were trained at).
+NO_READOUT = dict(box_readout=0, box_readout_source="memory")
+
+
 def _export(preset, weights_dir, **changes):
     torch.manual_seed(0)
     model = posehead.build_model(preset, **{**BENCHMARK, **changes})
@@ -195,14 +200,19 @@ def test_warm_start_from_weights_of_other_classes_is_a_clear_error(weights_dir):
 def test_warm_start_may_grow_a_box_readout_and_computes_what_the_weights_did(weights_dir, tmp_path):
     """``--init-weights`` into a model with ``box_readout`` on loads weights trained without it
     (folder or ``last.pt``): the added modules start at zero output, so the outputs are the
-    weights' own; ``pretrained=True`` stays strict, and any other difference is still refused."""
+    weights' own; loading reference weights stays strict, and any other difference is still
+    refused."""
     from posehead.checkpoint import load_initial_weights
 
-    saved = _export("model_b", weights_dir).eval()
-    grown = posehead.build_model("model_b", **BENCHMARK, box_readout=2).eval()
+    def model_b(**changes):
+        return posehead.build_model("model_b", **{**BENCHMARK, **changes}).eval()
+
+    saved = _export("model_b", weights_dir, **NO_READOUT).eval()
+    grown = model_b(box_readout=2, box_readout_source="memory")
     record = load_initial_weights(grown, str(weights_dir), "model_b", list("abcdefgh"))
     assert record["grown"] == {"box_readout": {"weights": 0, "model": 2}}
-    plain = posehead.build_model("model_b", pretrained=True).eval()  # the same float16-rounded weights
+    plain = model_b(**NO_READOUT)  # the same float16-rounded weights, loaded strictly
+    pretrained_mod.load_pretrained(plain, "model_b")
     images, K = saved.example_inputs(2)
     images = images + torch.rand_like(images)  # random input, not the example's constant
     with torch.no_grad():
@@ -211,7 +221,7 @@ def test_warm_start_may_grow_a_box_readout_and_computes_what_the_weights_did(wei
         torch.testing.assert_close(b[key], a[key], rtol=0, atol=0)
     assert grown.heads.readout.proj.weight.abs().sum() == 0 and grown.heads.readout.norm.weight.eq(1).all()
     # the image-source readout (its crop CNN included) grows the same way
-    pixels = posehead.build_model("model_b", **BENCHMARK, box_readout=4, box_readout_source="image").eval()
+    pixels = model_b(box_readout=4, box_readout_source="image")
     record = load_initial_weights(pixels, str(weights_dir), "model_b", list("abcdefgh"))
     assert record["grown"] == {
         "box_readout": {"weights": 0, "model": 4},
@@ -221,25 +231,28 @@ def test_warm_start_may_grow_a_box_readout_and_computes_what_the_weights_did(wei
         c = pixels(images, K)
     for key in ("pred_logits", "pred_boxes", "pred_keypoints", "pred_rotation", "pred_translation"):
         torch.testing.assert_close(c[key], a[key], rtol=0, atol=0)
+    # the benchmark configuration carries a 16x16 image readout: these weights are not its own
+    with pytest.raises(ValueError, match="box_readout: weights 0, model 16"):
+        posehead.build_model("model_b", pretrained=True)
     with pytest.raises(ValueError, match=r"overrides \['box_readout'\] would change the architecture"):
         posehead.build_model("model_b", pretrained=True, box_readout=2)
     with pytest.raises(ValueError, match="box_readout: weights 0, model 2"):
-        pretrained_mod.load_pretrained(posehead.build_model("model_b", **BENCHMARK, box_readout=2), "model_b")
-    other = posehead.build_model("model_b", **BENCHMARK, box_readout=2, n_points=2)
+        pretrained_mod.load_pretrained(model_b(box_readout=2, box_readout_source="memory"), "model_b")
+    other = model_b(box_readout=2, box_readout_source="memory", n_points=2)
     with pytest.raises(ValueError, match="n_points: weights 4, model 2") as e:
         load_initial_weights(other, str(weights_dir), "model_b", list("abcdefgh"))
     assert "box_readout" not in str(e.value)
     # weights trained with a readout do not shrink into a model without one
-    _export("model_b", weights_dir, box_readout=2)
+    _export("model_b", weights_dir, box_readout=2, box_readout_source="memory")
     with pytest.raises(ValueError, match="box_readout: weights 2, model 0"):
-        load_initial_weights(posehead.build_model("model_b", **BENCHMARK), str(weights_dir), "model_b")
+        load_initial_weights(model_b(**NO_READOUT), str(weights_dir), "model_b")
     # a last.pt of a run without the readout grows the same way
     ckpt = tmp_path / "last.pt"
     from posehead.checkpoint import CHECKPOINT_FORMAT
 
     state = {"format": CHECKPOINT_FORMAT, "model": saved.state_dict(), "step": 3, "elapsed_s": 6.0, "init": None}
     torch.save({**state, "dataset": {}}, ckpt)
-    grown2 = posehead.build_model("model_b", **BENCHMARK, box_readout=2)
+    grown2 = model_b(box_readout=2, box_readout_source="memory")
     record = load_initial_weights(grown2, str(ckpt), "model_b")
     assert record["grown"] == {"initialised modules": ["heads.readout.norm", "heads.readout.proj"]}
     assert record["steps"] == 3

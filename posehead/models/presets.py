@@ -50,7 +50,10 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 #: The benchmark configuration shared by every preset on the embedded synthetic benchmark (8
 #: object classes, 96x128 images): small enough to train on one GPU in minutes and to run on a
-#: 2-core CPU, the same for all four so the comparison is fair.
+#: 2-core CPU, the same for all four so the comparison is fair. Its heads also read the input
+#: pixels on a 16x16 grid in each predicted box (``box_readout``, ``box_readout_source="image"``;
+#: not in the paper): at this size the rotation is not learnt from the attention features alone
+#: (CHANGELOG, issue 14), and every preset carries the same readout.
 BENCHMARK: dict[str, Any] = dict(
     num_classes=8,
     num_objects=10,
@@ -62,6 +65,8 @@ BENCHMARK: dict[str, Any] = dict(
     stem_channels=16,
     dropout=0.0,
     image_size=(96, 128),
+    box_readout=16,
+    box_readout_source="image",
 )
 
 
