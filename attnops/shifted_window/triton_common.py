@@ -192,27 +192,33 @@ def _warps(block: int, wide: int) -> int:
     return {16: 1, 32: 2, 64: wide}.get(block, 8)
 
 
+def _warps_and_stages(window_size: int, dtype: torch.dtype) -> tuple[int, int]:
+    """Warps and pipeline stages of both kernels: 4 and 2 for 16-bit and float32 (whose tile
+    products are three-pass TF32 on the tensor cores, :data:`FP32_DOTS`), 8 and 1 for float64
+    (IEEE dots on the FMA units, where 4 warps spill). An H100 sweep at Swin-T stage 1, best
+    windows per program (benchmarks/RESULTS.md): forward fp32 0.197 ms against 0.440 with 8
+    warps, 1 stage; backward bf16 0.198 against 0.305 with 8 warps, 2 stages, fp32 0.696 against
+    1.210 with 8 warps, 1 stage."""
+    wide, stages = (8, 1) if dtype == torch.float64 else (4, 2)
+    return _warps(_block(window_size), wide), stages
+
+
 @functools.lru_cache(maxsize=256)
 def forward_config(n_windows: int, heads: int, window_size: int, dtype: torch.dtype) -> KernelConfig:
-    """Forward blocking: two windows a program, 4 warps, 2 pipeline stages (the next window's q,
-    k, v copied asynchronously; 149 registers for w = 7, d = 32, bf16 on sm_90). float32 takes
-    the same since its tile products became three-pass TF32 on the tensor cores (:data:`FP32_DOTS`):
-    an H100 sweep at Swin-T stage 1 gave 0.194 ms against 0.436 for the 8 warps, 1 stage that IEEE
-    dots on the FMA units had needed (benchmarks/RESULTS.md). float64 (IEEE, FMA units) keeps 8
-    warps and 1 stage, where 4 warps spill."""
-    wide, stages = (8, 1) if dtype == torch.float64 else (4, 2)
-    return KernelConfig(windows_per_program=2, num_warps=_warps(_block(window_size), wide), num_stages=stages)
+    """Forward blocking: two windows a program (the next window's q, k, v copied asynchronously
+    with 2 stages; 149 registers for w = 7, d = 32, bf16 on sm_90); warps and stages as
+    :func:`_warps_and_stages`."""
+    warps, stages = _warps_and_stages(window_size, dtype)
+    return KernelConfig(windows_per_program=2, num_warps=warps, num_stages=stages)
 
 
 @functools.lru_cache(maxsize=256)
 def backward_config(n_windows: int, heads: int, window_size: int, dtype: torch.dtype) -> KernelConfig:
-    """Backward blocking: 4 warps, 2 stages (an H100 sweep at Swin-T stage 1: bf16 0.206 ms
-    against 0.308 with 8 warps, float32 0.697 against 1.216 with 8 warps and 1 stage;
-    benchmarks/RESULTS.md), 8 warps and 1 stage for float64; enough windows a program that the
-    bias-gradient buffer (one N x N tile a program) holds about 1024 programs' tiles."""
+    """Backward blocking: enough windows a program that the bias-gradient buffer (one N x N tile
+    a program) holds about 1024 programs' tiles; warps and stages as :func:`_warps_and_stages`."""
     per_program = max(1, triton.cdiv(n_windows * heads, 1024))
-    wide, stages = (8, 1) if dtype == torch.float64 else (4, 2)
-    return KernelConfig(windows_per_program=per_program, num_warps=_warps(_block(window_size), wide), num_stages=stages)
+    warps, stages = _warps_and_stages(window_size, dtype)
+    return KernelConfig(windows_per_program=per_program, num_warps=warps, num_stages=stages)
 
 
 def token_major_empty(
