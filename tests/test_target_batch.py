@@ -55,15 +55,14 @@ def test_pickle_round_trip_keeps_values_dtypes_shapes_and_empty_images(dataset):
     assert back[-1]["boxes"].shape == (0, 4)
 
 
-def test_to_copies_the_packed_fields_and_sees_later_edits(dataset):
+def test_packing_follows_later_edits_and_to_its_own_device_is_a_no_op(dataset):
     batch = pickle.loads(pickle.dumps(TargetBatch([dataset[i][2] for i in range(3)])))
-    moved = batch.to("cpu")
-    _assert_same(moved, batch)
-    assert len(_storages(moved)) <= len(batch[0])
+    assert batch.to("cpu") is batch  # already there, as Tensor.to
+    assert len(_storages(batch)) <= len(batch[0])
     batch[1] = {**batch[1], "boxes": batch[1]["boxes"] + 1.0}  # an entry replaced after unpickling
-    _assert_same(batch.to("cpu"), batch)
+    _assert_same(pickle.loads(pickle.dumps(batch)), batch)  # packed afresh, not the stale tensors
     batch.append(batch[0])
-    _assert_same(batch.to("cpu"), batch)
+    _assert_same(pickle.loads(pickle.dumps(batch)), batch)
 
 
 def test_mixed_fields_are_refused(dataset):

@@ -73,7 +73,11 @@ class TargetBatch(list):
         return _pack(list(self))
 
     def to(self, device: torch.device | str, non_blocking: bool = False) -> TargetBatch:
-        """The same targets on ``device``: one copy a field (the packed tensors), split there."""
+        """The same targets on ``device``: one copy a field (the packed tensors), split there;
+        ``self`` when every tensor is there already (as ``Tensor.to`` returns itself)."""
+        dev = torch.device(device)
+        if all(v.device == dev for d in self for v in d.values()):
+            return self
         keys, flats, shapes = self._packing()
         return _rebuild(keys, [f.to(device, non_blocking=non_blocking) for f in flats], shapes)
 
