@@ -10,18 +10,36 @@ its data pointer is 16-byte aligned, every other argument's value (ints whole, s
 and the value 1 are covered), the constexprs and launch options, and the current device. The
 first launch of a signature goes through ``kernel[grid]`` (compiling if needed), so a cache miss
 costs what a plain launch does. Under the Triton interpreter, or where the compiled kernel has
-no runner (another Triton version), every launch goes through ``kernel[grid]``.
+no runner (another Triton version), every launch goes through ``kernel[grid]``; so does every
+launch inside ``with cached_launches(False):`` (benchmarks time the two side by side).
 """
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from typing import Any
 
 import torch
 
-__all__ = ["CachedKernel"]
+__all__ = ["CachedKernel", "cached_launches"]
 
 _MAX_SIGNATURES = 256  # distinct shapes of one program; cleared (not evicted) past it
+
+
+_ENABLED = True  # process-wide, not per thread: autograd's device threads launch backwards
+
+
+@contextlib.contextmanager
+def cached_launches(enabled: bool = True) -> Iterator[None]:
+    """Within the block, :class:`CachedKernel` launches take the cached path only if ``enabled``
+    (with ``False``, every launch is a plain ``kernel[grid](...)``); restored on exit."""
+    global _ENABLED
+    before, _ENABLED = _ENABLED, enabled
+    try:
+        yield
+    finally:
+        _ENABLED = before
 
 
 def _signature_part(a: Any) -> Any:
@@ -45,7 +63,7 @@ class CachedKernel:
         return lambda *args, **meta: self.launch(grid, args, meta)
 
     def launch(self, grid: tuple[int, ...], args: tuple, meta: dict[str, Any]) -> None:
-        if not self._direct:
+        if not (self._direct and _ENABLED):
             self.kernel[grid](*args, **meta)
             return
         key = (tuple(map(_signature_part, args)), tuple(meta.items()), torch.cuda.current_device())

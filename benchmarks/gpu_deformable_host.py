@@ -14,7 +14,8 @@ points; fp32 unless ``BENCH_DTYPE``) and, for contrast, ``ycbv-enc b8 P4``:
    new inputs copied into the captured buffers; the replay must equal an eager call.
 
 Variants: the public call ``attnops.ms_deform_attn(impl="triton")`` with spatial shapes as a
-list and as a device tensor, the ``attnops::ms_deform_attn`` op called directly, and the
+list and as a device tensor, the list call again with Triton's own launch path instead of
+``attnops.triton_launch``'s cached one (what the cached launch buys), the ``attnops::ms_deform_attn`` op called directly, and the
 ``reference`` (``grid_sample``) as PyTorch's own anchor. ``BENCH_DRY_RUN=1`` runs tiny shapes
 on the CPU under the Triton interpreter (numbers meaningless, code paths not). The markdown
 table comes last; ``$OUT/gpu_deformable_host.json`` gets every figure when ``OUT`` is set.
@@ -34,6 +35,7 @@ import torch
 
 from attnops import ms_deform_attn
 from attnops.deformable import shapes_as_tensor
+from attnops.triton_launch import cached_launches
 
 CALLS = 3 if DRY_RUN else 500
 DTYPE = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}[os.environ.get("BENCH_DTYPE", "fp32")]
@@ -45,12 +47,17 @@ def sync() -> None:
         torch.cuda.synchronize()
 
 
+#: the public call with Triton's own launch path (``kernel[grid]``) instead of the cached one
+PLAIN = "attnops list shapes, plain launches"
+
+
 def variants(levels):
     """name → f(value, loc, attn) -> out, for the public call and the op."""
     shapes_t = shapes_as_tensor(levels, torch.device(DEVICE))
     cpu_kernel = "triton"  # CPU tensors (dry run) run the kernels under the interpreter
     return {
         "attnops list shapes": lambda v, loc, a: ms_deform_attn(v, levels, None, loc, a, impl="triton"),
+        PLAIN: lambda v, loc, a: ms_deform_attn(v, levels, None, loc, a, impl="triton"),
         "attnops tensor shapes": lambda v, loc, a: ms_deform_attn(v, shapes_t, None, loc, a, impl="triton"),
         "op direct": lambda v, loc, a: torch.ops.attnops.ms_deform_attn(v, shapes_t, loc, a, cpu_kernel, True),
         "reference": lambda v, loc, a: ms_deform_attn(v, levels, None, loc, a, impl="reference"),
@@ -83,14 +90,15 @@ def measure_shape(name: str) -> None:
             return torch.autograd.grad(f(value, loc, attn), (value, loc, attn), grad)
 
         calls = CALLS if vname != "reference" or DEVICE == "cuda" else 3
-        row = dict(
-            shape=name,
-            variant=vname,
-            fwd_wall_us=wall_us(fwd, calls),
-            fb_wall_us=wall_us(fwd_bwd, calls),
-            fwd_kernel_us=1e3 * do_bench(fwd),
-            fb_kernel_us=1e3 * do_bench(fwd_bwd),
-        )
+        with cached_launches(vname != PLAIN):  # the backward too: it launches inside autograd.grad
+            row = dict(
+                shape=name,
+                variant=vname,
+                fwd_wall_us=wall_us(fwd, calls),
+                fb_wall_us=wall_us(fwd_bwd, calls),
+                fwd_kernel_us=1e3 * do_bench(fwd),
+                fb_kernel_us=1e3 * do_bench(fwd_bwd),
+            )
         RESULTS["rows"].append(row)
         log(
             f"{name} {vname}: fwd {row['fwd_wall_us']:.0f} us wall / {row['fwd_kernel_us']:.0f} us events, "
@@ -198,7 +206,7 @@ def main() -> int:
             f"| {r['shape']} | {r['variant']} | {r['fwd_wall_us']:.1f} | {r['fwd_kernel_us']:.1f} | "
             f"{r['fb_wall_us']:.1f} | {r['fb_kernel_us']:.1f} |"
         )
-    ok = len(RESULTS["rows"]) == 8 and "max_rel_err" in RESULTS["graph"] or DEVICE != "cuda"
+    ok = len(RESULTS["rows"]) == 2 * len(variants([(1, 1)])) and "max_rel_err" in RESULTS["graph"] or DEVICE != "cuda"
     return 0 if ok else 1
 
 

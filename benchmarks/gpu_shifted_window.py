@@ -22,7 +22,9 @@ printed and the rest goes on):
    once, at the measured device-to-device copy bandwidth);
 3. a sweep of the Triton blockings (windows per program x warps) at the Swin-T shape;
 4. posehead ``model_a`` forward fps at batch 8 under bf16 autocast, the same weights with
-   the ``sdpa`` and the ``triton`` shifted-window attention.
+   the ``sdpa`` and the ``triton`` shifted-window attention, eager (and ``triton-plain``:
+   Triton's own launch path instead of ``attnops.triton_launch``'s cached one) and under CUDA
+   graphs (``torch.compile(mode="reduce-overhead")``; eager only in a dry run).
 
 ``--budget-s`` (default 150) is the time after which optional work (the sweep, the reference
 timings) is skipped. ``--dry-run`` smoke-tests the script on a CPU: Triton interpreter, tiny
@@ -68,7 +70,9 @@ DTYPES = {"bf16": torch.bfloat16, "fp32": torch.float32} if not DRY_RUN else {"f
 REL_TOL = {"fp32": 1e-5, "bf16": 1e-2}
 #: "triton-op" is the same kernels through the torch.library op (the route torch.compile takes,
 #: and every eager call's route before the eager autograd.Function): host cost side by side
-IMPLS = ("reference", "sdpa", "triton", "triton-op")
+#: "triton-plain" is "triton" with every kernel launched by plain ``kernel[grid]`` instead of
+#: attnops.triton_launch.CachedKernel's cached runner: what the cached launch buys, side by side
+IMPLS = ("reference", "sdpa", "triton", "triton-plain", "triton-op")
 #: float32 only: the kernels with true-fp32 (IEEE, FMA-unit) tile products instead of the
 #: default three-pass TF32 (attnops.shifted_window.triton_common.FP32_DOTS), side by side
 FP32_ONLY_IMPLS = ("triton-ieee",)
@@ -146,8 +150,17 @@ def fp32_dots(impl):
         triton_common.FP32_DOTS = before
 
 
+@contextlib.contextmanager
+def launch_mode(impl):
+    """Run ``impl`` with plain Triton launches ("triton-plain") or cached ones (everything else)."""
+    from attnops.triton_launch import cached_launches
+
+    with cached_launches(impl != "triton-plain"):
+        yield
+
+
 def call(impl, q, k, v, w, s, table):
-    if impl == "triton-ieee":
+    if impl in ("triton-ieee", "triton-plain"):
         impl = "triton"
     if impl == "triton-op":
         return torch.ops.attnops.shifted_window_attention(q, k, v, w, s, table, "torch", True)
@@ -248,7 +261,11 @@ def time_variant(label, spec, dtype_name, impl):
     row["fwd_ms"] = bench_ms(fwd, heavy)
     row["fwd_bwd_ms"] = bench_ms(fwd_bwd, heavy)
     row["fwd_extra_bytes"] = forward_peak_extra_bytes(fwd, q.numel() * q.element_size())
-    if impl in ("triton", "triton-ieee"):  # the launchers alone: the public call adds validation and dispatch
+    if impl in (
+        "triton",
+        "triton-ieee",
+        "triton-plain",
+    ):  # the launchers alone: the public call adds validation and dispatch
         row["kernel_fwd_ms"] = bench_ms(lambda: kernels.shifted_window_attention_forward_triton(q, k, v, w, s, table))
         row["kernel_bwd_ms"] = bench_ms(
             lambda: kernels.shifted_window_attention_backward_triton(grad_out, q, k, v, w, s, table)
@@ -301,18 +318,26 @@ def model_fps():
     K = torch.tensor([[500.0, 0, size[1] / 2], [0, 500.0, size[0] / 2], [0, 0, 1]]).expand(batch, 3, 3).clone()
     dtype = "float32" if DRY_RUN else "bfloat16"
     outputs = {}
-    for impl in ("sdpa", "triton"):
-        for m in model.modules():
-            if isinstance(m, ShiftedWindowAttention):
-                m.impl = impl
-        r = measure_fps(model, images, K, DEVICE, dtype, max_seconds=0.2 if DRY_RUN else 3.0)
-        with torch.no_grad(), torch.autocast(DEVICE, dtype=torch.bfloat16, enabled=not DRY_RUN):
-            outputs[impl] = model(images.to(DEVICE), K.to(DEVICE))["pred_logits"].float()
-        row = {"impl": impl, "batch": batch, "dtype": dtype, "fps": r["fps"], "median_ms": r["median_s"] * 1e3}
-        RESULTS["model_fps"].append(row)
-        log(
-            f"model_a forward batch {batch} {dtype} shifted_window={impl}: {r['fps']:.0f} fps ({row['median_ms']:.2f} ms)"
-        )
+    # eager, then CUDA graphs (torch.compile "reduce-overhead", what posehead's --compile flag
+    # uses): eager Model-A is bound by its host launches, the graphs show what the kernels buy
+    for mode in ("off",) if DRY_RUN else ("off", "reduce-overhead"):
+        for impl in ("sdpa", "triton", "triton-plain") if mode == "off" else ("sdpa", "triton"):
+            for m in model.modules():
+                if isinstance(m, ShiftedWindowAttention):
+                    m.impl = "triton" if impl == "triton-plain" else impl
+            torch._dynamo.reset()  # a compiled model must not keep the other impl's graph
+            with launch_mode(impl):
+                r = measure_fps(model, images, K, DEVICE, dtype, max_seconds=0.2 if DRY_RUN else 3.0, compile=mode)
+            if mode == "off" and impl != "triton-plain":
+                with torch.no_grad(), torch.autocast(DEVICE, dtype=torch.bfloat16, enabled=not DRY_RUN):
+                    outputs[impl] = model(images.to(DEVICE), K.to(DEVICE))["pred_logits"].float()
+            row = {"impl": impl, "batch": batch, "dtype": dtype, "compile": mode, "fps": r["fps"]}
+            row["median_ms"] = r["median_s"] * 1e3
+            RESULTS["model_fps"].append(row)
+            log(
+                f"model_a forward batch {batch} {dtype} compile={mode} shifted_window={impl}: {r['fps']:.0f} fps "
+                f"({row['median_ms']:.2f} ms)"
+            )
     # the same weights either way: the class logits agree to the dtype's rounding
     diff = ((outputs["sdpa"] - outputs["triton"]).abs().max() / outputs["sdpa"].abs().max()).item()
     RESULTS["model_logits_rel_diff"] = diff
@@ -482,6 +507,9 @@ def host_breakdown():
         "forward kernel[grid](...) alone": lambda: tf._swin_attn_fwd_kernel[(groups_f * heads,)](
             *args_f, HAS_BIAS=True, **meta_f
         ),
+        "forward CachedKernel launch (what the launcher uses)": lambda: tf._swin_attn_fwd_launch[(groups_f * heads,)](
+            *args_f, HAS_BIAS=True, **meta_f
+        ),
         "backward launcher": lambda: kernels.shifted_window_attention_backward_triton(grad_out, q, k, v, w, s, table),
         "backward kernel[grid](...) alone": lambda: tb._swin_attn_bwd_kernel[(groups_b * heads,)](
             *args_b, HAS_BIAS=True, **meta_b
@@ -625,11 +653,12 @@ def tables() -> str:
                 f"| {r['fwd_ms']:.3f} | {r['bwd_ms']:.3f} |"
             )
     if RESULTS["model_fps"]:
-        lines.append("\n| model | batch | dtype | shifted_window impl | fps | ms / batch |")
-        lines.append("|---|---:|---|---|---:|---:|")
+        lines.append("\n| model | batch | dtype | compile | shifted_window impl | fps | ms / batch |")
+        lines.append("|---|---:|---|---|---|---:|---:|")
         for r in RESULTS["model_fps"]:
             lines.append(
-                f"| model_a (BENCHMARK) | {r['batch']} | {r['dtype']} | {r['impl']} | {r['fps']:.0f} | {r['median_ms']:.2f} |"
+                f"| model_a (BENCHMARK) | {r['batch']} | {r['dtype']} | {r['compile']} | {r['impl']} | {r['fps']:.0f} "
+                f"| {r['median_ms']:.2f} |"
             )
         lines.append(
             f"\npred_logits sdpa vs triton: max |diff| / max |logit| {RESULTS.get('model_logits_rel_diff', math.nan):.1e}"
@@ -690,7 +719,7 @@ def main(argv=None) -> int:
                 for impl in IMPLS + (FP32_ONLY_IMPLS if dtype_name == "fp32" else ()):
                     if impl == "reference" and time.time() - T0 > args.budget_s - 60:
                         continue
-                    with fp32_dots(impl):
+                    with fp32_dots(impl), launch_mode(impl):
                         guarded(f"time {label} {dtype_name} {impl}", time_variant, label, spec, dtype_name, impl)
     if "sweep" in args.parts:
         for label, spec in SWIN_T.items():

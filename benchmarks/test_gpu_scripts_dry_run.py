@@ -45,8 +45,8 @@ def test_gpu_models_dry_run_measures_every_preset():
 
 def test_gpu_deformable_host_dry_run_times_every_variant():
     out = dry_run("benchmarks.gpu_deformable_host")
-    rows = re.findall(r"^\| (ycbv-\w+ b8 \w+) \| ([\w ]+) \| [\d.]+ \| [\d.]+ \| [\d.]+ \| [\d.]+ \|$", out, re.M)
-    assert len(rows) == 8, out[-2000:]
+    rows = re.findall(r"^\| (ycbv-\w+ b8 \w+) \| ([\w ,]+) \| [\d.]+ \| [\d.]+ \| [\d.]+ \| [\d.]+ \|$", out, re.M)
+    assert len(rows) == 10, out[-2000:]
     assert "FAILED" not in out and "profile, self CPU us per forward+backward call" in out
 
 
@@ -64,9 +64,9 @@ def test_gpu_shifted_window_dry_run_checks_times_and_writes_json(tmp_path):
     assert {(r["shape"], r["impl"]) for r in results["timings"]} >= {
         (shape, impl)
         for shape in ("swin-t stage1 (dry)", "model_a s0 (dry)")
-        for impl in ("sdpa", "triton", "reference")
+        for impl in ("sdpa", "triton", "triton-plain", "reference")
     }
-    assert results["sweep"] and [r["impl"] for r in results["model_fps"]] == ["sdpa", "triton"]
+    assert results["sweep"] and [r["impl"] for r in results["model_fps"]] == ["sdpa", "triton", "triton-plain"]
     assert results["model_logits_rel_diff"] < 1e-5
     assert out.rstrip().splitlines()[-1].startswith("total ")
 

@@ -31,6 +31,7 @@ import torch
 import triton
 import triton.language as tl
 
+from ..triton_launch import CachedKernel
 from .triton_common import (
     _SIZES,
     KernelConfig,
@@ -164,6 +165,10 @@ def _fixed_point_to_float_kernel(fixed_ptr, out_ptr, inv_scale_ptr, N, BLOCK: tl
     tl.store(out_ptr + offsets, out, mask=mask)
 
 
+#: launches _ms_deform_attn_bwd_kernel without JITFunction.run's per-call binding (attnops.triton_launch)
+_ms_deform_attn_bwd_launch = CachedKernel(_ms_deform_attn_bwd_kernel)
+
+
 def fixed_point_scale(
     grad_out: torch.Tensor, attention_weights: torch.Tensor, compute_dtype: torch.dtype
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -235,7 +240,7 @@ def ms_deform_attn_backward_triton(
     cfg = config or backward_config(Q, P, D)
     n_qblocks = triton.cdiv(Q, cfg.block_q)
     grid = (n_qblocks * M * B,)
-    _ms_deform_attn_bwd_kernel[grid](
+    _ms_deform_attn_bwd_launch[grid](
         value,
         shapes,
         loc,

@@ -7,6 +7,7 @@ import torch
 import triton
 import triton.language as tl
 
+from ..triton_launch import CachedKernel
 from .triton_common import (
     _SIZES,
     KernelConfig,
@@ -94,6 +95,10 @@ def _ms_deform_attn_fwd_kernel(
     )
 
 
+#: launches _ms_deform_attn_fwd_kernel without JITFunction.run's per-call binding (attnops.triton_launch)
+_ms_deform_attn_fwd_launch = CachedKernel(_ms_deform_attn_fwd_kernel)
+
+
 def ms_deform_attn_forward_triton(
     value: torch.Tensor,
     spatial_shapes: torch.Tensor,
@@ -123,7 +128,7 @@ def ms_deform_attn_forward_triton(
     cfg = config or forward_config(Q, P, D, value.dtype)
     n_qblocks = triton.cdiv(Q, cfg.block_q)
     grid = (n_qblocks * M * B,)
-    _ms_deform_attn_fwd_kernel[grid](
+    _ms_deform_attn_fwd_launch[grid](
         value,
         shapes,
         loc,

@@ -20,6 +20,7 @@ import torch
 import triton
 import triton.language as tl
 
+from ..triton_launch import CachedKernel
 from .triton_common import (
     _SIZES,
     KernelConfig,
@@ -108,6 +109,10 @@ def _swin_attn_bwd_kernel(
         tl.store(slot + WINDOW * WINDOW * WINDOW * WINDOW + t, tl.zeros([BLOCK], dtype=cdt), mask=t < 1)
 
 
+#: launches _swin_attn_bwd_kernel without JITFunction.run's per-call binding (attnops.triton_launch)
+_swin_attn_bwd_launch = CachedKernel(_swin_attn_bwd_kernel)
+
+
 def shifted_window_attention_backward_triton(
     grad_out: torch.Tensor,
     q: torch.Tensor,
@@ -141,7 +146,7 @@ def shifted_window_attention_backward_triton(
     has_bias = rel_pos_bias is not None
     bias = rel_pos_bias.contiguous() if rel_pos_bias is not None else q
     partial = torch.empty(groups if has_bias else 0, heads, N * N + 1, dtype=compute, device=q.device)
-    _swin_attn_bwd_kernel[(groups * heads,)](
+    _swin_attn_bwd_launch[(groups * heads,)](
         q, k, v, bias, grad_out, dq, dk, dv, partial,
         *q.stride(), *k.stride(), *v.stride(), *grad_out.stride(), *dq.stride(), *sizes,
         HAS_BIAS=has_bias, **meta,

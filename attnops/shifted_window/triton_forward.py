@@ -7,6 +7,7 @@ import torch
 import triton
 import triton.language as tl
 
+from ..triton_launch import CachedKernel
 from .triton_common import (
     _SIZES,
     KernelConfig,
@@ -70,6 +71,10 @@ def _swin_attn_fwd_kernel(
         tl.store(out_ptr + base + offs, out.to(out_ptr.dtype.element_ty), mask=mask)
 
 
+#: launches _swin_attn_fwd_kernel without JITFunction.run's per-call binding (attnops.triton_launch)
+_swin_attn_fwd_launch = CachedKernel(_swin_attn_fwd_kernel)
+
+
 def shifted_window_attention_forward_triton(
     q: torch.Tensor,
     k: torch.Tensor,
@@ -92,7 +97,7 @@ def shifted_window_attention_forward_triton(
     cfg = config or forward_config(B * -(-H // window_size) * -(-W // window_size), heads, window_size, q.dtype)
     sizes, meta, groups = _common_args(q, window_size, shift_size, (q, k, v, out), cfg)
     bias = rel_pos_bias.contiguous() if rel_pos_bias is not None else q
-    _swin_attn_fwd_kernel[(groups * heads,)](
+    _swin_attn_fwd_launch[(groups * heads,)](
         q, k, v, bias, out, *q.stride(), *k.stride(), *v.stride(), *out.stride(), *sizes,
         HAS_BIAS=rel_pos_bias is not None, **meta,
     )  # fmt: skip
