@@ -183,3 +183,17 @@ def test_posehead_preset_compiles_fullgraph(preset):
         if want is not None:
             torch.testing.assert_close(got, want, atol=1e-4, rtol=1e-3)
     assert counter.graphs == 1
+
+
+def test_shifted_window_sdpa_compiles_with_inductor_at_a_padded_shifted_shape():
+    """Inductor itself (not aot_eager): model_a's stage-0 map, 24x32 tokens padded to 28x35 by
+    window 7, shift 3. The window index maps once computed ``(arange - s) % Hp`` and Inductor
+    (torch 2.11-2.13) failed on the scatter after it ("VR[-int_oo, -1]"), breaking
+    ``torch.compile`` of Model-A with this implementation."""
+    g = torch.Generator().manual_seed(0)
+    q, k, v = (torch.randn(1, 2, 24, 32, 4, generator=g) for _ in range(3))
+    table = 0.02 * torch.randn(2, 13 * 13, generator=g)
+    torch._dynamo.reset()
+    compiled = torch.compile(attnops.shifted_window_attention, fullgraph=True, backend="inductor")
+    out = compiled(q, k, v, 7, 3, table, impl="sdpa")
+    torch.testing.assert_close(out, attnops.shifted_window_attention(q, k, v, 7, 3, table, impl="reference"))

@@ -40,9 +40,12 @@ def window_gather_index(
     """
     w, s = window_size, shift_size
     Hp, Wp = padded_size(H, w), padded_size(W, w)
-    # after rolling by -s, token (i, j) sits at (a, b) = ((i - s) mod Hp, (j - s) mod Wp)
-    a = (torch.arange(H, device=device) - s) % Hp  # (H,)
-    b = (torch.arange(W, device=device) - s) % Wp  # (W,)
+    # after rolling by -s, token (i, j) sits at (a, b) = ((i - s) mod Hp, (j - s) mod Wp); the
+    # dividend is kept non-negative (+ Hp): Inductor (torch 2.11-2.13) fails to compile the
+    # scatter below from a mod of a possibly negative tensor ("AssertionError: (VR[-int_oo, oo],
+    # VR[-int_oo, -1])"), which broke torch.compile of every model with this implementation
+    a = (torch.arange(H, device=device) + (Hp - s)) % Hp  # (H,)
+    b = (torch.arange(W, device=device) + (Wp - s)) % Wp  # (W,)
     window = (a[:, None] // w) * (Wp // w) + b[None, :] // w  # (H, W)
     inside = (a[:, None] % w) * w + b[None, :] % w  # (H, W)
     slot = (window * (w * w) + inside).flatten()  # (H*W,)
