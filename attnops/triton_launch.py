@@ -42,12 +42,6 @@ def cached_launches(enabled: bool = True) -> Iterator[None]:
         _ENABLED = before
 
 
-def _signature_part(a: Any) -> Any:
-    if isinstance(a, torch.Tensor):
-        return (a.dtype, a.data_ptr() % 16 == 0)
-    return a
-
-
 class CachedKernel:
     """Wraps a ``@triton.jit`` function ``kernel``; ``CachedKernel(kernel)[grid](*args, **meta)``
     launches like ``kernel[grid](*args, **meta)`` (module docstring). ``args`` are the kernel's
@@ -66,7 +60,13 @@ class CachedKernel:
         if not (self._direct and _ENABLED):
             self.kernel[grid](*args, **meta)
             return
-        key = (tuple(map(_signature_part, args)), tuple(meta.items()), torch.cuda.current_device())
+        # ints (most arguments) as they are, tensors as (dtype, 16-byte aligned), anything else as
+        # it is; inline, not a function per argument: this key is most of the cached launch's cost
+        sig = [
+            a if type(a) is int else (a.dtype, a.data_ptr() % 16 == 0) if isinstance(a, torch.Tensor) else a
+            for a in args
+        ]
+        key = (tuple(sig), tuple(meta.items()), torch.cuda.current_device())
         hit = self._compiled.get(key)
         if hit is not None:
             compiled, constexprs = hit
