@@ -15,8 +15,9 @@ points; fp32 unless ``BENCH_DTYPE``) and, for contrast, ``ycbv-enc b8 P4``:
 
 Variants: the public call ``attnops.ms_deform_attn(impl="triton")`` with spatial shapes as a
 list and as a device tensor, the list call again with Triton's own launch path instead of
-``attnops.triton_launch``'s cached one (what the cached launch buys), the ``attnops::ms_deform_attn`` op called directly, and the
-``reference`` (``grid_sample``) as PyTorch's own anchor. ``BENCH_DRY_RUN=1`` runs tiny shapes
+``attnops.triton_launch``'s cached one (what the cached launch buys), the
+``attnops::ms_deform_attn`` op called directly, and the ``reference`` (``grid_sample``) as
+PyTorch's own anchor. ``BENCH_DRY_RUN=1`` runs tiny shapes
 on the CPU under the Triton interpreter (numbers meaningless, code paths not). The markdown
 table comes last; ``$OUT/gpu_deformable_host.json`` gets every figure when ``OUT`` is set.
 """

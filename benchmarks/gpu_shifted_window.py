@@ -412,6 +412,28 @@ def _OpsInBackward(n_ops: int):
     return OpsInBackward
 
 
+def _host_us_inside_a_backward(steps: dict, threads: bool, calls: int) -> dict:
+    """name -> :func:`_host_us` of each step, timed inside one autograd backward: on autograd's
+    CUDA device thread (``threads``) or on the calling thread. The hand-over is paid once per
+    backward, so these are the steps' own costs on that thread."""
+    found: dict = {}
+
+    class Timed(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, a):
+            return a * 1
+
+        @staticmethod
+        def backward(ctx, g):
+            found.update((name, _host_us(fn, calls)) for name, fn in steps.items())
+            return g
+
+    leaf = torch.randn(8, device=DEVICE, requires_grad=True)
+    with torch.autograd.set_multithreading_enabled(threads):
+        torch.autograd.grad(Timed.apply(leaf), leaf, torch.ones_like(leaf))
+    return found
+
+
 def _probe_function(backward_body):
     """An autograd.Function: the Triton forward (no bias), and ``backward_body(q, k, v, grad)``."""
 
@@ -542,6 +564,12 @@ def host_breakdown():
         us = _host_us(fn, 20 if DRY_RUN else 300)
         RESULTS["host_breakdown"][name] = us
         log(f"host {label} {name}: {us:.1f} us per call")
+    # the launch rows again inside a backward: is a launch itself slower on autograd's device thread?
+    launch_rows = {n: f for n, f in rows.items() if "autograd" not in n and not n.startswith("public")}
+    for threads in (True, False):
+        for name, us in _host_us_inside_a_backward(launch_rows, threads, 20 if DRY_RUN else 300).items():
+            RESULTS["host_breakdown"][f"{name}, inside a backward, device threads {threads}"] = us
+            log(f"host {label} {name}, inside a backward, device threads {'on' if threads else 'off'}: {us:.1f} us")
     result = autograd_breakdown(
         lambda: call("triton", *leaves[:3], w, s, leaves[3]), leaves, grad_out, DEVICE, calls=10 if DRY_RUN else 300
     )

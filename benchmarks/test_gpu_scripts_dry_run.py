@@ -50,12 +50,6 @@ def test_gpu_deformable_host_dry_run_times_every_variant():
     assert "FAILED" not in out and "profile, self CPU us per forward+backward call" in out
 
 
-def test_gpu_launch_thread_dry_run_times_every_step_on_every_thread():
-    out = dry_run("benchmarks.gpu_launch_thread")
-    rows = re.findall(r"^\| ([^|]+) \| ([\d.]+) \| ([\d.]+) \| ([\d.]+) \| ([\d.]+) \|$", out, re.M)
-    assert len(rows) == 6 and all(float(v) > 0 for r in rows for v in r[1:]), out[-2000:]
-
-
 @pytest.mark.slow
 def test_gpu_shifted_window_dry_run_checks_times_and_writes_json(tmp_path):
     path = tmp_path / "swin.json"
@@ -74,6 +68,10 @@ def test_gpu_shifted_window_dry_run_checks_times_and_writes_json(tmp_path):
     }
     assert results["sweep"] and [r["impl"] for r in results["model_fps"]] == ["sdpa", "triton", "triton-plain"]
     assert results["model_logits_rel_diff"] < 1e-5
+    host = results["host_breakdown"]
+    for threads in (True, False):  # the launch rows timed inside a backward, on each thread
+        inside = [v for k, v in host.items() if k.endswith(f"inside a backward, device threads {threads}")]
+        assert len(inside) >= 5 and all(v > 0 for v in inside)
     assert out.rstrip().splitlines()[-1].startswith("total ")
 
 
