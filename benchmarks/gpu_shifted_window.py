@@ -541,6 +541,9 @@ def host_breakdown():
             tc.token_major_empty(B, heads, H, W, d, q.dtype, q.device) for _ in "qkv"
         ],
         "autograd.grad of x * 2 (autograd's floor)": lambda: torch.autograd.grad(x * 2, x, x),
+        # controls for the inside-a-backward rows: Python alone, and one CUDA runtime query
+        "pure Python, sum(range(1000))": lambda: sum(range(1000)),
+        "torch.cuda.current_stream()": torch.cuda.current_stream if not DRY_RUN else lambda: None,
     }
     # a candidate: Triton's compiled kernel launched directly (no argument binding, no
     # specialisation key, no cache lookup per call), checked against the launcher first
