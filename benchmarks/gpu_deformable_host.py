@@ -90,6 +90,10 @@ def measure_shape(name: str) -> None:
         def fwd_bwd(f=f):
             return torch.autograd.grad(f(value, loc, attn), (value, loc, attn), grad)
 
+        def fwd_bwd_one_thread(f=f):  # the backward on the calling thread: no device-thread hand-over
+            with torch.autograd.set_multithreading_enabled(False):
+                return fwd_bwd(f)
+
         calls = CALLS if vname != "reference" or DEVICE == "cuda" else 3
         with cached_launches(vname != PLAIN):  # the backward too: it launches inside autograd.grad
             row = dict(
@@ -97,13 +101,15 @@ def measure_shape(name: str) -> None:
                 variant=vname,
                 fwd_wall_us=wall_us(fwd, calls),
                 fb_wall_us=wall_us(fwd_bwd, calls),
+                fb_wall_threads_off_us=wall_us(fwd_bwd_one_thread, calls),
                 fwd_kernel_us=1e3 * do_bench(fwd),
                 fb_kernel_us=1e3 * do_bench(fwd_bwd),
             )
         RESULTS["rows"].append(row)
         log(
             f"{name} {vname}: fwd {row['fwd_wall_us']:.0f} us wall / {row['fwd_kernel_us']:.0f} us events, "
-            f"fwd+bwd {row['fb_wall_us']:.0f} / {row['fb_kernel_us']:.0f}"
+            f"fwd+bwd {row['fb_wall_us']:.0f} / {row['fb_kernel_us']:.0f}, "
+            f"device threads off {row['fb_wall_threads_off_us']:.0f} us wall"
         )
 
 
@@ -200,12 +206,15 @@ def main() -> int:
     if os.environ.get("OUT"):
         with open(os.path.join(os.environ["OUT"], "gpu_deformable_host.json"), "w") as f:
             json.dump(RESULTS, f, indent=1)
-    print("\n| shape | variant | fwd wall µs | fwd events µs | fwd+bwd wall µs | fwd+bwd events µs |")
-    print("|---|---|---:|---:|---:|---:|")
+    print(
+        "\n| shape | variant | fwd wall µs | fwd events µs | fwd+bwd wall µs | fwd+bwd events µs "
+        "| fwd+bwd wall µs, device threads off |"
+    )
+    print("|---|---|---:|---:|---:|---:|---:|")
     for r in RESULTS["rows"]:
         print(
             f"| {r['shape']} | {r['variant']} | {r['fwd_wall_us']:.1f} | {r['fwd_kernel_us']:.1f} | "
-            f"{r['fb_wall_us']:.1f} | {r['fb_kernel_us']:.1f} |"
+            f"{r['fb_wall_us']:.1f} | {r['fb_kernel_us']:.1f} | {r['fb_wall_threads_off_us']:.1f} |"
         )
     ok = len(RESULTS["rows"]) == 2 * len(variants([(1, 1)])) and "max_rel_err" in RESULTS["graph"] or DEVICE != "cuda"
     return 0 if ok else 1

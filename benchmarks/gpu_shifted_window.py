@@ -76,6 +76,8 @@ IMPLS = ("reference", "sdpa", "triton", "triton-plain", "triton-op")
 #: float32 only: the kernels with true-fp32 (IEEE, FMA-unit) tile products instead of the
 #: default three-pass TF32 (attnops.shifted_window.triton_common.FP32_DOTS), side by side
 FP32_ONLY_IMPLS = ("triton-ieee",)
+#: also timed with autograd's device threads off and replayed from a CUDA graph
+HOST_FREE_IMPLS = ("sdpa", "triton")
 T0 = time.time()
 RESULTS: dict = {"correctness": [], "timings": [], "sweep": [], "model_fps": [], "profiles": {}, "errors": []}
 
@@ -260,6 +262,18 @@ def time_variant(label, spec, dtype_name, impl):
     row = {"shape": label, "dtype": dtype_name, "impl": impl, "spec": spec}
     row["fwd_ms"] = bench_ms(fwd, heavy)
     row["fwd_bwd_ms"] = bench_ms(fwd_bwd, heavy)
+    if impl in HOST_FREE_IMPLS:
+        # the same call without autograd's device-thread hand-over, and without any host cost
+        # (replayed from a CUDA graph): what the implementations cost where the host is not the bound
+        def fwd_bwd_one_thread():
+            with torch.autograd.set_multithreading_enabled(False):
+                return fwd_bwd()
+
+        row["fwd_bwd_threads_off_ms"] = bench_ms(fwd_bwd_one_thread)
+        for key, fn in (("graph_fwd_ms", fwd), ("graph_fwd_bwd_ms", fwd_bwd)) if not DRY_RUN else ():
+            replay = guarded(f"graph {label} {dtype_name} {impl} {key}", graphed, fn)
+            if replay is not None:
+                row[key] = bench_ms(replay)
     row["fwd_extra_bytes"] = forward_peak_extra_bytes(fwd, q.numel() * q.element_size())
     if impl in (
         "triton",
@@ -279,6 +293,20 @@ def time_variant(label, spec, dtype_name, impl):
         + (f"  fwd extra {extra / 2**20:.1f} MiB" if extra is not None else "")
         + (f"  kernels {row['kernel_fwd_ms']:.3f} / {row['kernel_bwd_ms']:.3f} ms" if "kernel_fwd_ms" in row else "")
     )
+
+
+def graphed(fn):
+    """``fn`` captured once in a CUDA graph (warmed up on a side stream first); returns the replay."""
+    side = torch.cuda.Stream()
+    side.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(side):
+        for _ in range(3):
+            fn()
+    torch.cuda.current_stream().wait_stream(side)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        fn()
+    return graph.replay
 
 
 # ----------------------------------------------------------------------------- 3. sweep
@@ -632,6 +660,24 @@ def profiles():
 
 
 # ----------------------------------------------------------------------------- report
+def model_attention_share() -> dict | None:
+    """Amdahl's bound on what the window kernel can buy model_a: the graphed forwards of its
+    eight window-attention calls (one per model_a stage and shift, batch 8, bf16) against the
+    graphed model_a forward, sdpa and triton (None until both parts have run)."""
+    rows = {(r["shape"], r["impl"]): r for r in RESULTS["timings"] if r["dtype"] == "bf16" and "graph_fwd_ms" in r}
+    model = {r["impl"]: r["median_ms"] for r in RESULTS["model_fps"] if r["compile"] == "reduce-overhead"}
+    try:
+        sums = {impl: sum(rows[(label, impl)]["graph_fwd_ms"] for label in MODEL_A) for impl in ("sdpa", "triton")}
+        m_sdpa, m_triton = model["sdpa"], model["triton"]
+    except KeyError:
+        return None
+    share = dict(sdpa_ms=sums["sdpa"], triton_ms=sums["triton"], model_sdpa_ms=m_sdpa, model_triton_ms=m_triton)
+    share["bound"] = m_sdpa / (m_sdpa - sums["sdpa"] + sums["triton"])
+    share["measured"] = m_sdpa / m_triton
+    RESULTS["model_attention_share"] = share
+    return share
+
+
 def device_name() -> str:
     return "CPU (dry run)" if DRY_RUN else torch.cuda.get_device_name()
 
@@ -674,6 +720,33 @@ def tables() -> str:
         lines.append(
             f"| {r['shape']} | {r['dtype']} | {r['impl']} | {r['fwd_ms']:.3f} | {r['fwd_bwd_ms']:.3f} | "
             f"{sf} | {sb} | {extra} | {kern} | {floor} |"
+        )
+    host_free = [r for r in RESULTS["timings"] if "fwd_bwd_threads_off_ms" in r]
+    if host_free:
+        lines.append(
+            "\n(where the host is not the bound: forward+backward with autograd's device threads off, and "
+            "forward / forward+backward replayed from a CUDA graph; x sdpa as above)\n"
+        )
+        lines.append(
+            "| shape | dtype | impl | f+b threads off ms | x sdpa | graph fwd ms | x sdpa | graph f+b ms | x sdpa |"
+        )
+        lines.append("|---|---|---|---:|---:|---:|---:|---:|---:|")
+        free_base = {(r["shape"], r["dtype"]): r for r in host_free if r["impl"] == "sdpa"}
+        for r in host_free:
+            b = free_base.get((r["shape"], r["dtype"]), {})
+            cells = []
+            for key in ("fwd_bwd_threads_off_ms", "graph_fwd_ms", "graph_fwd_bwd_ms"):
+                mine, theirs = r.get(key), b.get(key)
+                cells.append("-" if mine is None else f"{mine:.3f}")
+                cells.append(f"{theirs / mine:.2f}" if mine and theirs else "-")
+            lines.append(f"| {r['shape']} | {r['dtype']} | {r['impl']} | " + " | ".join(cells) + " |")
+    share = model_attention_share()
+    if share:
+        lines.append(
+            f"\nmodel_a's eight window-attention calls (bf16, graph forward rows above): sdpa {share['sdpa_ms']:.3f} ms, "
+            f"triton {share['triton_ms']:.3f} ms, of a graphed model_a forward of {share['model_sdpa_ms']:.3f} ms "
+            f"(sdpa): swapping the kernel can make model_a at most {share['bound']:.2f}x faster; measured "
+            f"{share['measured']:.2f}x (graphs, triton {share['model_triton_ms']:.3f} ms)"
         )
     if RESULTS["sweep"]:
         lines.append("\n| sweep shape | dtype | warps | stages | windows/program | kernel fwd ms | kernel bwd ms |")

@@ -45,7 +45,7 @@ def test_gpu_models_dry_run_measures_every_preset():
 
 def test_gpu_deformable_host_dry_run_times_every_variant():
     out = dry_run("benchmarks.gpu_deformable_host")
-    rows = re.findall(r"^\| (ycbv-\w+ b8 \w+) \| ([\w ,]+) \| [\d.]+ \| [\d.]+ \| [\d.]+ \| [\d.]+ \|$", out, re.M)
+    rows = re.findall(r"^\| (ycbv-\w+ b8 \w+) \| ([\w ,]+)( \| [\d.]+){5} \|$", out, re.M)
     assert len(rows) == 10, out[-2000:]
     assert "FAILED" not in out and "profile, self CPU us per forward+backward call" in out
 
@@ -66,6 +66,9 @@ def test_gpu_shifted_window_dry_run_checks_times_and_writes_json(tmp_path):
         for shape in ("swin-t stage1 (dry)", "model_a s0 (dry)")
         for impl in ("sdpa", "triton", "triton-plain", "reference")
     }
+    # sdpa and triton also without autograd's device threads (the graph rows need CUDA)
+    assert {r["impl"] for r in results["timings"] if r.get("fwd_bwd_threads_off_ms", 0) > 0} == {"sdpa", "triton"}
+    assert "| f+b threads off ms |" in out
     assert results["sweep"] and [r["impl"] for r in results["model_fps"]] == ["sdpa", "triton", "triton-plain"]
     assert results["model_logits_rel_diff"] < 1e-5
     host = results["host_breakdown"]
