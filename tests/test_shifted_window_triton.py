@@ -178,11 +178,25 @@ def test_int64_index_path_matches(monkeypatch):
     grad_out = torch.randn_like(q)
     out32 = kernels.shifted_window_attention_forward_triton(q, k, v, w, s, table)
     grads32 = kernels.shifted_window_attention_backward_triton(grad_out, q, k, v, w, s, table)
+    config = kernels.KernelConfig()
+    assert not triton_common._common_args(q, w, s, (q, k, v), config)[1]["USE_INT64"]
     monkeypatch.setattr(triton_common, "_INT32_SAFE_EXTENT", 0)
+    assert triton_common._common_args(q, w, s, (q, k, v), config)[1]["USE_INT64"]  # not a cached answer
     out64 = kernels.shifted_window_attention_forward_triton(q, k, v, w, s, table)
     grads64 = kernels.shifted_window_attention_backward_triton(grad_out, q, k, v, w, s, table)
     assert torch.equal(out32, out64)
     assert all(torch.equal(a, b) for a, b in zip(grads32, grads64))
+
+
+def test_int64_offsets_follow_the_extent_not_the_storage(monkeypatch):
+    """int64 offsets exactly where a tensor's elements span more than the int32-safe extent: a
+    view of a large storage whose own extent is small stays int32."""
+    monkeypatch.setattr(triton_common, "_INT32_SAFE_EXTENT", 100)
+    storage = torch.zeros(400)
+    assert not triton_common._needs_int64([storage[:50]])  # small storage
+    assert not triton_common._needs_int64([storage[200:260]])  # large storage, extent 60
+    assert triton_common._needs_int64([storage[::3]])  # extent 398
+    assert triton_common._needs_int64([storage[:50], storage[:101]])  # any of them
 
 
 @needs_interpreter

@@ -178,5 +178,7 @@ def _pair_index(window_size: int, device: torch.device) -> torch.Tensor:
 def bias_grad_from_pairs(ds_sum: torch.Tensor, window_size: int) -> torch.Tensor:
     """(heads, N*N + 1) summed dS of every (query, key) slot pair, then a zero → (heads,
     (2w-1)**2): each table entry the sum of its pairs (one gather and a fixed-order sum:
-    deterministic; two ops, since a small backward's host time is its op count)."""
-    return ds_sum[:, _pair_index(window_size, ds_sum.device)].sum(-1)
+    deterministic; two ops, since a small backward's host time is its op count; ``index_select``
+    rather than advanced indexing, which costs more host time for the same gather)."""
+    index = _pair_index(window_size, ds_sum.device)
+    return ds_sum.index_select(1, index.view(-1)).view(ds_sum.shape[0], *index.shape).sum(-1)

@@ -244,12 +244,25 @@ def _extent(t: torch.Tensor) -> int:
     return 1 + sum((n - 1) * s for n, s in zip(t.shape, t.stride()) if n > 0)
 
 
-def _common_args(q, window_size, shift_size, tensors, config: KernelConfig):
-    B, heads, H, W, d = q.shape
+def _needs_int64(tensors) -> bool:
+    """Whether any tensor's elements lie further than ``_INT32_SAFE_EXTENT`` from its first one.
+    A storage no larger than that bounds every view of it, so the exact extent is only computed
+    for tensors on a larger storage (one cheap call each on the common path)."""
+    return any(
+        t.untyped_storage().nbytes() > _INT32_SAFE_EXTENT * t.element_size() and _extent(t) > _INT32_SAFE_EXTENT
+        for t in tensors
+    )
+
+
+@functools.lru_cache(maxsize=512)
+def _launch_args(shape, dtype, window_size, shift_size, config: KernelConfig, use_int64: bool, fp32_dots: str):
+    """(sizes, constexprs and launch options, programs per head) of one launch: a function of
+    its arguments only, so computed once per such signature."""
+    B, heads, H, W, d = shape
     w = window_size
     Hp, Wp = -(-H // w) * w, -(-W // w) * w
     n_windows = B * (Hp // w) * (Wp // w)
-    is_f64 = q.dtype == torch.float64
+    is_f64 = dtype == torch.float64
     sizes = (heads, H, W, Hp, Wp, Hp // w, Wp // w, n_windows, config.windows_per_program)
     meta = dict(
         D=d,
@@ -258,10 +271,17 @@ def _common_args(q, window_size, shift_size, tensors, config: KernelConfig):
         BLOCK=_block(w),
         BLOCK_D=max(16, triton.next_power_of_2(d)),
         IS_F64=is_f64,
-        USE_INT64=max(_extent(t) for t in tensors) > _INT32_SAFE_EXTENT,
-        PRECISION="ieee" if is_f64 else FP32_DOTS if q.dtype == torch.float32 else "tf32",
+        USE_INT64=use_int64,
+        PRECISION="ieee" if is_f64 else fp32_dots if dtype == torch.float32 else "tf32",
         num_warps=config.num_warps,
         num_stages=config.num_stages,
     )
-    groups = triton.cdiv(n_windows, config.windows_per_program)
+    groups = -(-n_windows // config.windows_per_program)
     return sizes, meta, groups
+
+
+def _common_args(q, window_size, shift_size, tensors, config: KernelConfig):
+    """:func:`_launch_args` of ``q``'s shape and dtype; ``tensors`` decide int64 offsets. The
+    returned ``meta`` is shared between calls: read it, never change it."""
+    key = (tuple(q.shape), q.dtype, window_size, shift_size, config, _needs_int64(tensors), FP32_DOTS)
+    return _launch_args(*key)
