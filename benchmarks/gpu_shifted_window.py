@@ -659,6 +659,21 @@ def profiles():
     _log_profile(f"model_a forward b{batch} bf16 triton", _profile(forward, 5, top=12))
 
 
+def launch_once():
+    """Each Triton kernel launched once at Swin-T stage 1 (bf16, then fp32), for Nsight Compute:
+    ``ncu --kernel-name regex:_swin_attn --section SpeedOfLight --section Occupancy
+    --section ComputeWorkloadAnalysis python -m benchmarks.gpu_shifted_window --parts once``."""
+    ((label, spec),) = SWIN_T.items()
+    B, heads, H, W, d, w, s = spec
+    for dtype_name in DTYPES:
+        q, k, v, table = make_inputs(B, heads, H, W, d, w, DTYPES[dtype_name])
+        kernels.shifted_window_attention_forward_triton(q, k, v, w, s, table)
+        kernels.shifted_window_attention_backward_triton(torch.randn_like(q), q, k, v, w, s, table)
+        if not DRY_RUN:
+            torch.cuda.synchronize()
+        log(f"once {label} {dtype_name}: forward and backward kernels launched")
+
+
 # ----------------------------------------------------------------------------- report
 def model_attention_share() -> dict | None:
     """Amdahl's bound on what the window kernel can buy model_a: the graphed forwards of its
@@ -774,7 +789,7 @@ def tables() -> str:
     return "\n".join(lines)
 
 
-PARTS = ("checks", "time", "sweep", "model", "host", "profiles")
+PARTS = ("checks", "time", "sweep", "model", "host", "profiles", "once")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -784,8 +799,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--dry-run", action="store_true", help="smoke-test on a CPU (Triton interpreter, tiny shapes)")
     parser.add_argument(
         "--parts",
-        default=",".join(PARTS),
-        help=f"comma-separated subset of {','.join(PARTS)} (default all)",
+        default=",".join(p for p in PARTS if p != "once"),
+        help=f"comma-separated subset of {','.join(PARTS)} (default all but once, the launches for ncu)",
     )
     args = parser.parse_args(argv)
     args.parts = {p.strip() for p in args.parts.split(",") if p.strip()}
@@ -838,6 +853,8 @@ def main(argv=None) -> int:
         guarded("host breakdown", host_breakdown)
     if "profiles" in args.parts:
         guarded("profiles", profiles)
+    if "once" in args.parts:
+        guarded("launch once", launch_once)
     report = tables()
     if args.json:
         with open(args.json, "w") as f:

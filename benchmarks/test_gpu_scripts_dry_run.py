@@ -78,6 +78,11 @@ def test_gpu_shifted_window_dry_run_checks_times_and_writes_json(tmp_path):
     assert out.rstrip().splitlines()[-1].startswith("total ")
 
 
+def test_gpu_shifted_window_launches_each_kernel_once_for_ncu():
+    out = dry_run("benchmarks.gpu_shifted_window", "--dry-run", "--parts", "once")
+    assert "FAILED" not in out and "forward and backward kernels launched" in out, out[-2000:]
+
+
 @pytest.mark.parametrize(
     "argv, message",
     [
