@@ -238,7 +238,7 @@ def ms_deform_attn_backward_triton(
         scale = inv_scale = accumulator  # unused by the kernel
 
     cfg = config or backward_config(Q, P, D)
-    n_qblocks = triton.cdiv(Q, cfg.block_q)
+    n_qblocks = -(-Q // cfg.block_q)  # integer ceil: triton.cdiv is a slower ConstexprFunction call
     grid = (n_qblocks * M * B,)
     _ms_deform_attn_bwd_launch[grid](
         value,

@@ -173,7 +173,7 @@ class KernelConfig:
 
 
 def _pow2(n: int) -> int:
-    return triton.next_power_of_2(max(1, int(n)))
+    return 1 << (max(1, int(n)) - 1).bit_length()  # triton.next_power_of_2, without its call overhead
 
 
 @functools.lru_cache(maxsize=256)  # per launch: no re-validation in the hot path

@@ -126,7 +126,7 @@ def ms_deform_attn_forward_triton(
     if L * P == 0:
         return out.zero_()
     cfg = config or forward_config(Q, P, D, value.dtype)
-    n_qblocks = triton.cdiv(Q, cfg.block_q)
+    n_qblocks = -(-Q // cfg.block_q)  # integer ceil: triton.cdiv is a slower ConstexprFunction call
     grid = (n_qblocks * M * B,)
     _ms_deform_attn_fwd_launch[grid](
         value,
