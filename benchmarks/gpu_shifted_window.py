@@ -802,7 +802,18 @@ def parse_args(argv=None) -> argparse.Namespace:
         default=",".join(p for p in PARTS if p != "once"),
         help=f"comma-separated subset of {','.join(PARTS)} (default all but once, the launches for ncu)",
     )
+    parser.add_argument(
+        "--impls",
+        default=",".join(IMPLS + FP32_ONLY_IMPLS),
+        help="comma-separated implementations the time part runs (default all)",
+    )
     args = parser.parse_args(argv)
+    args.impls = [i.strip() for i in args.impls.split(",") if i.strip()]
+    if set(args.impls) - set(IMPLS + FP32_ONLY_IMPLS):
+        known = ",".join(IMPLS + FP32_ONLY_IMPLS)
+        parser.error(
+            f"--impls: expected names of {known}, got {','.join(sorted(set(args.impls) - set(known.split(','))))}"
+        )
     args.parts = {p.strip() for p in args.parts.split(",") if p.strip()}
     if args.parts - set(PARTS):
         parser.error(f"--parts: expected names of {','.join(PARTS)}, got {','.join(sorted(args.parts - set(PARTS)))}")
@@ -836,6 +847,8 @@ def main(argv=None) -> int:
         for label, spec in TIMED.items():
             for dtype_name in DTYPES:
                 for impl in IMPLS + (FP32_ONLY_IMPLS if dtype_name == "fp32" else ()):
+                    if impl not in args.impls:
+                        continue
                     if impl == "reference" and time.time() - T0 > args.budget_s - 60:
                         continue
                     with fp32_dots(impl), launch_mode(impl):
