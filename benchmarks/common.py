@@ -149,6 +149,21 @@ def _host_us(fn: Callable[[], object], calls: int, device: str) -> float:
     return (time.perf_counter() - start) / calls * 1e6
 
 
+def capture_cuda_graph(fn: Callable[[], object]) -> tuple[torch.cuda.CUDAGraph, object]:
+    """``fn`` warmed up on a side stream, then captured once in a CUDA graph: ``(graph, what the
+    captured call returned)``; ``graph.replay()`` reruns it on the captured buffers."""
+    side = torch.cuda.Stream()
+    side.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(side):
+        for _ in range(3):
+            fn()
+    torch.cuda.current_stream().wait_stream(side)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        out = fn()
+    return graph, out
+
+
 def autograd_breakdown(
     forward: Callable[[], torch.Tensor],
     leaves: Sequence[torch.Tensor],

@@ -38,6 +38,8 @@ from attnops import ms_deform_attn
 from attnops.deformable import shapes_as_tensor
 from attnops.triton_launch import cached_launches
 
+from .common import autograd_breakdown, capture_cuda_graph
+
 CALLS = 3 if DRY_RUN else 500
 DTYPE = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}[os.environ.get("BENCH_DTYPE", "fp32")]
 RESULTS: dict = {"device": None, "rows": [], "profile": {}, "graph": {}}
@@ -152,15 +154,7 @@ def cuda_graph() -> None:
         out = ms_deform_attn(value, levels, None, loc, attn, impl="triton")
         return (out, *torch.autograd.grad(out, (value, loc, attn), grad))
 
-    side = torch.cuda.Stream()
-    side.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(side):
-        for _ in range(3):
-            step()
-    torch.cuda.current_stream().wait_stream(side)
-    graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph):
-        captured = step()
+    graph, captured = capture_cuda_graph(step)
     new = make_inputs(levels, B, Q, M, D, P, kind, DTYPE, seed=1)
     with torch.no_grad():
         for t, n in zip((value, loc, attn), new):
@@ -175,8 +169,6 @@ def cuda_graph() -> None:
 
 def breakdown_decoder() -> None:
     """The autograd layers and a Python profile of one decoder call (benchmarks.common)."""
-    from .common import autograd_breakdown
-
     levels, B, Q, M, D, P, kind = SHAPES["ycbv-dec b8 Q60"]
     value, loc, attn = (t.requires_grad_() for t in make_inputs(levels, B, Q, M, D, P, kind, DTYPE))
     grad = torch.randn(B, loc.shape[1], M * D, device=DEVICE, dtype=DTYPE)

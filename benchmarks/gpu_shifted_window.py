@@ -62,7 +62,7 @@ from attnops.shifted_window import triton_kernels as kernels  # noqa: E402
 from attnops.shifted_window.reference import shifted_window_attention_reference  # noqa: E402
 from posehead.models import BENCHMARK, build_model, get_config  # noqa: E402
 
-from .common import autograd_breakdown, rel_err  # noqa: E402
+from .common import autograd_breakdown, capture_cuda_graph, rel_err  # noqa: E402
 
 DEVICE = "cpu" if DRY_RUN else "cuda"
 F64 = torch.float64
@@ -296,17 +296,8 @@ def time_variant(label, spec, dtype_name, impl):
 
 
 def graphed(fn):
-    """``fn`` captured once in a CUDA graph (warmed up on a side stream first); returns the replay."""
-    side = torch.cuda.Stream()
-    side.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(side):
-        for _ in range(3):
-            fn()
-    torch.cuda.current_stream().wait_stream(side)
-    graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph):
-        fn()
-    return graph.replay
+    """``fn`` captured once in a CUDA graph (:func:`benchmarks.common.capture_cuda_graph`); returns the replay."""
+    return capture_cuda_graph(fn)[0].replay
 
 
 # ----------------------------------------------------------------------------- 3. sweep
@@ -425,19 +416,29 @@ def _host_us(fn, calls: int = 300) -> float:
     return host
 
 
-def _OpsInBackward(n_ops: int):
-    class OpsInBackward(torch.autograd.Function):
+def _with_backward(body):
+    """An autograd.Function: ``a * 1`` forward, ``body(grad)`` as its backward (run where
+    autograd runs backwards: its CUDA device thread unless multithreading is off)."""
+
+    class WithBackward(torch.autograd.Function):
         @staticmethod
-        def forward(ctx, y):
-            return y * 1
+        def forward(ctx, a):
+            return a * 1
 
         @staticmethod
         def backward(ctx, g):
-            for _ in range(n_ops):
-                g = g + 0
-            return g
+            return body(g)
 
-    return OpsInBackward
+    return WithBackward
+
+
+def _OpsInBackward(n_ops: int):
+    def body(g):
+        for _ in range(n_ops):
+            g = g + 0
+        return g
+
+    return _with_backward(body)
 
 
 def _host_us_inside_a_backward(steps: dict, threads: bool, calls: int) -> dict:
@@ -446,19 +447,13 @@ def _host_us_inside_a_backward(steps: dict, threads: bool, calls: int) -> dict:
     backward, so these are the steps' own costs on that thread."""
     found: dict = {}
 
-    class Timed(torch.autograd.Function):
-        @staticmethod
-        def forward(ctx, a):
-            return a * 1
-
-        @staticmethod
-        def backward(ctx, g):
-            found.update((name, _host_us(fn, calls)) for name, fn in steps.items())
-            return g
+    def body(g):
+        found.update((name, _host_us(fn, calls)) for name, fn in steps.items())
+        return g
 
     leaf = torch.randn(8, device=DEVICE, requires_grad=True)
     with torch.autograd.set_multithreading_enabled(threads):
-        torch.autograd.grad(Timed.apply(leaf), leaf, torch.ones_like(leaf))
+        torch.autograd.grad(_with_backward(body).apply(leaf), leaf, torch.ones_like(leaf))
     return found
 
 
