@@ -187,6 +187,10 @@ class Registry:
         self._loading_source: str | None = None
         #: ``(entry point name, error message)`` for each plugin that failed.
         self.plugin_errors: list[tuple[str, str]] = []
+        #: bumped by every change to the families or their implementations, so that what a
+        #: caller remembers of a :meth:`select` (``attnops.deformable.call_cache``) can tell
+        #: it is stale
+        self.generation = 0
 
     # ----------------------------------------------------------------- registration
     def register_operator(self, operator: Operator) -> Operator:
@@ -200,6 +204,7 @@ class Registry:
             if self._loading_source is not None:
                 operator.source = self._loading_source
             self._operators[operator.name] = operator
+            self.generation += 1
             return operator
 
     def register_implementation(self, impl: Implementation) -> Implementation:
@@ -219,6 +224,7 @@ class Registry:
                     "registered; built-ins cannot be replaced, pick another name"
                 )
             op.implementations[impl.name] = impl
+            self.generation += 1
             return impl
 
     # ----------------------------------------------------------------- plugins
@@ -259,6 +265,7 @@ class Registry:
                     del self._operators[name]
                 else:
                     self._operators[name].implementations = before[name]
+            self.generation += 1
             self._plugin_failed(ep.name, exc)
         finally:
             self._loading_source = None

@@ -38,6 +38,7 @@ import torch
 
 from attnops import ms_deform_attn
 from attnops.deformable import triton as triton_impl
+from attnops.deformable.call_cache import call_cache
 from attnops.deformable.inputs import MSDeformInputs, shapes_on_device
 from attnops.registry import select
 from attnops.timing import environment
@@ -81,6 +82,14 @@ def calls(value, levels, loc, attn) -> dict[str, Callable[[], object]]:
     def public():
         return ms_deform_attn(value, levels, None, loc, attn, impl="triton")
 
+    def public_validated():  # every call validated and selected (the call cache off)
+        with call_cache(False):
+            return public()
+
+    def public_no_grad():  # inference: what the GPU tool's forward rows time
+        with torch.no_grad():
+            return public()
+
     def op_route():
         return torch.ops.attnops.ms_deform_attn(value, shapes, loc, attn, "triton", True)
 
@@ -101,9 +110,12 @@ def calls(value, levels, loc, attn) -> dict[str, Callable[[], object]]:
         "route: custom op, forward": op_route,
         "route: eager autograd.Function, forward": eager_route,
         "public ms_deform_attn, forward": public,
+        "the same, validated every call (call_cache(False))": public_validated,
+        "public ms_deform_attn, forward under no_grad": public_no_grad,
         "route: custom op, forward + autograd.grad": with_grad(op_route),
         "route: eager autograd.Function, forward + autograd.grad": with_grad(eager_route),
         "public ms_deform_attn, forward + autograd.grad": with_grad(public),
+        "the same, validated every call": with_grad(public_validated),
     }
 
 

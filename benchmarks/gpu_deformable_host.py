@@ -2,7 +2,8 @@
 
 Run on the GPU machine, from the repository root: ``python -m benchmarks.gpu_deformable_host``
 (under a minute). At ``ycbv-dec b8 Q60`` (60 queries, the four YCB-V levels, 8 heads x 32, 4
-points; fp32 unless ``BENCH_DTYPE``) and, for contrast, ``ycbv-enc b8 P4``:
+points; fp32 unless ``BENCH_DTYPE``) and, for contrast, ``ycbv-enc b8 P4`` (the list-shapes
+call and the reference only):
 
 1. **wall per call**: 500 back-to-back calls, one synchronisation at the end, divided by 500
    — what a decoder layer loop pays — for the forward and for forward + ``autograd.grad``;
@@ -15,7 +16,8 @@ points; fp32 unless ``BENCH_DTYPE``) and, for contrast, ``ycbv-enc b8 P4``:
 
 Variants: the public call ``attnops.ms_deform_attn(impl="triton")`` with spatial shapes as a
 list and as a device tensor, the list call again with Triton's own launch path instead of
-``attnops.triton_launch``'s cached one (what the cached launch buys), the
+``attnops.triton_launch``'s cached one (what the cached launch buys) and validated and selected
+on every call instead of remembered (``attnops.deformable.call_cache``: what that buys), the
 ``attnops::ms_deform_attn`` op called directly, and the ``reference`` (``grid_sample``) as
 PyTorch's own anchor. ``BENCH_DRY_RUN=1`` runs tiny shapes
 on the CPU under the Triton interpreter (numbers meaningless, code paths not). The markdown
@@ -36,6 +38,7 @@ import torch
 
 from attnops import ms_deform_attn
 from attnops.deformable import shapes_as_tensor
+from attnops.deformable.call_cache import call_cache
 from attnops.triton_launch import cached_launches
 
 from .common import autograd_breakdown, capture_cuda_graph
@@ -52,6 +55,13 @@ def sync() -> None:
 
 #: the public call with Triton's own launch path (``kernel[grid]``) instead of the cached one
 PLAIN = "attnops list shapes, plain launches"
+#: the public call validated and selected every call (``attnops.deformable.call_cache`` off)
+VALIDATED = "attnops list shapes, validated every call"
+
+
+#: the shapes timed with every variant; the others with ENCODER_VARIANTS only
+DECODER_SHAPES = ("ycbv-dec b8 Q60",)
+ENCODER_VARIANTS = ("attnops list shapes", "reference")
 
 
 def variants(levels):
@@ -61,6 +71,7 @@ def variants(levels):
     return {
         "attnops list shapes": lambda v, loc, a: ms_deform_attn(v, levels, None, loc, a, impl="triton"),
         PLAIN: lambda v, loc, a: ms_deform_attn(v, levels, None, loc, a, impl="triton"),
+        VALIDATED: lambda v, loc, a: ms_deform_attn(v, levels, None, loc, a, impl="triton"),
         "attnops tensor shapes": lambda v, loc, a: ms_deform_attn(v, shapes_t, None, loc, a, impl="triton"),
         "op direct": lambda v, loc, a: torch.ops.attnops.ms_deform_attn(v, shapes_t, loc, a, cpu_kernel, True),
         "reference": lambda v, loc, a: ms_deform_attn(v, levels, None, loc, a, impl="reference"),
@@ -84,6 +95,8 @@ def measure_shape(name: str) -> None:
     value, loc, attn = (t.requires_grad_() for t in (value, loc, attn))
     grad = torch.randn(value.shape[0], loc.shape[1], M * D, device=DEVICE, dtype=DTYPE)
     for vname, f in variants(levels).items():
+        if name not in DECODER_SHAPES and vname not in ENCODER_VARIANTS:
+            continue  # host variants matter at the decoder shape; the encoder is for contrast
 
         def fwd(f=f):
             with torch.no_grad():
@@ -96,8 +109,9 @@ def measure_shape(name: str) -> None:
             with torch.autograd.set_multithreading_enabled(False):
                 return fwd_bwd(f)
 
-        calls = CALLS if vname != "reference" or DEVICE == "cuda" else 3
-        with cached_launches(vname != PLAIN):  # the backward too: it launches inside autograd.grad
+        calls = CALLS if vname != "reference" else (50 if DEVICE == "cuda" else 3)
+        # the backward too: it launches inside autograd.grad
+        with cached_launches(vname != PLAIN), call_cache(vname != VALIDATED):
             row = dict(
                 shape=name,
                 variant=vname,
@@ -208,7 +222,8 @@ def main() -> int:
             f"| {r['shape']} | {r['variant']} | {r['fwd_wall_us']:.1f} | {r['fwd_kernel_us']:.1f} | "
             f"{r['fb_wall_us']:.1f} | {r['fb_kernel_us']:.1f} | {r['fb_wall_threads_off_us']:.1f} |"
         )
-    ok = len(RESULTS["rows"]) == 2 * len(variants([(1, 1)])) and "max_rel_err" in RESULTS["graph"] or DEVICE != "cuda"
+    expected = len(variants([(1, 1)])) + len(ENCODER_VARIANTS)
+    ok = len(RESULTS["rows"]) == expected and "max_rel_err" in RESULTS["graph"] or DEVICE != "cuda"
     return 0 if ok else 1
 
 

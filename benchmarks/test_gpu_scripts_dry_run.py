@@ -46,7 +46,8 @@ def test_gpu_models_dry_run_measures_every_preset():
 def test_gpu_deformable_host_dry_run_times_every_variant():
     out = dry_run("benchmarks.gpu_deformable_host")
     rows = re.findall(r"^\| (ycbv-\w+ b8 \w+) \| ([\w ,]+)( \| [\d.]+){5} \|$", out, re.M)
-    assert len(rows) == 10, out[-2000:]
+    assert len(rows) == 8, out[-2000:]  # every variant at the decoder shape, two at the encoder's
+    assert {r[1] for r in rows} >= {"attnops list shapes, validated every call", "reference"}
     assert "FAILED" not in out and "profile, self CPU us per forward+backward call" in out
 
 

@@ -33,8 +33,8 @@ pytest.importorskip("triton")
 
 import attnops  # noqa: E402,F401
 from attnops import triton_support  # noqa: E402
+from attnops.deformable import call_cache, triton_common  # noqa: E402
 from attnops.deformable import triton as triton_impl  # noqa: E402  (registers "triton")
-from attnops.deformable import triton_common  # noqa: E402
 from attnops.deformable import triton_kernels as kernels  # noqa: E402
 from attnops.deformable.reference import ms_deform_attn_reference  # noqa: E402
 from attnops.deformable.triton_backward import fixed_point_scale  # noqa: E402
@@ -275,6 +275,24 @@ def test_eager_route_skips_the_op_and_matches_it_bitwise(monkeypatch):
     assert eager_calls == [1]  # the op, which the counter sees
 
 
+@needs_interpreter
+def test_forward_without_grad_skips_the_function_and_matches_it_bitwise(monkeypatch):
+    """Nothing requires grad, or grad mode is off: the forward launcher alone, no
+    autograd.Function around it; same bits as through the Function."""
+    c = CASES["odd_d5_L3_P3"]
+    value, loc, attn = make_inputs(**c)
+    applies = count_applies(monkeypatch, triton_impl._EagerTritonMSDeformAttn)
+    leaves = [t.clone().requires_grad_() for t in (value, loc, attn)]
+    through = triton_impl.ms_deform_attn_triton(*leaves[:1], c["shapes"], None, *leaves[1:], cpu_kernel="triton")
+    assert applies == [1] and through.requires_grad
+    plain = triton_impl.ms_deform_attn_triton(value, c["shapes"], None, loc, attn, cpu_kernel="triton")
+    with torch.no_grad():
+        no_grad = triton_impl.ms_deform_attn_triton(*leaves[:1], c["shapes"], None, *leaves[1:], cpu_kernel="triton")
+    assert applies == [1]
+    for got in (plain, no_grad):
+        assert not got.requires_grad and torch.equal(got, through.detach())
+
+
 def test_gradcheck_fp64(cpu_kernel):
     """torch.autograd.gradcheck of the op in float64, float-atomic and fixed-point grad_value."""
     shapes = torch.tensor([[2, 2], [1, 3]])
@@ -414,6 +432,7 @@ def test_registry_entry():
 def test_unavailable_without_triton(monkeypatch):
     """Without the triton package the op module still imports; the registry says why."""
     monkeypatch.setattr(triton_support, "_TRITON_MISSING", True)  # the state both families read
+    call_cache.clear()  # what a process remembers assumes its packages stay installed
     assert triton_impl.triton_unavailable_reason() == "triton is not installed"
     c = CASES["one_head_d8"]
     value, loc, attn = make_inputs(**c)

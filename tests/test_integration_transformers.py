@@ -27,7 +27,7 @@ transformers = pytest.importorskip("transformers")
 from hf_cases import BUILDERS, build, reset_caches  # noqa: E402
 from registry_cases import tolerance  # noqa: E402
 
-from attnops.deformable import functional  # noqa: E402
+from attnops.deformable import call_cache, functional  # noqa: E402
 from attnops.deformable.inputs import shapes_as_list  # noqa: E402
 from attnops.deformable.reference import near_bilinear_kink  # noqa: E402
 from attnops.integrations.transformers import (  # noqa: E402
@@ -85,6 +85,7 @@ def spy(monkeypatch) -> Spy:
         return grid_sample(*args, **kwargs)
 
     monkeypatch.setattr(functional, "select", spied_select)
+    monkeypatch.setattr(call_cache, "_ENABLED", False)  # every call selects, so the spy sees every call
     monkeypatch.setattr(torch.nn.functional, "grid_sample", spied_grid_sample)
     return record
 

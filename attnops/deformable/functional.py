@@ -1,7 +1,9 @@
 """``ms_deform_attn``: the deformable family's functional core, and its operator record.
 
 The call validates once (:class:`~.inputs.MSDeformInputs`), selects an implementation from
-what that object says, and runs it with the validated fields.
+what that object says, and runs it with the validated fields. A call whose signature (shapes,
+dtypes, devices, ...) was validated before goes straight to the implementation chosen then
+(:mod:`.call_cache`).
 """
 
 from __future__ import annotations
@@ -12,7 +14,8 @@ from typing import Any, cast
 import torch
 
 from ..registry import Operator, register_operator, select
-from .inputs import MSDeformInputs, SpatialShapes
+from . import call_cache
+from .inputs import MSDeformInputs, SpatialShapes, _starts_of_tensor
 
 __all__ = ["OPERATOR", "ms_deform_attn"]
 
@@ -66,9 +69,28 @@ def ms_deform_attn(
             inconsistent ``level_start_index`` where it is checked), or an implementation
             that cannot run them (the message lists why).
     """
+    key = call_cache.signature(value, spatial_shapes, level_start_index, sampling_locations, attention_weights, impl)
+    hit = call_cache.lookup(key)
+    if hit is not None:  # validated and selected before, for this very signature
+        if level_start_index is None:
+            level_start_index = hit.level_start_index
+            if level_start_index is None:  # tensor shapes: offsets from this call's tensor
+                level_start_index = _starts_of_tensor(cast(torch.Tensor, spatial_shapes), value.device)
+        return hit.fn(
+            value=value,
+            spatial_shapes=spatial_shapes if hit.spatial_shapes is None else hit.spatial_shapes,
+            level_start_index=level_start_index,
+            sampling_locations=sampling_locations,
+            attention_weights=attention_weights,
+        )
     inputs = MSDeformInputs.validate(value, spatial_shapes, level_start_index, sampling_locations, attention_weights)
     # Inputs reads as a mapping (keys, values, [name]) without subclassing Mapping
-    return select(OPERATOR, impl, cast(Mapping[str, Any], inputs)).fn(**inputs.kwargs())
+    chosen = select(OPERATOR, impl, cast(Mapping[str, Any], inputs))
+    if key is not None:
+        pairs = inputs.spatial_shapes if isinstance(inputs.spatial_shapes, tuple) else None
+        starts = inputs.level_start_index if level_start_index is None and pairs is not None else None
+        call_cache.store(key, call_cache.CachedCall(pairs, starts, chosen.fn))
+    return chosen.fn(**inputs.kwargs())
 
 
 register_operator(

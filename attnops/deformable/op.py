@@ -65,16 +65,33 @@ from .torch import ms_deform_attn_torch_backward, ms_deform_attn_torch_forward
 __all__ = ["CPU_KERNELS"]
 
 
-def _kernels():
-    from . import triton_kernels as kernels  # imports the triton package: only when a kernel runs
+_KERNELS = None
 
-    return kernels
+
+def _kernels():
+    """The launchers' module (:mod:`.triton_kernels`), imported on the first kernel launch: it
+    imports the triton package. Kept after that: an import statement per call is ~1 µs."""
+    global _KERNELS
+    if _KERNELS is None:
+        from . import triton_kernels
+
+        _KERNELS = triton_kernels
+    return _KERNELS
+
+
+def _kernels_interpreted() -> bool:
+    from .triton import kernels_interpreted  # triton.py imports this module
+
+    return kernels_interpreted()
+
+
+_CPU_KERNELS_CHECKED: set[str] = set()  # cpu_kernel values that passed: the answer can't change
 
 
 def _check_cpu_kernel(cpu_kernel: str) -> None:
-    from .triton import kernels_interpreted  # triton.py imports this module
-
-    check_cpu_kernel(cpu_kernel, kernels_interpreted)
+    if cpu_kernel not in _CPU_KERNELS_CHECKED:
+        check_cpu_kernel(cpu_kernel, _kernels_interpreted)
+        _CPU_KERNELS_CHECKED.add(cpu_kernel)
 
 
 def _pairs(spatial_shapes: Tensor, value: Tensor) -> tuple[tuple[int, int], ...]:

@@ -16,7 +16,7 @@ Two routes to the same kernels:
 
 * **eager** (no ``torch.compile``, no dispatch mode such as ``FlopCounterMode`` or fake tensors
   active): :class:`_EagerTritonMSDeformAttn`, an ``autograd.Function`` that calls the launchers
-  directly. A small decoder call is host-bound, and the custom op's dispatch, its generated
+  directly, or the forward launcher alone where nothing requires grad (or grad mode is off). A small decoder call is host-bound, and the custom op's dispatch, its generated
   autograd node and the backward op's own dispatch are most of that host time;
 * **everything else**: the ``attnops::ms_deform_attn`` op, which ``torch.compile`` (one node,
   ``fullgraph=True``), ``FlopCounterMode`` (its formula), fake tensors and ``opcheck`` need.
@@ -128,5 +128,10 @@ def ms_deform_attn_triton(
     if eager_route(value, cpu_kernel):
         if value.device.type == "cpu":
             _check_cpu_kernel(cpu_kernel)  # the interpreter must be on
-        return _EagerTritonMSDeformAttn.apply(value, shapes, sampling_locations, attention_weights)
+        if torch.is_grad_enabled() and (
+            value.requires_grad or sampling_locations.requires_grad or attention_weights.requires_grad
+        ):
+            return _EagerTritonMSDeformAttn.apply(value, shapes, sampling_locations, attention_weights)
+        # nothing to differentiate: the launcher alone (the Function would only add host time)
+        return _kernels().ms_deform_attn_forward_triton(value, shapes, sampling_locations, attention_weights)
     return torch.ops.attnops.ms_deform_attn(value, shapes, sampling_locations, attention_weights, cpu_kernel, True)

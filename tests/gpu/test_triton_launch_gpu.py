@@ -84,3 +84,38 @@ def test_deformable_cached_launches_equal_plain_ones():
     sites = _launch_sites()
     assert sites["deform fwd"]._direct and sites["deform bwd"]._direct
     assert sites["deform fwd"]._compiled and sites["deform bwd"]._compiled
+
+
+@pytest.mark.parametrize("shapes_as", ["list", "tensor"])
+def test_deformable_remembered_calls_equal_validated_ones_bitwise(shapes_as):
+    """``attnops.deformable.call_cache`` on CUDA, where tensor shapes are remembered too (their
+    values are never read there): a remembered call, forward and backward, writes what a
+    validated one writes, for new data and for a new tensor of the same shapes."""
+    from attnops.deformable.call_cache import call_cache
+
+    levels = [(12, 16), (6, 8), (3, 4)]
+
+    def shapes():
+        return levels if shapes_as == "list" else torch.tensor(levels, device="cuda")
+
+    def step(seed):
+        gen = torch.Generator(device="cuda").manual_seed(seed)
+        S = sum(h * w for h, w in levels)
+        value = torch.randn(2, S, 4, 16, generator=gen, device="cuda").requires_grad_()
+        loc = (torch.rand(2, 9, 4, 3, 4, 2, generator=gen, device="cuda") * 1.2 - 0.1).requires_grad_()
+        attn = torch.rand(2, 9, 4, 3, 4, generator=gen, device="cuda").requires_grad_()
+        out = attnops.ms_deform_attn(value, shapes(), None, loc, attn, impl="triton")
+        return (out.detach(), *torch.autograd.grad(out, (value, loc, attn), torch.ones_like(out)))
+
+    before = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True)  # the fixed-point backward: the same bits every run
+    try:
+        step(0)  # remembered
+        for seed in (1, 2):
+            got = step(seed)
+            with call_cache(False):
+                want = step(seed)
+            for a, b in zip(got, want):
+                assert torch.equal(a, b)
+    finally:
+        torch.use_deterministic_algorithms(before)
