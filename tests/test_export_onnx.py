@@ -4,6 +4,7 @@ says what is wrong with its arguments; a missing extra is named."""
 
 from __future__ import annotations
 
+import copy
 import importlib.util
 import os
 import sys
@@ -34,9 +35,19 @@ needs_onnxruntime = pytest.mark.skipif(
 )
 
 
+#: An output may differ from PyTorch's by this many times PyTorch's own float32 error on it
+#: (against the model in float64), where that is above ATOL: a trained model's rotation
+#: (6D → Gram–Schmidt) read through the image readout's samples at sharp pixel edges moves by
+#: ~1e-3 in float32 alone (model_b's reference weights of 2026-12-24: 1.1e-3 against float64,
+#: 1.9e-4 for an input moved by 1e-7). A wrong graph is off by 1e-2 to 1 on most elements.
+OWN_ERROR_FACTOR = 8.0
+
+
 def assert_matches_pytorch(path, model, batch: int = 4, seed: int = 123) -> float:
     """Run the ``.onnx`` file at ``path`` in a fresh ONNX Runtime session on a random batch of
-    ``batch`` images and compare every output with ``model``'s; returns the max abs difference."""
+    ``batch`` images and compare every output with ``model``'s, within ATOL / RTOL or
+    OWN_ERROR_FACTOR times PyTorch's own float32 error on that output; returns the max abs
+    difference."""
     ort = pytest.importorskip("onnxruntime")
     session = ort.InferenceSession(os.fspath(path), providers=["CPUExecutionProvider"])
     assert [i.name for i in session.get_inputs()] == ["images", "K"]
@@ -44,13 +55,18 @@ def assert_matches_pytorch(path, model, batch: int = 4, seed: int = 123) -> floa
     images, K = model.example_inputs(batch)
     with torch.no_grad():
         expected = model.eval()(images, K)
+        exact = dict(flatten_outputs(copy.deepcopy(model).double()(images.double(), K.double())))
     names = [o.name for o in session.get_outputs()]
     got = nest_outputs(names, session.run(None, {"images": images.numpy(), "K": K.numpy()}))
     assert set(got) == set(expected) and len(got["aux_outputs"]) == len(expected["aux_outputs"])
     worst = 0.0
     for (name, want), (other, have) in zip(flatten_outputs(expected), flatten_outputs_np(got)):
         assert name == other
-        np.testing.assert_allclose(have, want.numpy(), atol=ATOL, rtol=RTOL, err_msg=name)
+        own = float((want.double() - exact[name]).abs().max())
+        atol = max(ATOL, OWN_ERROR_FACTOR * own)
+        np.testing.assert_allclose(
+            have, want.numpy(), atol=atol, rtol=RTOL, err_msg=f"{name} (float32's own: {own:.1e})"
+        )
         worst = max(worst, float(np.abs(have - want.numpy()).max()))
     return worst
 
@@ -99,7 +115,7 @@ def test_model_b_exports_with_grid_sample_and_matches_pytorch(tmp_path):
     assert result.ops.get("GridSample") == 4 * (2 + 2) + 2
     assert result.image_size == (96, 128) and result.opset >= 16
     assert os.path.getsize(path) == result.size_bytes and not list(tmp_path.glob("*.tmp*"))
-    assert assert_matches_pytorch(path, model) <= ATOL
+    assert_matches_pytorch(path, model)  # per output: ATOL, or a few times float32's own error
 
     onnx = pytest.importorskip("onnx")
     props = {p.key: p.value for p in onnx.load(os.fspath(path)).metadata_props}
