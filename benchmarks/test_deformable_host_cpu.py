@@ -24,11 +24,15 @@ def test_host_time_tool_times_every_step_and_writes_json(tmp_path):
     )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     rows = json.loads(out.read_text())["us_per_call"]
-    assert len(rows) == 9 and all(us > 0 for us in rows.values()), rows
+    assert len(rows) == 12 and all(us > 0 for us in rows.values()), rows
     for name in rows:
         assert f"| {name} |" in proc.stdout
-    # the public call includes its validation and selection: it can't cost less than either
-    assert rows["public ms_deform_attn, forward"] > rows["validate (MSDeformInputs.validate)"]
+    # the call validated every time includes its validation and selection: it can't cost less
+    # than either (a remembered call skips both: attnops.deformable.call_cache)
+    validated = rows["the same, validated every call (call_cache(False))"]
+    assert validated > rows["validate (MSDeformInputs.validate)"]
+    assert validated > rows["select (registry, impl='triton')"]
+    assert rows["public ms_deform_attn, forward under no_grad"] > 0
 
 
 def test_host_time_tool_rejects_a_json_path_in_a_missing_folder(tmp_path):
