@@ -17,29 +17,24 @@ launch inside ``with cached_launches(False):`` (benchmarks time the two side by 
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
 from typing import Any
 
 import torch
+
+from .switch import Switch
 
 __all__ = ["CachedKernel", "cached_launches"]
 
 _MAX_SIGNATURES = 256  # distinct shapes of one program; cleared (not evicted) past it
 
 
-_ENABLED = True  # process-wide, not per thread: autograd's device threads launch backwards
+_CACHED = Switch()  # process-wide, not per thread: autograd's device threads launch backwards
 
 
-@contextlib.contextmanager
-def cached_launches(enabled: bool = True) -> Iterator[None]:
+def cached_launches(enabled: bool = True) -> contextlib.AbstractContextManager[None]:
     """Within the block, :class:`CachedKernel` launches take the cached path only if ``enabled``
     (with ``False``, every launch is a plain ``kernel[grid](...)``); restored on exit."""
-    global _ENABLED
-    before, _ENABLED = _ENABLED, enabled
-    try:
-        yield
-    finally:
-        _ENABLED = before
+    return _CACHED.set(enabled)
 
 
 class CachedKernel:
@@ -57,7 +52,7 @@ class CachedKernel:
         return lambda *args, **meta: self.launch(grid, args, meta)
 
     def launch(self, grid: tuple[int, ...], args: tuple, meta: dict[str, Any]) -> None:
-        if not (self._direct and _ENABLED):
+        if not (self._direct and _CACHED.enabled):
             self.kernel[grid](*args, **meta)
             return
         # ints (most arguments) as they are, tensors as (dtype, 16-byte aligned), anything else as

@@ -85,7 +85,7 @@ def spy(monkeypatch) -> Spy:
         return grid_sample(*args, **kwargs)
 
     monkeypatch.setattr(functional, "select", spied_select)
-    monkeypatch.setattr(call_cache, "_ENABLED", False)  # every call selects, so the spy sees every call
+    monkeypatch.setattr(call_cache._REMEMBER, "enabled", False)  # every call selects: the spy sees each
     monkeypatch.setattr(torch.nn.functional, "grid_sample", spied_grid_sample)
     return record
 

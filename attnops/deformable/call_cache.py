@@ -26,20 +26,20 @@ again the next time.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager
 from typing import Any, NamedTuple
 
 import torch
 
 from ..registry import registry
+from ..switch import Switch
 
 __all__ = ["CachedCall", "call_cache", "clear", "lookup", "signature", "store"]
 
 #: entries kept; the oldest goes first (a process uses a handful of decoder/encoder shapes)
 MAX_ENTRIES = 128
 
-_ENABLED = True
+_REMEMBER = Switch()
 _CALLS: dict[tuple, CachedCall] = {}
 
 
@@ -54,16 +54,10 @@ class CachedCall(NamedTuple):
     fn: Any
 
 
-@contextmanager
-def call_cache(enabled: bool = True) -> Iterator[None]:
+def call_cache(enabled: bool = True) -> AbstractContextManager[None]:
     """Within the block, calls use remembered validations only if ``enabled`` (with ``False``
     every call is validated and selected); restored on exit. Entries are kept either way."""
-    global _ENABLED
-    before, _ENABLED = _ENABLED, enabled
-    try:
-        yield
-    finally:
-        _ENABLED = before
+    return _REMEMBER.set(enabled)
 
 
 def clear() -> None:
@@ -98,7 +92,7 @@ def signature(
     value: Any, spatial_shapes: Any, level_start_index: Any, sampling_locations: Any, attention_weights: Any, impl: str
 ) -> tuple | None:
     """The call's key (module docstring), or None where it must be validated every time."""
-    if not _ENABLED or torch.compiler.is_compiling():
+    if not _REMEMBER.enabled or torch.compiler.is_compiling():
         return None
     if type(spatial_shapes) in (list, tuple):
         shapes_key: tuple | None = _pairs_key(spatial_shapes)

@@ -53,6 +53,8 @@ twice that), registered for both ops.
 
 from __future__ import annotations
 
+import functools
+
 import torch
 from torch import Tensor
 
@@ -65,18 +67,13 @@ from .torch import ms_deform_attn_torch_backward, ms_deform_attn_torch_forward
 __all__ = ["CPU_KERNELS"]
 
 
-_KERNELS = None
-
-
+@functools.cache  # an import statement per call is ~1 µs
 def _kernels():
     """The launchers' module (:mod:`.triton_kernels`), imported on the first kernel launch: it
-    imports the triton package. Kept after that: an import statement per call is ~1 µs."""
-    global _KERNELS
-    if _KERNELS is None:
-        from . import triton_kernels
+    imports the triton package."""
+    from . import triton_kernels
 
-        _KERNELS = triton_kernels
-    return _KERNELS
+    return triton_kernels
 
 
 def _kernels_interpreted() -> bool:

@@ -16,8 +16,9 @@ Two routes to the same kernels:
 
 * **eager** (no ``torch.compile``, no dispatch mode such as ``FlopCounterMode`` or fake tensors
   active): :class:`_EagerTritonMSDeformAttn`, an ``autograd.Function`` that calls the launchers
-  directly, or the forward launcher alone where nothing requires grad (or grad mode is off). A small decoder call is host-bound, and the custom op's dispatch, its generated
-  autograd node and the backward op's own dispatch are most of that host time;
+  directly, or the forward launcher alone where nothing requires grad (or grad mode is off). A
+  small decoder call is host-bound, and the custom op's dispatch, its generated autograd node
+  and the backward op's own dispatch are most of that host time;
 * **everything else**: the ``attnops::ms_deform_attn`` op, which ``torch.compile`` (one node,
   ``fullgraph=True``), ``FlopCounterMode`` (its formula), fake tensors and ``opcheck`` need.
 
