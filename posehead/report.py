@@ -147,9 +147,12 @@ def _measure_model(model: nn.Module, s: ReportSettings, test_set) -> dict[str, A
 
 
 def _synthetic_config(s: ReportSettings) -> SynthConfig:
-    """The embedded benchmark's dataset for ``s``: its test split does not depend on
-    ``train_images`` (every image has its own seed), so all sizes are scored on the same images."""
-    return dataclasses.replace(DEFAULT_CONFIG, train_images=s.train_images or DEFAULT_CONFIG.train_images)
+    """The embedded benchmark's dataset for ``s``: its test split depends on neither
+    ``train_images`` (every image has its own seed) nor ``train_seed``, so every run is scored on
+    the same images."""
+    return dataclasses.replace(
+        DEFAULT_CONFIG, train_images=s.train_images or DEFAULT_CONFIG.train_images, train_seed=s.train_seed
+    )
 
 
 def _holdout_set(s: ReportSettings, test_set) -> BOPDataset | None:

@@ -78,6 +78,7 @@ class ReportSettings:
     overwrite: bool = False  # replace an earlier report in ``out`` (and its per-model checkpoints)
     pretrained: bool = False
     train_images: int | None = None
+    train_seed: int | None = None  # embedded benchmark: render the training split from this seed
     train_jobs: int = 1
     holdout_seed: int | None = None
     export_weights: str | None = None
@@ -107,6 +108,7 @@ class ReportSettings:
                 "seed",
                 "pretrained",
                 "train_images",
+                "train_seed",
                 "holdout_seed",
                 "init_weights",
             )

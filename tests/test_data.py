@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -18,6 +19,7 @@ from posehead.data import (
     PlyMesh,
     SynthConfig,
     collate,
+    default_dataset_dir,
     ensure_default_dataset,
     generate_dataset,
     read_keyframes,
@@ -347,6 +349,22 @@ def test_generation_is_deterministic_for_a_seed(tiny, tmp_path):
     assert _tree_digest(again) == _tree_digest(tiny)
     other = generate_dataset(tmp_path / "other", SynthConfig(**{**TINY.__dict__, "seed": 4}), workers=1, progress=False)
     assert _tree_digest(other) != _tree_digest(tiny)
+
+
+def test_train_seed_draws_fresh_training_images_and_keeps_the_test_split(tiny, tmp_path):
+    fresh = generate_dataset(tmp_path / "fresh", dataclasses.replace(TINY, train_seed=9), workers=1, progress=False)
+    seed9 = generate_dataset(tmp_path / "seed9", dataclasses.replace(TINY, seed=9), workers=1, progress=False)
+    # the test split (images and annotations) is seed 3's, the training split seed 9's
+    assert _tree_digest(os.path.join(fresh, "test")) == _tree_digest(os.path.join(tiny, "test"))
+    assert _tree_digest(os.path.join(fresh, "train_synt")) == _tree_digest(os.path.join(seed9, "train_synt"))
+    assert _tree_digest(os.path.join(fresh, "train_synt")) != _tree_digest(os.path.join(tiny, "train_synt"))
+    with open(os.path.join(fresh, "posehead_synth.json")) as f:
+        assert json.load(f)["train_seed"] == 9
+    # its own cache folder; the benchmark's own seed is the same dataset and the same folder
+    assert default_dataset_dir(dataclasses.replace(TINY, train_seed=9)) != default_dataset_dir(TINY)
+    assert default_dataset_dir(dataclasses.replace(TINY, train_seed=TINY.seed)) == default_dataset_dir(TINY)
+    with pytest.raises(ValueError, match="train_seed"):
+        SynthConfig(train_seed=1.5)  # type: ignore[arg-type]
 
 
 def test_generation_does_not_depend_on_worker_count(tmp_path):

@@ -95,6 +95,16 @@ def test_benchmark_test_split_does_not_depend_on_the_training_images(tmp_path):
     assert gt(small) == gt(big)
 
 
+def test_report_train_seed_renders_the_training_split_only():
+    from posehead.report import _synthetic_config
+    from posehead.report_settings import ReportSettings
+
+    fresh = _synthetic_config(ReportSettings(out="x", train_images=48, train_seed=13))
+    assert (fresh.train_images, fresh.train_seed, fresh.seed) == (48, 13, 0)  # test split: the benchmark's seed
+    assert _synthetic_config(ReportSettings(out="x")).train_seed is None
+    assert ReportSettings(out="x", train_seed=13).signature()["train_seed"] == 13  # --resume tells them apart
+
+
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
     root = tmp_path_factory.mktemp("data") / "tiny"
@@ -106,7 +116,7 @@ def tiny_data(tmp_path_factory):
 TINY = {**BENCHMARK, **TINY_MODEL}
 
 
-def test_side_by_side_training_export_and_pretrained_rows(tiny_data, tmp_path, monkeypatch):
+def test_side_by_side_training_export_and_pretrained_rows(tiny_data, tmp_path, monkeypatch, capsys):
     out, weights = tmp_path / "report", tmp_path / "weights"
     sets = set_args({k: v for k, v in TINY.items() if k != "num_classes"})
     common = [
@@ -176,6 +186,11 @@ def test_side_by_side_training_export_and_pretrained_rows(tiny_data, tmp_path, m
         == 2
     )
     assert posehead_main(["report", "--out", str(tmp_path / "y"), "--train", *common]) == 2
+    # --train-seed renders the embedded benchmark: with --data it would do nothing, so it is refused
+    capsys.readouterr()
+    assert posehead_main(["report", "--out", str(tmp_path / "w"), "--train-seed", "5", *common]) == 2
+    assert "--train-seed renders the embedded benchmark" in capsys.readouterr().err
+    assert not (tmp_path / "w").exists()
 
 
 def test_weights_of_other_classes_are_a_clear_error():

@@ -65,6 +65,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="training images of the embedded synthetic benchmark (default 400; rendered once, cached)",
     )
     p.add_argument(
+        "--train-seed",
+        type=int,
+        default=None,
+        help="render the embedded benchmark's training images from this seed (default: the benchmark's, 0); "
+        "the test split stays the same, so a warm-started run can train on fresh images",
+    )
+    p.add_argument(
         "--train-jobs",
         type=positive_int,
         default=None,
@@ -218,12 +225,17 @@ def settings_from_args(args: argparse.Namespace) -> ReportSettings:
         overwrite=args.overwrite,
         pretrained=args.pretrained or q.get("pretrained", False),
         train_images=pick("train_images", None),
+        train_seed=args.train_seed,
         train_jobs=pick("train_jobs", 1),
         holdout_seed=pick("holdout_seed", None),
         export_weights=args.export_weights,
         init_weights=args.init_weights,
         command=getattr(args, "command_line", None),
     )
+    if s.train_seed is not None and s.data is not None:
+        raise ValueError(
+            f"--train-seed renders the embedded benchmark's training images; it cannot go with --data {s.data}"
+        )
     if s.init_weights and s.pretrained:
         raise ValueError(
             "--init-weights warm-starts the models the report trains; the reference weights are evaluated "

@@ -29,6 +29,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="number of training images (split train_synt; default 400)",
     )
     p.add_argument(
+        "--train-seed",
+        type=int,
+        default=None,
+        help="draw the training split from this seed instead (the test split stays --seed's)",
+    )
+    p.add_argument(
         "--test-images", type=non_negative_int, default=None, help="number of test images (split test; default 200)"
     )
     p.add_argument(
@@ -61,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
             test_images=args.test_images if args.test_images is not None else DEFAULT_CONFIG.test_images,
             size=args.size or DEFAULT_CONFIG.size,
             seed=args.seed,
+            train_seed=args.train_seed,
             objects_per_image=tuple(args.objects) if args.objects else DEFAULT_CONFIG.objects_per_image,
         )
         generate_dataset(args.out, config, workers=args.workers, progress=not args.quiet)

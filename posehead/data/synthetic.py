@@ -42,7 +42,13 @@ __all__ = [
 
 @dataclass(frozen=True)
 class SynthConfig:
-    """What ``generate_dataset`` writes. ``size`` is (H, W)."""
+    """What ``generate_dataset`` writes. ``size`` is (H, W).
+
+    ``train_seed`` draws the training split from another seed than the test split: the test
+    images stay those of ``seed`` and the training images are those a dataset of seed
+    ``train_seed`` would have, so successive training runs can see fresh images while every run
+    is scored on the same test split. ``None`` (or equal to ``seed``): both splits from ``seed``.
+    """
 
     train_images: int = 400
     test_images: int = 200
@@ -52,8 +58,13 @@ class SynthConfig:
     images_per_scene: int = 50
     train_split: str = "train_synt"
     test_split: str = "test"
+    train_seed: int | None = None
 
     def __post_init__(self):
+        if self.train_seed is not None and not isinstance(self.train_seed, int):
+            raise ValueError(f"train_seed must be an int or None, got {self.train_seed!r}")
+        if self.train_seed == self.seed:
+            object.__setattr__(self, "train_seed", None)  # the same images: one name, one cache folder
         if self.train_images < 0 or self.test_images < 0 or self.train_images + self.test_images == 0:
             raise ValueError(
                 f"need a positive number of images, got train_images={self.train_images}, "
@@ -114,6 +125,8 @@ def generate_dataset(
     )
     splits = [(config.train_split, config.train_images), (config.test_split, config.test_images)]
     seqs = np.random.SeedSequence(config.seed).spawn(len(splits))
+    if config.train_seed is not None:  # the training split of a dataset drawn from train_seed
+        seqs[0] = np.random.SeedSequence(config.train_seed).spawn(len(splits))[0]
     jobs = []  # (split, scene, im_id, seed)
     for (split, count), seq in zip(splits, seqs):
         for j, s in enumerate(seq.spawn(count)):
@@ -164,7 +177,9 @@ def default_dataset_dir(config: SynthConfig = DEFAULT_CONFIG) -> str:
     """``$POSEHEAD_DATA`` or ``~/.cache/posehead``, plus a folder name that encodes the config."""
     base = os.environ.get("POSEHEAD_DATA") or os.path.join(os.path.expanduser("~"), ".cache", "posehead")
     h, w = config.size
-    return os.path.join(base, f"synthetic-v1-{w}x{h}-n{config.train_images}+{config.test_images}-s{config.seed}")
+    train_seed = "" if config.train_seed is None else f"-t{config.train_seed}"
+    name = f"synthetic-v1-{w}x{h}-n{config.train_images}+{config.test_images}-s{config.seed}{train_seed}"
+    return os.path.join(base, name)
 
 
 def ensure_default_dataset(
