@@ -29,6 +29,7 @@ import dataclasses
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -178,11 +179,13 @@ class HungarianPoseLoss(nn.Module):
         num_boxes = self._num_boxes(targets, outputs["pred_logits"].device)
 
         weights = self.weight_dict
-        terms = self._layer_terms(outputs, targets, num_boxes)
+        # every image's targets, concatenated once for all layers: [sum n_i, ...] a key
+        flat = {k: torch.cat([t[k] for t in targets]).to(outputs["pred_logits"].device) for k in self.target_keys}
+        terms = self._layer_terms(outputs, targets, flat, num_boxes)
         total = sum(weights[k] * v for k, v in terms.items())
         if self.aux_loss:
             for i, aux in enumerate(outputs.get("aux_outputs", []) or []):
-                for k, v in self._layer_terms(aux, targets, num_boxes).items():
+                for k, v in self._layer_terms(aux, targets, flat, num_boxes).items():
                     terms[f"{k}_{i}"] = v
                     total = total + weights[k] * v
         terms["loss"] = total  # type: ignore[assignment]
@@ -196,16 +199,27 @@ class HungarianPoseLoss(nn.Module):
         return max(n.item(), 1.0)
 
     def _layer_terms(
-        self, outputs: Mapping[str, Tensor], targets: Sequence[Mapping[str, Tensor]], num_boxes: float
+        self,
+        outputs: Mapping[str, Tensor],
+        targets: Sequence[Mapping[str, Tensor]],
+        flat: Mapping[str, Tensor],
+        num_boxes: float,
     ) -> dict[str, Tensor]:
+        """The terms of one decoder layer; ``flat`` holds the targets concatenated over images."""
         indices = self.matcher(outputs, targets)
-        batch_idx = torch.cat([torch.full_like(src, i) for i, (src, _) in enumerate(indices)])
-        src_idx = torch.cat([src for src, _ in indices])
+        # matched pairs as (image, prediction, row of ``flat``), built on the host, one copy over
+        starts = np.cumsum([0] + [len(t["labels"]) for t in targets])
+        pairs = np.zeros((3, 0), dtype=np.int64)
+        if indices:
+            pairs = np.concatenate(
+                [np.stack([np.full(len(i), b), i.numpy(), j.numpy() + starts[b]]) for b, (i, j) in enumerate(indices)],
+                axis=1,
+            )
         device = outputs["pred_logits"].device
-        batch_idx, src_idx = batch_idx.to(device), src_idx.to(device)
+        batch_idx, src_idx, tgt_idx = torch.from_numpy(pairs).to(device).unbind(0)
 
         def matched_targets(key: str) -> Tensor:
-            return torch.cat([t[key][j.to(t[key].device)] for t, (_, j) in zip(targets, indices)]).to(device)
+            return flat[key][tgt_idx]
 
         labels = matched_targets("labels").long()  # [M]
         terms: dict[str, Tensor] = {}

@@ -1,7 +1,10 @@
 """Hungarian matching of predicted objects to ground-truth instances (DETR's convention).
 
-The cost is computed batched over all ``B×N`` predictions and all targets of the batch at
-once, then split per image and solved with :func:`scipy.optimize.linear_sum_assignment`.
+The cost is computed batched, but only within each image: every image's ``N`` predictions
+against its own targets, padded to the batch's largest ``n_i`` (``(B, N, max n_i)``, not DETR's
+``(B·N, Σ n_i)``, which grows with the square of the batch: at batch 256 it was 3 million
+pairs a decoder layer, and the whole of it was copied to the host). Each image's block is then
+solved with :func:`scipy.optimize.linear_sum_assignment`.
 Matching uses class and box only, as in YOLOPose; the pose terms enter the loss, not the cost.
 """
 
@@ -9,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 
+import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 from torch import Tensor, nn
@@ -90,19 +94,28 @@ class HungarianMatcher(nn.Module):
         B, N, _ = check_detection_outputs(outputs)
         check_targets(targets, B, ("labels", "boxes"))
 
-        prob = outputs["pred_logits"].flatten(0, 1).float().softmax(-1)  # [B*N, C+1]
-        out_bbox = outputs["pred_boxes"].flatten(0, 1).float()  # [B*N, 4]
-        tgt_ids = torch.cat([t["labels"] for t in targets]).to(prob.device).long()  # [T]
-        tgt_bbox = torch.cat([t["boxes"] for t in targets]).to(out_bbox).float()  # [T, 4]
-
-        cost_class = -prob[:, tgt_ids]  # [B*N, T]
-        cost_bbox = torch.cdist(out_bbox, tgt_bbox, p=1)  # [B*N, T]
-        cost_giou = -generalized_box_iou(box_cxcywh_to_xyxy(out_bbox), box_cxcywh_to_xyxy(tgt_bbox))
-        C = self.cost_bbox * cost_bbox + self.cost_class * cost_class + self.cost_giou * cost_giou
-        C = C.view(B, N, -1).cpu()  # [B, N, T]
-
         sizes = [len(t["boxes"]) for t in targets]
-        indices = [linear_sum_assignment(c[i].numpy()) for i, c in enumerate(C.split(sizes, -1))]
+        empty = torch.empty(0, dtype=torch.int64)
+        if sum(sizes) == 0:
+            return [(empty, empty) for _ in range(B)]
+        T = max(sizes)
+        prob = outputs["pred_logits"].float().softmax(-1)  # [B, N, C+1]
+        out_bbox = outputs["pred_boxes"].float()  # [B, N, 4]
+        device = prob.device
+        tgt_ids = torch.cat([t["labels"] for t in targets]).to(device).long()  # [sum n_i]
+        tgt_bbox = torch.cat([t["boxes"] for t in targets]).to(out_bbox)  # [sum n_i, 4]
+        # image b's k-th target goes to slot b*T + k; padded slots hold class 0 and a valid box,
+        # and their columns are never read
+        slots = torch.from_numpy(np.concatenate([np.arange(n) + b * T for b, n in enumerate(sizes)])).to(device)
+        ids = torch.zeros(B * T, dtype=torch.int64, device=device).index_copy_(0, slots, tgt_ids).view(B, T)
+        boxes = torch.full((B * T, 4), 0.5, device=device).index_copy_(0, slots, tgt_bbox).view(B, T, 4)
+
+        cost_class = -prob.gather(2, ids[:, None, :].expand(B, N, T))  # [B, N, T]
+        cost_bbox = torch.cdist(out_bbox, boxes, p=1)  # [B, N, T]
+        cost_giou = -generalized_box_iou(box_cxcywh_to_xyxy(out_bbox), box_cxcywh_to_xyxy(boxes))
+        C = (self.cost_bbox * cost_bbox + self.cost_class * cost_class + self.cost_giou * cost_giou).cpu()
+
+        indices = [linear_sum_assignment(C[b, :, :n].numpy()) if n else (empty, empty) for b, n in enumerate(sizes)]
         return [(torch.as_tensor(i, dtype=torch.int64), torch.as_tensor(j, dtype=torch.int64)) for i, j in indices]
 
     def extra_repr(self) -> str:

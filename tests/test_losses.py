@@ -215,6 +215,30 @@ def test_loss_is_invariant_to_query_order_and_to_duplicating_the_batch():
         assert doubled[k].item() == pytest.approx(base[k].item(), rel=1e-5, abs=1e-7), k
 
 
+def test_batch_terms_are_the_instance_weighted_mean_of_each_images_terms():
+    """Images of different sizes (one empty) in one batch: each matched-pair term, normalised by
+    the batch's instance count, is the mean of the images' own terms weighted by their counts, so
+    every image's predictions met its own targets (a wrong row offset would pair them across images)."""
+    sizes = [3, 0, 5, 1]
+    targets = make_targets(sizes, seed=4)
+    out = outputs_at_target(targets, N=7, logit=1.0)
+    gen = torch.Generator().manual_seed(2)
+    out = {k: v + 0.02 * torch.randn(v.shape, generator=gen) for k, v in out.items()}
+    out["aux_outputs"] = [{k: v + 0.05 for k, v in out.items()}]
+    batch = criterion()(out, targets)
+    single = [
+        criterion()(
+            {k: v[b : b + 1] for k, v in out.items() if k != "aux_outputs"}
+            | {"aux_outputs": [{k: v[b : b + 1] for k, v in out["aux_outputs"][0].items()}]},
+            [targets[b]],
+        )
+        for b in range(len(sizes))
+    ]
+    for name in ZERO_TERMS + tuple(f"{t}_0" for t in ZERO_TERMS):
+        expect = sum(n * s[name].item() for n, s in zip(sizes, single)) / sum(sizes)
+        assert batch[name].item() == pytest.approx(expect, rel=1e-5, abs=1e-7), name
+
+
 def test_loss_subset_needs_only_its_target_keys():
     targets = make_targets([2])
     det_only = [{"labels": t["labels"], "boxes": t["boxes"]} for t in targets]

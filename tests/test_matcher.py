@@ -77,7 +77,7 @@ def test_single_and_batched_matching_agree():
     for b in range(4):
         single = matcher({k: v[b : b + 1] for k, v in outputs.items()}, [targets[b]])[0]
         assert torch.equal(single[0], batched[b][0]) and torch.equal(single[1], batched[b][1])
-        assert len(batched[b][0]) == sizes[b]
+        assert sorted(batched[b][1].tolist()) == list(range(sizes[b]))  # its own targets, no padded column
 
 
 def test_empty_targets():

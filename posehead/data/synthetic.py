@@ -82,7 +82,12 @@ class SynthConfig:
             raise ValueError(f"images_per_scene must be positive, got {self.images_per_scene}")
 
     def to_json(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in self.__dict__.items()}
+        """The fields as JSON values; ``train_seed`` only when set (the files of a dataset drawn
+        from one seed stay as they were before it existed)."""
+        d = {k: list(v) if isinstance(v, tuple) else v for k, v in self.__dict__.items()}
+        if d["train_seed"] is None:
+            del d["train_seed"]
+        return d
 
 
 DEFAULT_CONFIG = SynthConfig()
@@ -92,9 +97,12 @@ split and its first 400 training images are these."""
 
 
 def _render_job(args):
-    seq, h, w, opi = args
+    """Render one image and write its PNG (in the worker: encoding in the parent process alone
+    bounded a 16-core render of 48 000 images); return its annotations."""
+    seq, h, w, opi, png_path = args
     rgb, gt, info = render_scene(seq, h, w, opi)
-    return rgb, gt, info
+    write_png(png_path, rgb)
+    return gt, info
 
 
 def _write_json(path: str, obj) -> None:
@@ -132,20 +140,22 @@ def generate_dataset(
         for j, s in enumerate(seq.spawn(count)):
             jobs.append((split, j // config.images_per_scene, j % config.images_per_scene, s))
     scenes: dict = {}
+    for split, scene, _, _ in jobs:
+        if (split, scene) not in scenes:
+            os.makedirs(os.path.join(out, split, f"{scene:06d}", "rgb"), exist_ok=True)
+            scenes[(split, scene)] = ({}, {}, {})
     workers = workers if workers is not None else (os.cpu_count() or 1)
-    args = [(s, h, w, config.objects_per_image) for *_, s in jobs]
+    args = [
+        (s, h, w, config.objects_per_image, os.path.join(out, split, f"{scene:06d}", "rgb", f"{im_id:06d}.png"))
+        for split, scene, im_id, s in jobs
+    ]
     pool = ProcessPoolExecutor(workers) if workers > 1 and len(jobs) >= 32 else None
     results = pool.map(_render_job, args, chunksize=8) if pool else map(_render_job, args)
     try:
-        for (split, scene, im_id, _), (rgb, gt, gt_info) in tqdm(
+        for (split, scene, im_id, _), (gt, gt_info) in tqdm(
             zip(jobs, results), total=len(jobs), desc=f"synth {os.path.basename(out)}", disable=not progress
         ):
-            d = os.path.join(out, split, f"{scene:06d}")
-            if (split, scene) not in scenes:
-                os.makedirs(os.path.join(d, "rgb"), exist_ok=True)
-                scenes[(split, scene)] = ({}, {}, {})
             cam, gts, infos = scenes[(split, scene)]
-            write_png(os.path.join(d, "rgb", f"{im_id:06d}.png"), rgb)
             cam[str(im_id)] = {"cam_K": K.reshape(-1).tolist(), "depth_scale": 1.0}
             gts[str(im_id)] = gt
             infos[str(im_id)] = gt_info
