@@ -104,6 +104,18 @@ INPUT_NAMES = ("images", "K")
 ATOL = 5e-4
 RTOL = 5e-4
 
+#: A trained model can be ill-conditioned: its rotation (6D → Gram–Schmidt), read through the
+#: image readout's samples at sharp pixel edges, moves by 2e-3 on some instances when the input
+#: pixels move by 1e-6 (16 float32 ulps at 0.5; the reference weights of 2026-12-25: model_b
+#: 2.0e-3, where ONNX Runtime differed from PyTorch by 2.2e-3 and from float64 by 2.1e-3, so its
+#: rounding was the cause, not the graph). Each output may therefore differ by
+#: SENSITIVITY_FACTOR times PyTorch's own change on it when the input moves by INPUT_NUDGE,
+#: where that is above ATOL. The well-conditioned outputs (logits, boxes, keypoints,
+#: translations: changes of 1e-7 to 3e-5) keep the ATOL bar, and a wrong graph is off by 1e-2 to 1
+#: on them.
+SENSITIVITY_FACTOR = 4.0
+INPUT_NUDGE = 1e-6
+
 #: Batch sizes of the check's random inputs (the export traces batch 2).
 CHECK_BATCHES = (1, 3)
 _TRACE_BATCH = 2
@@ -314,10 +326,14 @@ class OnnxCheck:
     Attributes:
         max_abs_diff: the largest ``|ort - torch|`` over every output and batch.
         worst_output: the output it occurs in.
-        max_excess: the largest ``|ort - torch| / (atol + rtol * |torch|)``: passes when <= 1.
+        max_excess: the largest ``|ort - torch| / (atol_o + rtol * |torch|)``: passes when <= 1,
+            where ``atol_o = max(atol, sensitivity_factor * sensitivity[o])``.
         per_output: output name → its largest ``|ort - torch|``.
         batches: the batch sizes compared.
         atol, rtol: the tolerance.
+        sensitivity: output name → PyTorch's own largest change on it when every input pixel
+            moves by ``INPUT_NUDGE`` (times a standard normal draw).
+        sensitivity_factor: see ``max_excess``.
     """
 
     max_abs_diff: float
@@ -327,16 +343,25 @@ class OnnxCheck:
     batches: tuple[int, ...]
     atol: float
     rtol: float
+    sensitivity: dict[str, float] = dataclasses.field(default_factory=dict)
+    sensitivity_factor: float = SENSITIVITY_FACTOR
 
     @property
     def passed(self) -> bool:
         return self.max_excess <= 1.0
 
     def summary(self) -> str:
+        sens = self.sensitivity.get(self.worst_output)
+        sens_text = (
+            ""
+            if sens is None
+            else f", or {self.sensitivity_factor:g}x PyTorch's own change there for inputs moved by {INPUT_NUDGE:g} "
+            f"({sens:.1e})"
+        )
         return (
             f"ONNX Runtime (CPUExecutionProvider) vs PyTorch, float32, random batches of "
             f"{' and '.join(map(str, self.batches))}: max abs difference {self.max_abs_diff:.2e} "
-            f"({self.worst_output}); tolerance |diff| <= {self.atol:g} + {self.rtol:g}·|torch| "
+            f"({self.worst_output}); tolerance |diff| <= {self.atol:g} + {self.rtol:g}·|torch|{sens_text} "
             f"{'met' if self.passed else f'EXCEEDED {self.max_excess:.1f}x'}"
         )
 
@@ -349,10 +374,13 @@ def check_onnxruntime(
     batches: Sequence[int] = CHECK_BATCHES,
     atol: float = ATOL,
     rtol: float = RTOL,
+    sensitivity_factor: float = SENSITIVITY_FACTOR,
 ) -> OnnxCheck:
     """Run ``session`` and ``model`` (eval mode, no_grad, on its own device) on random batches
-    of ``image_size`` images and compare every output (see the module doc)."""
+    of ``image_size`` images and compare every output (see the module doc and
+    :data:`SENSITIVITY_FACTOR`; 0 keeps the fixed bar alone)."""
     per_output: dict[str, float] = {}
+    sensitivity: dict[str, float] = {}
     excess = 0.0
     device = next(model.parameters()).device
     was_training = model.training
@@ -360,8 +388,10 @@ def check_onnxruntime(
     try:
         for i, batch in enumerate(batches):
             images, K = example_inputs(model, batch, image_size, seed=1 + i)
+            nudge = INPUT_NUDGE * torch.randn(images.shape, generator=torch.Generator().manual_seed(100 + i))
             with torch.no_grad():
                 expected = flatten_outputs(model(images.to(device), K.to(device)))
+                nudged = dict(flatten_outputs(model((images + nudge).to(device), K.to(device))))
             got = session.run(list(output_names), {"images": images.numpy(), "K": K.numpy()})
             for (name, want), have in zip(expected, got, strict=True):
                 want_np = want.detach().float().cpu().numpy()
@@ -372,12 +402,17 @@ def check_onnxruntime(
                     )
                 diff = np.abs(have.astype(np.float64) - want_np)
                 per_output[name] = max(per_output.get(name, 0.0), float(diff.max(initial=0.0)))
-                ratio = diff / (atol + rtol * np.abs(want_np))
+                moved = float(np.abs(nudged[name].float().cpu().numpy() - want_np).max(initial=0.0))
+                sensitivity[name] = max(sensitivity.get(name, 0.0), moved)
+                atol_o = max(atol, sensitivity_factor * moved)
+                ratio = diff / (atol_o + rtol * np.abs(want_np))
                 excess = max(excess, float(np.nan_to_num(ratio, nan=np.inf).max(initial=0.0)))
     finally:
         model.train(was_training)
     worst = max(per_output, key=lambda k: per_output[k])
-    return OnnxCheck(per_output[worst], worst, excess, per_output, tuple(batches), atol, rtol)
+    return OnnxCheck(
+        per_output[worst], worst, excess, per_output, tuple(batches), atol, rtol, sensitivity, sensitivity_factor
+    )
 
 
 @dataclasses.dataclass(frozen=True)

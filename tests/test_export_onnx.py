@@ -18,11 +18,15 @@ from posehead.checkpoint import build_model_from_checkpoint, load_checkpoint
 from posehead.cli import main as posehead_main
 from posehead.export import (
     ATOL,
+    INPUT_NUDGE,
     RTOL,
+    SENSITIVITY_FACTOR,
     OnnxUnavailableError,
+    check_onnxruntime,
     export_onnx,
     flatten_outputs,
     nest_outputs,
+    onnxruntime_session,
     require_onnx,
 )
 from posehead.measure import measure_onnxruntime_fps
@@ -35,19 +39,11 @@ needs_onnxruntime = pytest.mark.skipif(
 )
 
 
-#: An output may differ from PyTorch's by this many times PyTorch's own float32 error on it
-#: (against the model in float64), where that is above ATOL: a trained model's rotation
-#: (6D → Gram–Schmidt) read through the image readout's samples at sharp pixel edges moves by
-#: ~1e-3 in float32 alone (model_b's reference weights of 2026-12-24: 1.1e-3 against float64,
-#: 1.9e-4 for an input moved by 1e-7). A wrong graph is off by 1e-2 to 1 on most elements.
-OWN_ERROR_FACTOR = 8.0
-
-
 def assert_matches_pytorch(path, model, batch: int = 4, seed: int = 123) -> float:
     """Run the ``.onnx`` file at ``path`` in a fresh ONNX Runtime session on a random batch of
     ``batch`` images and compare every output with ``model``'s, within ATOL / RTOL or
-    OWN_ERROR_FACTOR times PyTorch's own float32 error on that output; returns the max abs
-    difference."""
+    SENSITIVITY_FACTOR times PyTorch's own change on that output for inputs moved by
+    INPUT_NUDGE; returns the max abs difference."""
     ort = pytest.importorskip("onnxruntime")
     session = ort.InferenceSession(os.fspath(path), providers=["CPUExecutionProvider"])
     assert [i.name for i in session.get_inputs()] == ["images", "K"]
@@ -55,17 +51,17 @@ def assert_matches_pytorch(path, model, batch: int = 4, seed: int = 123) -> floa
     images, K = model.example_inputs(batch)
     with torch.no_grad():
         expected = model.eval()(images, K)
-        exact = dict(flatten_outputs(copy.deepcopy(model).double()(images.double(), K.double())))
+        nudged = dict(flatten_outputs(model(images + INPUT_NUDGE * torch.randn(images.shape), K)))
     names = [o.name for o in session.get_outputs()]
     got = nest_outputs(names, session.run(None, {"images": images.numpy(), "K": K.numpy()}))
     assert set(got) == set(expected) and len(got["aux_outputs"]) == len(expected["aux_outputs"])
     worst = 0.0
     for (name, want), (other, have) in zip(flatten_outputs(expected), flatten_outputs_np(got)):
         assert name == other
-        own = float((want.double() - exact[name]).abs().max())
-        atol = max(ATOL, OWN_ERROR_FACTOR * own)
+        moved = float((nudged[name] - want).abs().max())
+        atol = max(ATOL, SENSITIVITY_FACTOR * moved)
         np.testing.assert_allclose(
-            have, want.numpy(), atol=atol, rtol=RTOL, err_msg=f"{name} (float32's own: {own:.1e})"
+            have, want.numpy(), atol=atol, rtol=RTOL, err_msg=f"{name} (PyTorch's own change: {moved:.1e})"
         )
         worst = max(worst, float(np.abs(have - want.numpy()).max()))
     return worst
@@ -108,7 +104,7 @@ def test_model_b_exports_with_grid_sample_and_matches_pytorch(tmp_path):
         export_onnx(model, path)
     assert path.read_bytes() == b"old"
     result = export_onnx(model, path, overwrite=True, metadata={"posehead.preset": "model_b"})
-    assert result.check.passed and result.check.max_abs_diff <= ATOL
+    assert result.check.passed and set(result.check.sensitivity) == set(result.output_names)
     assert result.check.batches == (1, 3) and set(result.check.per_output) == set(result.output_names)
     # 4 levels in each of 2 encoder and 2 decoder layers, and the image readout's box crop in the
     # heads of each of the 2 decoder layers
@@ -116,6 +112,14 @@ def test_model_b_exports_with_grid_sample_and_matches_pytorch(tmp_path):
     assert result.image_size == (96, 128) and result.opset >= 16
     assert os.path.getsize(path) == result.size_bytes and not list(tmp_path.glob("*.tmp*"))
     assert_matches_pytorch(path, model)  # per output: ATOL, or a few times float32's own error
+    # the check fails a graph that is off: the same graph against a model one weight moved by 1e-2
+    session = onnxruntime_session(path.read_bytes())
+    moved = copy.deepcopy(model)
+    name, weight = next((n, p) for n, p in moved.named_parameters() if "decoder" in n and p.dim() == 2)
+    with torch.no_grad():
+        weight[0, 0] += 1e-2
+    off = check_onnxruntime(session, moved, result.output_names, result.image_size)
+    assert not off.passed, f"{name} moved by 1e-2 passed: {off.summary()}"
 
     onnx = pytest.importorskip("onnx")
     props = {p.key: p.value for p in onnx.load(os.fspath(path)).metadata_props}
@@ -200,5 +204,5 @@ def test_shifted_window_and_early_fusion_presets_export(preset, tmp_path):
     """The other two attention designs (about 35 s and 15 s of export on a 2-core CPU)."""
     model = build_model(preset, pretrained=True)
     result = export_onnx(model, tmp_path / f"{preset}.onnx")
-    assert result.check.passed and result.check.max_abs_diff <= ATOL
-    assert assert_matches_pytorch(tmp_path / f"{preset}.onnx", model) <= ATOL
+    assert result.check.passed
+    assert_matches_pytorch(tmp_path / f"{preset}.onnx", model)
