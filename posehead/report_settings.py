@@ -31,14 +31,16 @@ QUICK: dict[str, Any] = {
 }
 
 #: ``--quick --train``: retrain every preset for the same number of steps, two at a time (one
-#: CPU thread each), on 4000 training images; about 15 minutes on a 2-core CPU.
+#: CPU thread each), on 4000 training images; about 15 minutes on a 2-core CPU. 1000 steps took
+#: 13.4 min on 2026-12-22 and 18.0 min on a slower day of the same VM (2026-12-25: the same
+#: code trained 1.3-1.4x slower; a 60-step A/B of old and new code matched), so 800 leave a margin.
 QUICK_TRAIN: dict[str, Any] = {
     "pretrained": False,
-    "steps_per_model": 1000,
+    "steps_per_model": 800,
     "train_images": 4000,
     "train_jobs": 2,
     "batch_size": 8,
-    "lr": 1e-3,  # a thousand steps: a high peak rate (clipped at norm 0.1) learns most
+    "lr": 1e-3,  # under a thousand steps: a high peak rate (clipped at norm 0.1) learns most
     "warmup_steps": 50,
 }
 
