@@ -111,7 +111,7 @@ RTOL = 5e-4
 #: rounding was the cause, not the graph). Each output may therefore differ by
 #: SENSITIVITY_FACTOR times PyTorch's own change on it when the input moves by INPUT_NUDGE,
 #: where that is above ATOL. The well-conditioned outputs (logits, boxes, keypoints,
-#: translations: changes of 1e-7 to 3e-5) keep the ATOL bar, and a wrong graph is off by 1e-2 to 1
+#: translations: changes of 1e-7 to 8e-5) keep the ATOL bar, and a wrong graph is off by 1e-2 to 1
 #: on them.
 SENSITIVITY_FACTOR = 4.0
 INPUT_NUDGE = 1e-6

@@ -31,9 +31,8 @@ QUICK: dict[str, Any] = {
 }
 
 #: ``--quick --train``: retrain every preset for the same number of steps, two at a time (one
-#: CPU thread each), on 4000 training images; about 15 minutes on a 2-core CPU. 1000 steps took
-#: 13.4 min on 2026-12-22 and 18.0 min on a slower day of the same VM (2026-12-25: the same
-#: code trained 1.3-1.4x slower; a 60-step A/B of old and new code matched), so 800 leave a margin.
+#: CPU thread each), on 4000 training images; about 15 minutes on a 2-core CPU (800 steps leave
+#: a margin for a slow day of a shared VM; CHANGELOG).
 QUICK_TRAIN: dict[str, Any] = {
     "pretrained": False,
     "steps_per_model": 800,

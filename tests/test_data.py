@@ -363,8 +363,12 @@ def test_train_seed_draws_fresh_training_images_and_keeps_the_test_split(tiny, t
     # its own cache folder; the benchmark's own seed is the same dataset and the same folder
     assert default_dataset_dir(dataclasses.replace(TINY, train_seed=9)) != default_dataset_dir(TINY)
     assert default_dataset_dir(dataclasses.replace(TINY, train_seed=TINY.seed)) == default_dataset_dir(TINY)
-    with pytest.raises(ValueError, match="train_seed"):
+    with pytest.raises(ValueError, match=r"train_seed must be a non-negative int or None, got 1\.5"):
         SynthConfig(train_seed=1.5)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="train_seed must be a non-negative int or None, got -1"):
+        SynthConfig(train_seed=-1)
+    with pytest.raises(ValueError, match="seed must be a non-negative int, got -2"):
+        SynthConfig(seed=-2)
 
 
 def test_generation_does_not_depend_on_worker_count(tmp_path):

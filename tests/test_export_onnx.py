@@ -111,7 +111,7 @@ def test_model_b_exports_with_grid_sample_and_matches_pytorch(tmp_path):
     assert result.ops.get("GridSample") == 4 * (2 + 2) + 2
     assert result.image_size == (96, 128) and result.opset >= 16
     assert os.path.getsize(path) == result.size_bytes and not list(tmp_path.glob("*.tmp*"))
-    assert_matches_pytorch(path, model)  # per output: ATOL, or a few times float32's own error
+    assert_matches_pytorch(path, model)  # per output: ATOL, or 4x PyTorch's own change for a nudged input
     # the check fails a graph that is off: the same graph against a model one weight moved by 1e-2
     session = onnxruntime_session(path.read_bytes())
     moved = copy.deepcopy(model)

@@ -66,7 +66,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--train-seed",
-        type=int,
+        type=non_negative_int,
         default=None,
         help="render the embedded benchmark's training images from this seed (default: the benchmark's, 0); "
         "the test split stays the same, so a warm-started run can train on fresh images",

@@ -30,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--train-seed",
-        type=int,
+        type=non_negative_int,
         default=None,
         help="draw the training split from this seed instead (the test split stays --seed's)",
     )

@@ -61,8 +61,12 @@ class SynthConfig:
     train_seed: int | None = None
 
     def __post_init__(self):
-        if self.train_seed is not None and not isinstance(self.train_seed, int):
-            raise ValueError(f"train_seed must be an int or None, got {self.train_seed!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative int, got {self.seed!r}")
+        if self.train_seed is not None and (
+            isinstance(self.train_seed, bool) or not isinstance(self.train_seed, int) or self.train_seed < 0
+        ):
+            raise ValueError(f"train_seed must be a non-negative int or None, got {self.train_seed!r}")
         if self.train_seed == self.seed:
             object.__setattr__(self, "train_seed", None)  # the same images: one name, one cache folder
         if self.train_images < 0 or self.test_images < 0 or self.train_images + self.test_images == 0:
@@ -140,15 +144,14 @@ def generate_dataset(
         for j, s in enumerate(seq.spawn(count)):
             jobs.append((split, j // config.images_per_scene, j % config.images_per_scene, s))
     scenes: dict = {}
-    for split, scene, _, _ in jobs:
+    args = []  # what each render job needs, its PNG's path included
+    for split, scene, im_id, s in jobs:
+        rgb_dir = os.path.join(out, split, f"{scene:06d}", "rgb")
         if (split, scene) not in scenes:
-            os.makedirs(os.path.join(out, split, f"{scene:06d}", "rgb"), exist_ok=True)
+            os.makedirs(rgb_dir, exist_ok=True)
             scenes[(split, scene)] = ({}, {}, {})
+        args.append((s, h, w, config.objects_per_image, os.path.join(rgb_dir, f"{im_id:06d}.png")))
     workers = workers if workers is not None else (os.cpu_count() or 1)
-    args = [
-        (s, h, w, config.objects_per_image, os.path.join(out, split, f"{scene:06d}", "rgb", f"{im_id:06d}.png"))
-        for split, scene, im_id, s in jobs
-    ]
     pool = ProcessPoolExecutor(workers) if workers > 1 and len(jobs) >= 32 else None
     results = pool.map(_render_job, args, chunksize=8) if pool else map(_render_job, args)
     try:
