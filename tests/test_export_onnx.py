@@ -43,7 +43,8 @@ def assert_matches_pytorch(path, model, batch: int = 4, seed: int = 123) -> floa
     """Run the ``.onnx`` file at ``path`` in a fresh ONNX Runtime session on a random batch of
     ``batch`` images and compare every output with ``model``'s, within ATOL / RTOL or
     SENSITIVITY_FACTOR times PyTorch's own change on that output for inputs moved by
-    INPUT_NUDGE; returns the max abs difference."""
+    INPUT_NUDGE; returns the max abs difference over the outputs held to the plain ATOL bar
+    (those PyTorch itself moves by less than ATOL / SENSITIVITY_FACTOR)."""
     ort = pytest.importorskip("onnxruntime")
     session = ort.InferenceSession(os.fspath(path), providers=["CPUExecutionProvider"])
     assert [i.name for i in session.get_inputs()] == ["images", "K"]
@@ -63,7 +64,8 @@ def assert_matches_pytorch(path, model, batch: int = 4, seed: int = 123) -> floa
         np.testing.assert_allclose(
             have, want.numpy(), atol=atol, rtol=RTOL, err_msg=f"{name} (PyTorch's own change: {moved:.1e})"
         )
-        worst = max(worst, float(np.abs(have - want.numpy()).max()))
+        if atol == ATOL:
+            worst = max(worst, float(np.abs(have - want.numpy()).max()))
     return worst
 
 
