@@ -47,6 +47,7 @@ from .checkpoint import (
     warn_if_code_changed,
 )
 from .data import BOPFormatError, collate, ensure_default_dataset
+from .data.memory_cache import InMemoryDataset
 from .data.target_batch import TargetBatch
 from .distributed import init_distributed, synced_seconds
 from .evaluation import evaluate_model
@@ -148,6 +149,8 @@ def train(
                 ensure_default_dataset(progress=config.progress)
             dist.barrier()
         train_set, test_set, objects = open_datasets(config)
+        if config.cache_images:  # before the clock starts: not part of --minutes
+            train_set = InMemoryDataset(train_set, workers=config.workers, progress=config.progress and dinfo.main)
         seed_everything(config.seed)  # identical initial weights on every rank
         if model is None:
             model = build_model(config.preset, num_classes=len(objects), **dict(config.model_overrides))

@@ -62,6 +62,9 @@ class TrainConfig:
     (step-based for epochs, time-based for minutes).
     ``init_weights`` warm-starts the model from a reference-weights folder or a ``last.pt``
     (:func:`posehead.checkpoint.load_initial_weights`); optimiser, schedule and steps start fresh.
+    ``cache_images`` decodes the training split into memory before the first step
+    (:class:`posehead.data.memory_cache.InMemoryDataset`): the same batches, bit for bit, without
+    reading a file per item; the time it takes is not part of ``minutes``.
     """
 
     out: str
@@ -87,6 +90,7 @@ class TrainConfig:
     compile: str = "off"
     device: str = "auto"
     workers: int = 0
+    cache_images: bool = False
     seed: int = 0
     init_weights: str | None = None
     eval_every: int = 1

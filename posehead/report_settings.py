@@ -74,6 +74,7 @@ class ReportSettings:
     device: str = "auto"
     seed: int = 0
     workers: int = 0
+    cache_images: bool = False  # decode the training split into memory first (same batches)
     progress: bool = True
     resume: bool = False
     overwrite: bool = False  # replace an earlier report in ``out`` (and its per-model checkpoints)

@@ -92,6 +92,7 @@ def _train_config(spec: ModelSpec, s: ReportSettings, root: str) -> TrainConfig:
         seed=s.seed,
         init_weights=s.init_weights,
         workers=s.workers,
+        cache_images=s.cache_images,
         progress=s.progress,
         log_every=10,
     )

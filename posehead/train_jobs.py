@@ -56,6 +56,8 @@ def train_command(job: TrainJob) -> list[str]:
         cmd += ["--image-size", f"{c.image_size[0]}x{c.image_size[1]}"]
     for key, value in c.model_overrides.items():
         cmd += ["--set", f"{key}={json.dumps(value)}"]
+    if c.cache_images:
+        cmd += ["--cache-images"]
     if not c.progress:
         cmd += ["--quiet"]
     if job.resume:

@@ -341,7 +341,14 @@ def test_side_by_side_jobs_pass_every_setting_on(tmp_path):
     """A report's side-by-side job trains with the same settings as an in-process run: the
     ``posehead train`` command line parses back to the job's config (--compile included)."""
     config = _config(
-        None, tmp_path / "job", max_steps=7, compile="reduce-overhead", workers=2, seed=3, init_weights="w/last.pt"
+        None,
+        tmp_path / "job",
+        max_steps=7,
+        compile="reduce-overhead",
+        workers=2,
+        seed=3,
+        init_weights="w/last.pt",
+        cache_images=True,
     )
     cmd = train_command(TrainJob("b", config))
     assert cmd[1:4] == ["-m", "posehead", "train"] and "--compile" in cmd
@@ -358,6 +365,7 @@ def test_side_by_side_jobs_pass_every_setting_on(tmp_path):
         "warmup_steps",
         "device",
         "workers",
+        "cache_images",
         "seed",
         "init_weights",
     ):

@@ -160,6 +160,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     shared.add_seed_argument(p, help="seed of weights and data order (default 0)")
     shared.add_workers_argument(p, type=non_negative_int, help="data loader processes (default 0)")
     p.add_argument(
+        "--cache-images",
+        action="store_true",
+        help="--train: each training process decodes the training split into memory before its first "
+        "step (the same batches, bit for bit): for GPU runs bound by the data loader",
+    )
+    p.add_argument(
         "--resume",
         action="store_true",
         help="reuse finished models of OUT/report.json (same settings) and resume an interrupted one",
@@ -220,6 +226,7 @@ def settings_from_args(args: argparse.Namespace) -> ReportSettings:
         device=args.device,
         seed=args.seed,
         workers=args.workers,
+        cache_images=args.cache_images,
         progress=not args.quiet,
         resume=args.resume,
         overwrite=args.overwrite,

@@ -107,6 +107,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     shared.add_device_argument(p, default=None, help="auto (default: cuda if available), cpu, cuda, cuda:1")
     shared.add_workers_argument(p, default=None, help="data loader processes (default 0 = in-process)")
+    p.add_argument(
+        "--cache-images",
+        action="store_const",
+        const=True,
+        default=None,
+        help="decode the training split into memory before the first step (the same batches, bit for "
+        "bit; 37 KB an image at 96x128): for GPU runs bound by the data loader",
+    )
     shared.add_seed_argument(p, default=None, help="seed of initial weights and data order (default 0)")
     shared.add_image_size_argument(p)
     shared.add_train_split_argument(
@@ -140,6 +148,7 @@ _CLI_FIELDS = (
     "compile",
     "device",
     "workers",
+    "cache_images",
     "seed",
     "init_weights",
     "image_size",
