@@ -59,6 +59,15 @@ def test_a_cache_larger_than_the_memory_share_is_refused(data):
         InMemoryDataset(BOPDataset(data, "train_synt", skip_empty=True), progress=False, max_fraction=1e-12)
 
 
+def test_bad_input_is_refused_with_what_was_expected(data):
+    with pytest.raises(ValueError, match="at least one item to cache, got an empty one"):
+        InMemoryDataset([], progress=False)
+    with pytest.raises(ValueError, match=r"image tensor \(3, H, W\), got \(48, 64\)"):
+        InMemoryDataset([(torch.zeros(48, 64), torch.eye(3), {})], progress=False)
+    with pytest.raises(ValueError, match=r"max_fraction must be in \(0, 1\], got 0"):
+        InMemoryDataset(BOPDataset(data, "train_synt", skip_empty=True), progress=False, max_fraction=0)
+
+
 def test_images_of_different_sizes_are_refused_with_the_fix(data):
     ds = BOPDataset(data, "train_synt", skip_empty=True)
     mixed = torch.utils.data.ConcatDataset([ds, BOPDataset(data, "train_synt", skip_empty=True, image_size=(40, 56))])

@@ -47,7 +47,7 @@ class InMemoryDataset(Dataset):
         workers: processes decoding the items (0 = this one).
         progress: a progress bar while filling.
         max_fraction: refuse (ValueError) if the images would take more than this share of the
-            machine's RAM.
+            machine's RAM (checked per process: side-by-side jobs each hold their own cache).
 
     ``self[i]`` equals ``dataset[i]`` exactly: the same image values, ``K`` and target tensors.
     """
@@ -55,10 +55,13 @@ class InMemoryDataset(Dataset):
     def __init__(self, dataset, workers: int = 0, progress: bool = True, max_fraction: float = 0.5) -> None:
         n = len(dataset)
         if n == 0:
-            raise ValueError("cannot cache an empty dataset")
+            raise ValueError("expected a dataset with at least one item to cache, got an empty one")
+        if not 0 < max_fraction <= 1:
+            raise ValueError(f"max_fraction must be in (0, 1], got {max_fraction!r}")
         first, _, _ = dataset[0]
         if not isinstance(first, torch.Tensor) or first.dim() != 3:
-            raise ValueError(f"items must start with an image tensor (3, H, W), got {type(first).__name__}")
+            got = tuple(first.shape) if isinstance(first, torch.Tensor) else type(first).__name__
+            raise ValueError(f"items must start with an image tensor (3, H, W), got {got}")
         shape = tuple(first.shape)
         ram = physical_memory_bytes()
         need = n * first.numel()  # uint8; float32 would be 4x
@@ -76,10 +79,13 @@ class InMemoryDataset(Dataset):
             loader, desc="cache images", total=len(loader), disable=not progress, leave=False, dynamic_ncols=True
         ):
             b = len(images)
-            u8 = _as_uint8(images) if self.images.dtype == torch.uint8 else None
-            if u8 is None and self.images.dtype == torch.uint8:  # not exactly k/255 (resized): keep floats
-                self.images = self.images.float().div_(255.0)
-            self.images[done : done + b] = u8 if u8 is not None else images
+            if self.images.dtype == torch.uint8:
+                u8 = _as_uint8(images)
+                if u8 is None:  # not exactly k/255 (resized): keep floats, the earlier images too
+                    self.images = self.images.float().div_(255.0)
+                else:
+                    images = u8
+            self.images[done : done + b] = images
             self.K[done : done + b] = K
             self.targets.extend(targets)
             done += b
