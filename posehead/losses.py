@@ -274,10 +274,23 @@ class HungarianPoseLoss(nn.Module):
         per_instance = ((pred - gt).square().sum(-1) + 1e-12).sqrt().mean(-1)  # [M]
         sym = self.symmetric[labels]
         if bool(sym.any()):  # one host sync per layer; the matcher already synced
-            nearest = torch.cdist(pred[sym], gt[sym]).amin(-1)  # [M_s, P]
-            per_instance = per_instance.masked_scatter(sym, nearest.mean(-1))
+            per_instance = per_instance.masked_scatter(sym, self._nearest_point_distance(pred[sym], gt[sym]).mean(-1))
         trans = F.l1_loss(t, t_gt, reduction="none").sum(-1)
         return {"loss_rotation": per_instance.sum() / num_boxes, "loss_translation": trans.sum() / num_boxes}
+
+    @staticmethod
+    def _nearest_point_distance(pred: Tensor, gt: Tensor) -> Tensor:
+        """``min_j |pred_i − gt_j|`` for ``pred (M, P, 3)`` and ``gt (M, P, 3)`` → ``(M, P)``.
+
+        The same value and gradient as ``torch.cdist(pred, gt).amin(-1)`` (the gradient of a
+        minimum is that of its nearest point), without autograd holding the ``(M, P, P)`` distance
+        matrix: the nearest point is found under ``no_grad`` (from ``|g|² − 2 p·g``, one batched
+        matrix product) and only its distance is differentiated. ``gt`` is a target, so it gets no gradient."""
+        with torch.no_grad():  # argmin_j |p − g_j|² = argmin_j (|g_j|² − 2 p·g_j): one batched product
+            gt_sq = gt.square().sum(-1)[:, None, :]  # [M, 1, P]
+            nearest = torch.baddbmm(gt_sq, pred, gt.transpose(1, 2), alpha=-2).argmin(-1)  # [M, P]
+        closest = gt.detach().gather(1, nearest[..., None].expand(-1, -1, 3))  # [M, P, 3]
+        return ((pred - closest).square().sum(-1) + 1e-12).sqrt()
 
 
 #: DETR's name for the same thing.

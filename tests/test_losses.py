@@ -111,6 +111,24 @@ def test_all_terms_have_finite_gradients_including_at_the_target():
         assert torch.isfinite(v.grad).all() and v.grad.abs().sum() > 0, k
 
 
+def test_sloss_nearest_point_matches_cdist_minimum_value_and_gradient():
+    # the nearest point is chosen without autograd; value and gradient must be those of the
+    # differentiable minimum over the full distance matrix (float64, random points, no ties)
+    gen = torch.Generator().manual_seed(3)
+    pred = (torch.randn(5, 40, 3, generator=gen, dtype=torch.float64) * 0.05).requires_grad_()
+    gt = torch.randn(5, 40, 3, generator=gen, dtype=torch.float64) * 0.05
+    got = HungarianPoseLoss._nearest_point_distance(pred, gt)
+    ref_pred = pred.detach().clone().requires_grad_()
+    ref = (torch.cdist(ref_pred, gt).amin(-1).square() + 1e-12).sqrt()
+    assert got.shape == (5, 40)
+    torch.testing.assert_close(got, ref, rtol=1e-12, atol=1e-12)
+    w = torch.rand(5, 40, generator=gen, dtype=torch.float64)  # a non-uniform upstream gradient
+    (g_got,) = torch.autograd.grad((got * w).sum(), pred)
+    (g_ref,) = torch.autograd.grad((ref * w).sum(), ref_pred)
+    assert g_got.abs().sum() > 0
+    torch.testing.assert_close(g_got, g_ref, rtol=1e-10, atol=1e-12)
+
+
 def test_ploss_and_sloss_known_values():
     crit = criterion(losses=("pose",))
     theta = 0.7
@@ -122,7 +140,8 @@ def test_ploss_and_sloss_known_values():
         # PLoss: |(Rz - I) x| per point
         expect = ((pts[label] @ Rz.T) - pts[label]).norm(dim=-1).mean()
         if sym:  # SLoss: nearest point; the cylinder is symmetric under multiples of 15°
-            expect = torch.cdist(pts[label] @ Rz.T, pts[label]).amin(-1).mean()
+            # in float64: float32 cdist goes through |a|² + |b|² − 2ab here and is off by 1.5e-5
+            expect = torch.cdist(pts[label].double() @ Rz.double().T, pts[label].double()).amin(-1).mean()
             assert expect < ((pts[label] @ Rz.T) - pts[label]).norm(dim=-1).mean()
         assert terms["loss_rotation"].item() == pytest.approx(expect.item(), rel=1e-5)
     # SLoss vanishes for a rotation by the cylinder's symmetry, PLoss does not
