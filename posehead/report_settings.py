@@ -31,15 +31,15 @@ QUICK: dict[str, Any] = {
 }
 
 #: ``--quick --train``: retrain every preset for the same number of steps, two at a time (one
-#: CPU thread each), on 4000 training images; about 15 minutes on a 2-core CPU (800 steps leave
-#: a margin for a slow day of a shared VM; CHANGELOG).
+#: CPU thread each), on 4000 training images; 12.7 minutes end to end on a 2-core CPU, rendering
+#: included (1200 steps leave a margin under 15 for a slow day of a shared VM; CHANGELOG).
 QUICK_TRAIN: dict[str, Any] = {
     "pretrained": False,
-    "steps_per_model": 800,
+    "steps_per_model": 1200,
     "train_images": 4000,
     "train_jobs": 2,
     "batch_size": 8,
-    "lr": 1e-3,  # under a thousand steps: a high peak rate (clipped at norm 0.1) learns most
+    "lr": 1e-3,  # about a thousand steps: a high peak rate (clipped at norm 0.1) learns most
     "warmup_steps": 50,
 }
 
