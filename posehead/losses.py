@@ -285,10 +285,15 @@ class HungarianPoseLoss(nn.Module):
         The same value and gradient as ``torch.cdist(pred, gt).amin(-1)`` (the gradient of a
         minimum is that of its nearest point), without autograd holding the ``(M, P, P)`` distance
         matrix: the nearest point is found under ``no_grad`` (from ``|g|² − 2 p·g``, one batched
-        matrix product) and only its distance is differentiated. ``gt`` is a target, so it gets no gradient."""
-        with torch.no_grad():  # argmin_j |p − g_j|² = argmin_j (|g_j|² − 2 p·g_j): one batched product
-            gt_sq = gt.square().sum(-1)[:, None, :]  # [M, 1, P]
-            nearest = torch.baddbmm(gt_sq, pred, gt.transpose(1, 2), alpha=-2).argmin(-1)  # [M, P]
+        matrix product, never below float32) and only its distance is differentiated. ``gt`` is a
+        target, so it gets no gradient."""
+        # argmin_j |p − g_j|² = argmin_j (|g_j|² − 2 p·g_j): one batched product, in float32 or
+        # wider even under autocast (bfloat16's resolution of that difference is coarser than the
+        # millimetre distances it ranks)
+        dtype = torch.promote_types(pred.dtype, torch.float32)
+        with torch.no_grad(), torch.autocast(pred.device.type, enabled=False):
+            p, g = pred.to(dtype), gt.to(dtype)
+            nearest = torch.baddbmm(g.square().sum(-1)[:, None, :], p, g.transpose(1, 2), alpha=-2).argmin(-1)
         closest = gt.detach().gather(1, nearest[..., None].expand(-1, -1, 3))  # [M, P, 3]
         return ((pred - closest).square().sum(-1) + 1e-12).sqrt()
 

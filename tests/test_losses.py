@@ -129,6 +129,19 @@ def test_sloss_nearest_point_matches_cdist_minimum_value_and_gradient():
     torch.testing.assert_close(g_got, g_ref, rtol=1e-10, atol=1e-12)
 
 
+def test_sloss_nearest_point_is_float32_under_autocast():
+    # a DETR training loop may call the criterion inside autocast: the nearest-point search must
+    # not drop to bfloat16, whose ~1e-4 m² resolution of |g|² − 2p·g would pick wrong points
+    gen = torch.Generator().manual_seed(4)
+    pred = torch.randn(4, 500, 3, generator=gen) * 0.05
+    gt = pred[:, torch.randperm(500, generator=gen)] + torch.randn(4, 500, 3, generator=gen) * 0.002
+    plain = HungarianPoseLoss._nearest_point_distance(pred, gt)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        under = HungarianPoseLoss._nearest_point_distance(pred, gt)
+    assert under.dtype == torch.float32
+    torch.testing.assert_close(under, plain, rtol=0, atol=0)
+
+
 def test_ploss_and_sloss_known_values():
     crit = criterion(losses=("pose",))
     theta = 0.7
