@@ -150,7 +150,14 @@ def train(
             dist.barrier()
         train_set, test_set, objects = open_datasets(config)
         if config.cache_images:  # before the clock starts: not part of --minutes
+            t_fill = time.perf_counter()
             train_set = InMemoryDataset(train_set, workers=config.workers, progress=config.progress and dinfo.main)
+            if dinfo.main:  # said even when quiet: the wall time a run spends before its clock starts
+                print(
+                    f"cached {len(train_set)} training images ({train_set.nbytes / 2**20:.0f} MiB of "
+                    f"{train_set.images.dtype}) in {time.perf_counter() - t_fill:.1f} s",
+                    file=sys.stderr,
+                )
         seed_everything(config.seed)  # identical initial weights on every rank
         if model is None:
             model = build_model(config.preset, num_classes=len(objects), **dict(config.model_overrides))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 import torch
 from train_cases import TINY_MODEL, tiny_config, tiny_dataset
@@ -75,10 +77,12 @@ def test_images_of_different_sizes_are_refused_with_the_fix(data):
         InMemoryDataset(mixed, progress=False)
 
 
-def test_training_from_the_cache_is_the_same_run(data, tmp_path):
-    """Same losses at every step and the same final weights, with and without the cache."""
+def test_training_from_the_cache_is_the_same_run(data, tmp_path, capsys):
+    """Same losses at every step and the same final weights, with and without the cache; the
+    cached run says how long the fill took (it is not part of the training clock)."""
     runs = {}
     for cache in (False, True):
+        capsys.readouterr()
         losses: list[float] = []
         result = train(
             tiny_config(
@@ -92,6 +96,10 @@ def test_training_from_the_cache_is_the_same_run(data, tmp_path):
             on_step=lambda step, values, losses=losses: losses.append(values["loss"]),
         )
         runs[cache] = (losses, result.model.state_dict())
+        said = [line for line in capsys.readouterr().err.splitlines() if line.startswith("cached ")]
+        assert len(said) == cache, said
+        if cache:
+            assert re.fullmatch(r"cached [1-9]\d* training images \(\d+ MiB of torch\.uint8\) in [\d.]+ s", said[0])
     assert len(runs[True][0]) == 6 and runs[True][0] == runs[False][0]
     for (k, a), b in zip(runs[False][1].items(), runs[True][1].values()):
         assert torch.equal(a, b), k
