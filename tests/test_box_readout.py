@@ -118,3 +118,77 @@ def test_image_readout_config_errors():
         posehead.build_model("baseline", box_readout=6, box_readout_source="image")
     with pytest.raises(ValueError, match="multiple of 4"):
         BoxReadout(3, 8, grid=6, conv=True)
+
+
+@pytest.mark.parametrize("preset", PRESET_ORDER)
+def test_a_fresh_detail_readout_and_box_geometry_change_nothing_then_train(preset):
+    """``box_readout_detail`` (a second, finer crop CNN on the pixels) and ``box_readout_geometry``
+    (the box itself) add nothing until trained; the rotation's gradient reaches both, and the
+    detail CNN reads ``k×k`` crops of the normalised image."""
+    base = dict(box_readout=4, box_readout_source="image")
+    plain = tiny(preset, **base).eval()
+    grown = tiny(preset, **base, box_readout_detail=8, box_readout_geometry=True).eval()
+    missing, unexpected = grown.load_state_dict(plain.state_dict(), strict=False)
+    assert not unexpected and missing
+    assert all(k.startswith(("heads.detail.", "heads.readout.geometry.")) for k in missing)
+    assert {"heads.readout.geometry.weight", "heads.detail.conv.6.weight", "heads.detail.proj.weight"} <= set(missing)
+    images, K = inputs()
+    with torch.no_grad():
+        a, b = plain(images, K), grown(images, K)
+    for key in ("pred_logits", "pred_boxes", "pred_keypoints", "pred_rotation", "pred_translation"):
+        torch.testing.assert_close(a[key], b[key], atol=0, rtol=0)
+    grown.train()
+    torch.nn.init.normal_(grown.heads.detail.proj.weight, std=0.1)
+    seen = []
+    hook = grown.heads.detail.conv[0].register_forward_hook(lambda m, args, out: seen.append(args[0]))
+    out = grown(images, K)
+    hook.remove()
+    assert seen and seen[0].shape[1:] == (3, 8, 8)  # (B·N, RGB, k, k) crops
+    normalised = (images - grown.pixel_mean) / grown.pixel_std
+    assert seen[0].abs().max() <= normalised.abs().max() + 1e-6  # bilinear samples of the normalised image
+    sum(o["pred_rotation"].sum() for o in [out, *out["aux_outputs"]]).backward()
+    for name in ("detail.conv.0.weight", "detail.proj.weight", "readout.geometry.weight"):
+        grad = grown.heads.get_parameter(name).grad
+        assert grad is not None and grad.abs().sum() > 0, name
+
+
+def test_box_geometry_is_log_size_and_centre():
+    """The geometry term maps ``(log w, log h, cx, cy)`` of each (detached) box."""
+    readout = BoxReadout(3, 4, grid=4, conv=True, geometry=True).double()
+    assert readout.geometry is not None
+    fmap = torch.randn(2, 3, 12, 16, dtype=torch.float64)
+    boxes = torch.rand(2, 3, 4, dtype=torch.float64) * 0.5 + 0.1
+    with torch.no_grad():
+        readout.geometry.weight.zero_()
+        without = readout(fmap, boxes)
+        readout.geometry.weight.copy_(torch.eye(4, dtype=torch.float64))
+        got = readout(fmap, boxes) - without
+    want = torch.cat((boxes[..., 2:].log(), boxes[..., :2]), -1)
+    torch.testing.assert_close(got, want, atol=1e-12, rtol=0)
+
+
+def test_crop_cnn_widths_and_grid_rule():
+    """``conv=(c_1, ..., c_n)``: one halving of the grid per width after the first."""
+    readout = BoxReadout(3, 5, grid=8, conv=(4, 6, 8, 10))
+    convs = [m for m in readout.conv if isinstance(m, torch.nn.Conv2d)]
+    assert [(c.in_channels, c.out_channels, c.stride[0]) for c in convs] == [
+        (3, 4, 1),
+        (4, 6, 2),
+        (6, 8, 2),
+        (8, 10, 2),
+    ]
+    assert readout.proj.in_features == 10  # 10 channels at 1x1
+    out = readout(torch.randn(2, 3, 12, 16), torch.rand(2, 4, 4) * 0.5 + 0.2)
+    assert out.shape == (2, 4, 5)
+    with pytest.raises(ValueError, match="multiple of 8, got 12"):
+        BoxReadout(3, 5, grid=12, conv=(4, 6, 8, 10))
+
+
+def test_detail_and_geometry_config_errors():
+    for bad in (-8, 12, True, 8.0):
+        with pytest.raises(ValueError, match="box_readout_detail"):
+            posehead.build_model("baseline", box_readout_detail=bad)
+    with pytest.raises(ValueError, match="box_readout_geometry adds the box to the box readout"):
+        posehead.build_model("baseline", box_readout=0, box_readout_geometry=True)
+    with pytest.raises(ValueError, match="box_readout_geometry must be True or False"):
+        posehead.build_model("baseline", box_readout=4, box_readout_geometry=1)
