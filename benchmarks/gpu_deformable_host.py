@@ -12,7 +12,12 @@ call and the reference only):
 3. **profile**: ``torch.profiler`` self CPU time of the top entries over 100 forward+backward
    calls of the public call, per call;
 4. **CUDA graph**: forward + backward captured once with ``torch.cuda.graph`` and replayed on
-   new inputs copied into the captured buffers; the replay must equal an eager call.
+   new inputs copied into the captured buffers; the replay must equal an eager call;
+5. **chained calls**: ``k`` calls on their own inputs (a decoder's ``k`` layers) and one
+   ``autograd.grad`` over all of them, for ``k = 1`` and ``k = 6``. ``(T_6 − T_1) / 5`` is what one
+   more call adds to a backward that runs anyway (what a DETR decoder pays per layer), and
+   ``T_1`` minus that is what every ``autograd.grad`` pays once whatever it differentiates. The
+   same for ``x * 2`` on a tensor of the output's size, the cheapest node autograd can run.
 
 Variants: the public call ``attnops.ms_deform_attn(impl="triton")`` with spatial shapes as a
 list and as a device tensor, the list call again with Triton's own launch path instead of
@@ -45,7 +50,7 @@ from .common import autograd_breakdown, capture_cuda_graph
 
 CALLS = 3 if DRY_RUN else 500
 DTYPE = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}[os.environ.get("BENCH_DTYPE", "fp32")]
-RESULTS: dict = {"device": None, "rows": [], "profile": {}, "graph": {}}
+RESULTS: dict = {"device": None, "rows": [], "profile": {}, "graph": {}, "chained": []}
 
 
 def sync() -> None:
@@ -201,6 +206,39 @@ def breakdown_decoder() -> None:
         log(f"  {us:8.1f}  {name}")
 
 
+def chained_calls() -> None:
+    """Forward + one ``autograd.grad`` over ``k`` calls, each on its own inputs (module docstring, 5)."""
+    levels, B, Q, M, D, P, kind = SHAPES["ycbv-dec b8 Q60"]
+    K = 6
+    sets = [[t.requires_grad_() for t in make_inputs(levels, B, Q, M, D, P, kind, DTYPE, seed=i)] for i in range(K)]
+    grad = torch.randn(B, sets[0][1].shape[1], M * D, device=DEVICE, dtype=DTYPE)
+    xs = [torch.randn_like(grad).requires_grad_() for _ in range(K)]
+
+    def attention(i):
+        value, loc, attn = sets[i]
+        return ms_deform_attn(value, levels, None, loc, attn, impl="triton")
+
+    ops = {"attnops list shapes": (attention, sets), "x * 2": (lambda i: xs[i] * 2, [[x] for x in xs])}
+    for name, (call, leaves) in ops.items():
+        for threads in (True, False):
+
+            def step(k, call=call, leaves=leaves, threads=threads):
+                with torch.autograd.set_multithreading_enabled(threads):
+                    outs = [call(i) for i in range(k)]
+                    return torch.autograd.grad(outs, [t for s in leaves[:k] for t in s], [grad] * k)
+
+            one, six = wall_us(lambda: step(1)), wall_us(lambda: step(K))
+            per_call = (six - one) / (K - 1)
+            row = dict(
+                op=name, device_threads=threads, one_us=one, six_us=six, per_call_us=per_call, fixed_us=one - per_call
+            )
+            RESULTS["chained"].append(row)
+            log(
+                f"chained {name}, device threads {'on' if threads else 'off'}: 1 call {one:.1f} us, {K} calls "
+                f"{six:.1f} us: {per_call:.1f} us a further call, {one - per_call:.1f} us once per autograd.grad"
+            )
+
+
 def main() -> int:
     RESULTS["device"] = device_name()
     log(f"deformable host time · {RESULTS['device']} · torch {torch.__version__} · {DTYPE}")
@@ -209,6 +247,7 @@ def main() -> int:
     guarded("profile", profile_decoder)
     guarded("breakdown", breakdown_decoder)
     guarded("cuda graph", cuda_graph)
+    guarded("chained calls", chained_calls)
     if os.environ.get("OUT"):
         with open(os.path.join(os.environ["OUT"], "gpu_deformable_host.json"), "w") as f:
             json.dump(RESULTS, f, indent=1)
@@ -222,8 +261,16 @@ def main() -> int:
             f"| {r['shape']} | {r['variant']} | {r['fwd_wall_us']:.1f} | {r['fwd_kernel_us']:.1f} | "
             f"{r['fb_wall_us']:.1f} | {r['fb_kernel_us']:.1f} | {r['fb_wall_threads_off_us']:.1f} |"
         )
+    print("\n| op | device threads | 1 call µs | 6 calls µs | a further call µs | once per `autograd.grad` µs |")
+    print("|---|---|---:|---:|---:|---:|")
+    for r in RESULTS["chained"]:
+        print(
+            f"| {r['op']} | {'on' if r['device_threads'] else 'off'} | {r['one_us']:.1f} | {r['six_us']:.1f} | "
+            f"{r['per_call_us']:.1f} | {r['fixed_us']:.1f} |"
+        )
     expected = len(variants([(1, 1)])) + len(ENCODER_VARIANTS)
-    ok = len(RESULTS["rows"]) == expected and "max_rel_err" in RESULTS["graph"] or DEVICE != "cuda"
+    ok = len(RESULTS["rows"]) == expected and len(RESULTS["chained"]) == 4
+    ok = ok and ("max_rel_err" in RESULTS["graph"] or DEVICE != "cuda")
     return 0 if ok else 1
 
 

@@ -49,6 +49,8 @@ def test_gpu_deformable_host_dry_run_times_every_variant():
     assert len(rows) == 8, out[-2000:]  # every variant at the decoder shape, two at the encoder's
     assert {r[1] for r in rows} >= {"attnops list shapes, validated every call", "reference"}
     assert "FAILED" not in out and "profile, self CPU us per forward+backward call" in out
+    chained = re.findall(r"^\| (attnops list shapes|x \* 2) \| (on|off)( \| -?[\d.]+){4} \|$", out, re.M)
+    assert len(chained) == 4, out[-2000:]  # both ops, device threads on and off
 
 
 @pytest.mark.slow
