@@ -24,13 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["BoxReadout", "CONV_CHANNELS", "DETAIL_CHANNELS"]
-
-#: The crop CNN of the image readout: a 3×3 convolution to the first width, then one stride-2
-#: 3×3 convolution to each further width.
-CONV_CHANNELS = (32, 64, 64)
-#: The detail readout's crop CNN (``box_readout_detail``): one more halving, for a grid twice as fine.
-DETAIL_CHANNELS = (16, 32, 64, 64)
+__all__ = ["BoxReadout"]
 
 
 class BoxReadout(nn.Module):
@@ -40,49 +34,34 @@ class BoxReadout(nn.Module):
         d_feature: channels ``d`` of the feature map.
         d_out: width of the object embedding it is added to (``m · d_model``).
         grid: ``k``, samples per box side.
-        conv: read the ``k×k`` samples through a crop CNN before the projection, for a source
-            of few channels such as the image: True for :data:`CONV_CHANNELS` (``d_feature`` →
-            32 → 64 → 64 channels, the last two convolutions of stride 2; ``k`` a multiple of
-            4), or the widths themselves (one halving per width after the first; ``k`` a
-            multiple of ``2^(len − 1)``).
-        geometry: also add a zero-initialised linear map of the box itself, ``(log w, log h,
-            cx, cy)``: the crop is resampled to ``k×k`` whatever the box's size, so without
-            it the crop CNN's features say where the object lies in the box but not how large
-            the box is, which is what depth is read from.
+        conv: read the ``k×k`` samples through three 3×3 convolutions (``d_feature`` → 32 → 64
+            → 64 channels, the last two of stride 2; ``k`` a multiple of 4) before the
+            projection, for a source of few channels such as the image.
     """
 
-    def __init__(
-        self, d_feature: int, d_out: int, grid: int, conv: bool | tuple[int, ...] = False, geometry: bool = False
-    ) -> None:
+    def __init__(self, d_feature: int, d_out: int, grid: int, conv: bool = False) -> None:
         super().__init__()
         if grid <= 0:
             raise ValueError(f"grid must be a positive int, got {grid}")
-        channels = CONV_CHANNELS if conv is True else tuple(conv or ())
-        halvings = 2 ** (len(channels) - 1) if channels else 1
-        if grid % halvings:
-            raise ValueError(
-                f"a convolutional readout of {len(channels)} convolutions halves its grid {len(channels) - 1} "
-                f"times: it needs a grid that is a multiple of {halvings}, got {grid}"
-            )
+        if conv and grid % 4:
+            raise ValueError(f"a convolutional readout needs a grid that is a multiple of 4, got {grid}")
         self.grid = grid
         self.conv = None
         width = grid * grid * d_feature
-        if channels:
-            layers: list[nn.Module] = []
-            for i, c_out in enumerate(channels):
-                c_in = channels[i - 1] if i else d_feature
-                layers += [nn.Conv2d(c_in, c_out, 3, stride=2 if i else 1, padding=1), nn.GELU()]
-            self.conv = nn.Sequential(*layers)
-            width = channels[-1] * (grid // halvings) ** 2
+        if conv:
+            self.conv = nn.Sequential(
+                nn.Conv2d(d_feature, 32, 3, padding=1),
+                nn.GELU(),
+                nn.Conv2d(32, 64, 3, stride=2, padding=1),
+                nn.GELU(),
+                nn.Conv2d(64, 64, 3, stride=2, padding=1),
+                nn.GELU(),
+            )
+            width = 64 * (grid // 4) ** 2
         self.norm = nn.LayerNorm(width)
         self.proj = nn.Linear(width, d_out)
         nn.init.zeros_(self.proj.weight)
         nn.init.zeros_(self.proj.bias)
-        self.geometry = None
-        if geometry:
-            self.geometry = nn.Linear(4, d_out)
-            nn.init.zeros_(self.geometry.weight)
-            nn.init.zeros_(self.geometry.bias)
 
     def forward(self, feature_map: Tensor, boxes: Tensor, valid: tuple[float, float] = (1.0, 1.0)) -> Tensor:
         """Sample ``feature_map (B, d, H_f, W_f)`` in ``boxes (B, N, 4)`` (normalised cxcywh of the
@@ -93,12 +72,7 @@ class BoxReadout(nn.Module):
             k = self.grid
             crops = samples.reshape(B * N, k, k, d).permute(0, 3, 1, 2)  # [B·N, d, k, k]
             samples = self.conv(crops).reshape(B, N, -1)
-        out = self.proj(self.norm(samples.flatten(2)))
-        if self.geometry is not None:
-            box = boxes.detach().to(self.geometry.weight.dtype)
-            size = box[..., 2:].clamp_min(1e-4).log()  # a box's log width and height, image fractions
-            out = out + self.geometry(torch.cat((size, box[..., :2]), -1))
-        return out
+        return self.proj(self.norm(samples.flatten(2)))
 
     def sample(self, feature_map: Tensor, boxes: Tensor, valid: tuple[float, float] = (1.0, 1.0)) -> Tensor:
         """The ``k×k`` bilinear samples ``(B, N, k·k, d)`` of ``feature_map (B, d, H_f, W_f)`` at the
@@ -128,4 +102,4 @@ class BoxReadout(nn.Module):
         return sampled.view(B, -1, N, k * k).permute(0, 2, 3, 1)  # [B, N, k·k, d] in row-major cell order
 
     def extra_repr(self) -> str:
-        return f"grid={self.grid}, conv={self.conv is not None}, geometry={self.geometry is not None}"
+        return f"grid={self.grid}, conv={self.conv is not None}"

@@ -54,11 +54,6 @@ class PoseHeadConfig:
         box_readout_source: what the readout samples: ``"memory"`` (the encoder's first level)
             or ``"image"`` (the normalised pixels, through a small crop CNN; ``k`` a multiple
             of 4).
-        box_readout_detail: ``k > 0`` adds a second readout of the normalised pixels at a
-            finer ``k×k`` grid, through a crop CNN of four convolutions (``k`` a multiple of 8;
-            ``box_readout.DETAIL_CHANNELS``); 0: none.
-        box_readout_geometry: the readout also sees its box's log width and height and its
-            centre (a zero-initialised linear map); needs ``box_readout``.
     """
 
     encoder: str = "global"
@@ -85,8 +80,6 @@ class PoseHeadConfig:
     normalize_input: bool = True
     box_readout: int = 0
     box_readout_source: str = "memory"
-    box_readout_detail: int = 0
-    box_readout_geometry: bool = False
 
     def __post_init__(self) -> None:
         # One small check per topic, in this order (the first problem found is reported).
@@ -149,16 +142,6 @@ class PoseHeadConfig:
                 f"box_readout_source='image' reads a box_readout x box_readout crop through two stride-2 "
                 f"convolutions: box_readout must be a multiple of 4, got {self.box_readout}"
             )
-        detail = self.box_readout_detail
-        if isinstance(detail, bool) or not isinstance(detail, int) or detail < 0 or detail % 8:
-            raise ValueError(
-                f"box_readout_detail reads a k x k crop through three stride-2 convolutions: it must be 0 "
-                f"(off) or a positive multiple of 8, got {detail!r}"
-            )
-        if not isinstance(self.box_readout_geometry, bool):
-            raise ValueError(f"box_readout_geometry must be True or False, got {self.box_readout_geometry!r}")
-        if self.box_readout_geometry and not self.box_readout:
-            raise ValueError("box_readout_geometry adds the box to the box readout: it needs box_readout > 0")
         if self.stem_channels < 0:
             raise ValueError(f"stem_channels must be >= 0, got {self.stem_channels}")
         if self.stem_channels and any(s % 4 for s in self.strides):

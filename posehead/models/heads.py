@@ -166,7 +166,6 @@ class PoseHeads(nn.Module):
         refine: bool = False,
         anchored: bool = False,
         readout: BoxReadout | None = None,
-        detail: BoxReadout | None = None,
     ) -> None:
         super().__init__()
         self.num_layers, self.refine, self.anchored = num_layers, refine, anchored
@@ -175,7 +174,6 @@ class PoseHeads(nn.Module):
             PoseHeadSet(d_in, hidden, num_classes, delta=refine and i > 0, anchored=anchored) for i in range(n_sets)
         )
         self.readout = readout
-        self.detail = detail
 
     def forward(
         self,
@@ -185,7 +183,6 @@ class PoseHeads(nn.Module):
         anchors: Tensor | None = None,
         feature_map: Tensor | None = None,
         valid: tuple[float, float] = (1.0, 1.0),
-        image: Tensor | None = None,
     ) -> list[dict[str, Tensor]]:
         """``num_layers`` object embeddings ``(B, N, d_in)`` → one prediction dict per layer.
 
@@ -195,8 +192,7 @@ class PoseHeads(nn.Module):
         With a ``readout``, ``feature_map (B, d, H_f, W_f)`` (and ``valid``, see
         :class:`BoxReadout`) is required: each layer's class and box come from its embedding,
         its keypoints, rotation and translation from the embedding plus the readout of the
-        features inside that layer's box. With a ``detail`` readout, ``image (B, 3, H, W)`` (the
-        normalised pixels) is required and its readout in the same box is added too.
+        features inside that layer's box.
 
         The heads run in their parameters' dtype (float32 unless the model was cast) even
         under autocast: a bf16 log-depth or 6D vector would cost millimetres of translation
@@ -212,11 +208,6 @@ class PoseHeads(nn.Module):
             raise ValueError(
                 f"feature_map must be given exactly when the heads have a box readout "
                 f"({self.readout is not None}), got {feature_map is not None}"
-            )
-        if (self.detail is not None) != (image is not None):
-            raise ValueError(
-                f"image must be given exactly when the heads have a detail readout "
-                f"({self.detail is not None}), got {image is not None}"
             )
         outputs: list[dict[str, Tensor]] = []
         previous: dict[str, Tensor] | None = None
@@ -234,10 +225,7 @@ class PoseHeads(nn.Module):
                 x = x.to(torch.promote_types(x.dtype, head.class_embed.weight.dtype))
                 raw = finish(head(x))
                 if self.readout is not None and feature_map is not None:
-                    box = raw["box"].sigmoid()
-                    x = x + self.readout(feature_map, box, valid)
-                    if self.detail is not None and image is not None:
-                        x = x + self.detail(image, box)
+                    x = x + self.readout(feature_map, raw["box"].sigmoid(), valid)
                     pose = finish(head(x))
                     raw = {**pose, "logits": raw["logits"], "box": raw["box"]}
             previous = raw

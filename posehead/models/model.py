@@ -14,7 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from .aggregation import QueryAggregation
-from .box_readout import DETAIL_CHANNELS, BoxReadout
+from .box_readout import BoxReadout
 from .config import PoseHeadConfig
 from .decoder import PoseDecoder
 from .encoders import build_encoder
@@ -110,8 +110,7 @@ class PoseHeadModel(nn.Module):
             (h0, w0), pm = memory.shapes[0], cast(int, self.patch_embed.pad_multiple)
             feature_map = memory.tokens[:, : h0 * w0].unflatten(1, (h0, w0)).permute(0, 3, 1, 2)
             valid = (H / (math.ceil(H / pm) * pm), W / (math.ceil(W / pm) * pm))
-        image = x if self.heads.detail is not None else None
-        outs = self.heads(list(objects.unbind(0)), (H, W), K, anchors, feature_map, valid, image)
+        outs = self.heads(list(objects.unbind(0)), (H, W), K, anchors, feature_map, valid)
         result: dict[str, object] = dict(outs[-1])
         result["aux_outputs"] = outs[:-1]
         return result
@@ -148,21 +147,9 @@ def build_from_config(config: PoseHeadConfig) -> PoseHeadModel:
     readout = None
     if c.box_readout:
         image = c.box_readout_source == "image"
-        readout = BoxReadout(
-            3 if image else d, aggregation.out_dim(d), c.box_readout, conv=image, geometry=c.box_readout_geometry
-        )
-    detail = None
-    if c.box_readout_detail:
-        detail = BoxReadout(3, aggregation.out_dim(d), c.box_readout_detail, conv=DETAIL_CHANNELS)
+        readout = BoxReadout(3 if image else d, aggregation.out_dim(d), c.box_readout, conv=image)
     heads = PoseHeads(
-        c.decoder_layers,
-        aggregation.out_dim(d),
-        d,
-        c.num_classes,
-        c.refine,
-        anchored=anchored,
-        readout=readout,
-        detail=detail,
+        c.decoder_layers, aggregation.out_dim(d), d, c.num_classes, c.refine, anchored=anchored, readout=readout
     )
     return PoseHeadModel(c, patch_embed, encoder, decoder, aggregation, heads)
 

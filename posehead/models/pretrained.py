@@ -46,7 +46,7 @@ ARCHITECTURE_FREE = ("impl",)
 #: off load into a model with it on, and the modules it adds output zeros until trained (their
 #: last projection is zero-initialised), so the model starts out computing what the weights did.
 #: ``box_readout_source`` only matters once ``box_readout`` is on, so it may differ with it.
-GROWABLE = {"box_readout": 0, "box_readout_source": "memory", "box_readout_detail": 0, "box_readout_geometry": False}
+GROWABLE = {"box_readout": 0, "box_readout_source": "memory"}
 
 
 def grown_keys(model: nn.Module) -> set[str]:
