@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import time
+import functools
 from collections.abc import Iterator
 
 import torch
@@ -38,6 +38,8 @@ from posehead.data import BOPDataset, collate, ensure_default_dataset
 from posehead.geometry import rot6d_to_matrix
 from posehead.losses import HungarianPoseLoss
 from posehead.recipe import build_criterion
+
+from .common import interleaved_medians
 
 
 def _cdist_amin(pred: Tensor, gt: Tensor) -> Tensor:
@@ -166,18 +168,14 @@ def main(argv: list[str] | None = None) -> int:
 
     print(f"\n| ms a call | {' | '.join(VARIANTS)} | ratio |\n|---|---:|---:|---:|")
     for label, fn in rows:
-        times: dict[str, list[float]] = {v: [] for v in VARIANTS}
-        for name in VARIANTS:  # warm-up
+
+        def steps(name: str, fn=fn) -> None:
             with variant(name):
-                fn()
-        for _ in range(args.rounds):
-            for name in VARIANTS:
-                with variant(name):
-                    t0 = time.perf_counter()
-                    for _ in range(args.steps):
-                        fn()
-                    times[name].append((time.perf_counter() - t0) / args.steps * 1e3)
-        a, b = (sorted(times[v])[len(times[v]) // 2] for v in VARIANTS)
+                for _ in range(args.steps):
+                    fn()
+
+        medians = interleaved_medians({name: functools.partial(steps, name) for name in VARIANTS}, args.rounds)
+        a, b = (medians[v] / args.steps * 1e3 for v in VARIANTS)
         print(f"| {label} | {a:.1f} | {b:.1f} | {a / b:.2f}× |", flush=True)
     return 0
 

@@ -271,7 +271,7 @@ class HungarianPoseLoss(nn.Module):
         pred = points @ R.transpose(-1, -2)  # [M, P, 3]
         gt = points @ R_gt.transpose(-1, -2)
         # PLoss for every instance; SLoss replaces it where the class is symmetric
-        per_instance = ((pred - gt).square().sum(-1) + 1e-12).sqrt().mean(-1)  # [M]
+        per_instance = _point_distance(pred, gt).mean(-1)  # [M]
         sym = self.symmetric[labels]
         if bool(sym.any()):  # one host sync per layer; the matcher already synced
             per_instance = per_instance.masked_scatter(sym, self._nearest_point_distance(pred[sym], gt[sym]).mean(-1))
@@ -295,7 +295,12 @@ class HungarianPoseLoss(nn.Module):
             p, g = pred.to(dtype), gt.to(dtype)
             nearest = torch.baddbmm(g.square().sum(-1)[:, None, :], p, g.transpose(1, 2), alpha=-2).argmin(-1)
         closest = gt.detach().gather(1, nearest[..., None].expand(-1, -1, 3))  # [M, P, 3]
-        return ((pred - closest).square().sum(-1) + 1e-12).sqrt()
+        return _point_distance(pred, closest)
+
+
+def _point_distance(a: Tensor, b: Tensor) -> Tensor:
+    """``|a − b|`` over the last dimension, through ``sqrt(d² + 1e-12)``: finite gradient at d = 0."""
+    return ((a - b).square().sum(-1) + 1e-12).sqrt()
 
 
 #: DETR's name for the same thing.
