@@ -212,6 +212,40 @@ def test_warm_start_from_weights_of_other_classes_is_a_clear_error(weights_dir):
         load_initial_weights(model, str(weights_dir), "model_b", list("hgfedcba"))
 
 
+@pytest.mark.parametrize("preset", ["model_b", "model_a"])
+def test_warm_start_may_add_stem_blocks_and_computes_what_the_weights_did(weights_dir, tmp_path, preset):
+    """Residual stem blocks added to trained weights (``--set stem_blocks=N``) start as the
+    identity: the warm-started model's outputs are the weights' own, bit for bit; once their
+    last GroupNorm moves, they change the outputs; and weights with blocks do not shrink."""
+    from posehead.checkpoint import load_initial_weights
+
+    saved = _export(preset, weights_dir).eval()
+    grown = posehead.build_model(preset, **{**BENCHMARK, "stem_blocks": 2}).eval()
+    record = load_initial_weights(grown, str(weights_dir), preset, list("abcdefgh"))
+    assert record["grown"] == {"stem_blocks": {"weights": 0, "model": 2}}
+    plain = posehead.build_model(preset, pretrained=True).eval()  # the same float16-rounded weights
+    images, K = saved.example_inputs(2)
+    images = images + torch.rand_like(images)
+    with torch.no_grad():
+        a, b = plain(images, K), grown(images, K)
+        for key in ("pred_logits", "pred_boxes", "pred_rotation", "pred_translation"):
+            torch.testing.assert_close(b[key], a[key], rtol=0, atol=0)
+        for block in grown.patch_embed.stem_blocks:
+            block.norm2.weight.fill_(0.5)
+        c = grown(images, K)
+    assert (c["pred_translation"] - a["pred_translation"]).abs().max() > 1e-4
+    _export(preset, weights_dir, stem_blocks=1)
+    with pytest.raises(ValueError, match="stem_blocks: weights 1, model 0"):
+        load_initial_weights(posehead.build_model(preset, **BENCHMARK), str(weights_dir), preset)
+
+
+def test_stem_blocks_need_a_stem():
+    with pytest.raises(ValueError, match=r"stem_blocks needs a conv stem \(stem_channels > 0\), got stem_blocks=2"):
+        posehead.build_model("model_b", **{**BENCHMARK, "stem_channels": 0, "stem_blocks": 2})
+    with pytest.raises(ValueError, match="stem_blocks must be an int >= 0"):
+        posehead.build_model("model_b", **{**BENCHMARK, "stem_blocks": -1})
+
+
 def test_warm_start_may_grow_a_box_readout_and_computes_what_the_weights_did(weights_dir, tmp_path):
     """``--init-weights`` into a model with ``box_readout`` on loads weights trained without it
     (folder or ``last.pt``): the added modules start at zero output, so the outputs are the

@@ -37,6 +37,7 @@ class PoseHeadConfig:
         strides: patch strides of the token levels. For ``"shifted_window"``: the stride of
             the first Swin stage; the stages are at ``s, 2s, 4s, 8s``.
         stem_channels: channels of the optional stride-4 conv stem (0: patches from pixels).
+        stem_blocks: residual 3×3 blocks after the stem, at stride 4 (``StemBlock``; 0: none).
         image_size: nominal ``(H, W)`` (examples, FLOP counts); any size runs.
         n_points: sampling points per head and level of deformable attention (4; 16 an option).
         window_size: Swin window; for ``"early_fusion"`` None means global patch attention.
@@ -70,6 +71,7 @@ class PoseHeadConfig:
     dropout: float = 0.1
     strides: tuple[int, ...] = (16,)
     stem_channels: int = 32
+    stem_blocks: int = 0
     image_size: tuple[int, int] = (480, 640)
     n_points: int = 4
     window_size: int | None = 7
@@ -144,6 +146,10 @@ class PoseHeadConfig:
             )
         if self.stem_channels < 0:
             raise ValueError(f"stem_channels must be >= 0, got {self.stem_channels}")
+        if isinstance(self.stem_blocks, bool) or not isinstance(self.stem_blocks, int) or self.stem_blocks < 0:
+            raise ValueError(f"stem_blocks must be an int >= 0 (0 = none), got {self.stem_blocks!r}")
+        if self.stem_blocks and not self.stem_channels:
+            raise ValueError(f"stem_blocks needs a conv stem (stem_channels > 0), got stem_blocks={self.stem_blocks}")
         if self.stem_channels and any(s % 4 for s in self.strides):
             raise ValueError(f"with a conv stem (stem_channels > 0) strides must be multiples of 4, got {self.strides}")
 

@@ -22,6 +22,7 @@ from attnops.deformable.inputs import shapes_on_device, to_device_without_sync
 __all__ = [
     "EncoderMemory",
     "PatchEmbedding",
+    "StemBlock",
     "feed_forward",
     "flatten_levels",
     "sine_position_encoding",
@@ -104,13 +105,36 @@ def feed_forward(d: int, hidden: int, dropout: float) -> nn.Sequential:
 # --------------------------------------------------------------------------- patch embedding
 
 
+class StemBlock(nn.Module):
+    """A residual block on the stem's stride-4 features ``(B, C, H, W)`` → the same shape:
+    ``x + GN(conv(GELU(GN(conv(x)))))`` with two 3×3 convolutions.
+
+    The last GroupNorm's scale and shift start at zero, so a new block is the identity (ResNet's
+    zero-γ start): stem blocks added to trained weights leave the model computing what it did.
+    """
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        groups = math.gcd(8, channels)
+        self.conv1 = nn.Conv2d(channels, channels, 3, padding=1, bias=False)
+        self.norm1 = nn.GroupNorm(groups, channels)
+        self.conv2 = nn.Conv2d(channels, channels, 3, padding=1, bias=False)
+        self.norm2 = nn.GroupNorm(groups, channels)
+        nn.init.zeros_(self.norm2.weight)
+        nn.init.zeros_(self.norm2.bias)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x + self.norm2(self.conv2(F.gelu(self.norm1(self.conv1(x)))))
+
+
 class PatchEmbedding(nn.Module):
     """Image ``(B, 3, H, W)`` → ``L`` token maps ``(B, H/s_l, W/s_l, d_out)``, one per stride.
 
     Each level is a linear projection of non-overlapping ``s×s`` patches (a convolution with
     kernel = stride), followed by LayerNorm. With ``stem_channels > 0`` a small conv stem
     (two 3×3 stride-2 convolutions, GroupNorm, GELU) first turns the image into stride-4
-    features and the patches are taken from those (all strides must then be multiples of 4).
+    features and the patches are taken from those (all strides must then be multiples of 4);
+    ``stem_blocks`` residual :class:`StemBlock` s follow it at stride 4.
 
     The image is zero-padded at the bottom/right to a multiple of ``pad_multiple`` (default:
     the largest stride; a hierarchical encoder that halves further passes its coarsest
@@ -125,6 +149,7 @@ class PatchEmbedding(nn.Module):
         stem_channels: int = 0,
         in_channels: int = 3,
         pad_multiple: int | None = None,
+        stem_blocks: int = 0,
     ) -> None:
         super().__init__()
         self.strides = tuple(int(s) for s in strides)
@@ -133,6 +158,8 @@ class PatchEmbedding(nn.Module):
         self.pad_multiple = pad_multiple if pad_multiple is not None else max(self.strides)
         if any(self.pad_multiple % s for s in self.strides):
             raise ValueError(f"pad_multiple must be a multiple of every stride {self.strides}, got {self.pad_multiple}")
+        if stem_blocks and stem_channels <= 0:
+            raise ValueError(f"stem_blocks needs a conv stem (stem_channels > 0), got stem_blocks={stem_blocks}")
         if stem_channels > 0:
             bad = [s for s in self.strides if s % 4]
             if bad:
@@ -149,6 +176,8 @@ class PatchEmbedding(nn.Module):
                 nn.GELU(),
             )
             base, channels = 4, stem_channels
+            if stem_blocks:  # a separate module, so weights trained without blocks keep their keys
+                self.stem_blocks = nn.Sequential(*(StemBlock(stem_channels) for _ in range(stem_blocks)))
         else:
             self.stem = nn.Identity()
             base, channels = 1, in_channels
@@ -165,6 +194,8 @@ class PatchEmbedding(nn.Module):
         Hp, Wp = math.ceil(H / s_max) * s_max, math.ceil(W / s_max) * s_max
         x = F.pad(images, (0, Wp - W, 0, Hp - H)) if (Hp, Wp) != (H, W) else images
         feats = self.stem(x)
+        if hasattr(self, "stem_blocks"):
+            feats = self.stem_blocks(feats)
         levels: list[Tensor] = []
         masks: list[Tensor | None] = []
         for s, proj, norm in zip(self.strides, self.proj, self.norms):

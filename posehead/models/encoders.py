@@ -267,7 +267,7 @@ class EarlyFusionEncoder(nn.Module):
 
 @register_encoder("global")
 def build_global(c: PoseHeadConfig) -> tuple[PatchEmbedding, nn.Module]:
-    patch_embed = PatchEmbedding(c.strides, c.d_model, c.stem_channels)
+    patch_embed = PatchEmbedding(c.strides, c.d_model, c.stem_channels, stem_blocks=c.stem_blocks)
     return patch_embed, GlobalEncoder(
         c.d_model, c.n_heads, c.ffn_dim, c.encoder_layers, len(c.strides), c.dropout, c.impl_for("global")
     )
@@ -279,7 +279,9 @@ def build_shifted_window(c: PoseHeadConfig) -> tuple[PatchEmbedding, nn.Module]:
     dims, depths = c.swin_dims_resolved, c.swin_depths_resolved
     head_dim = d // c.n_heads
     heads = tuple(max(1, dim // head_dim) for dim in dims)
-    patch_embed = PatchEmbedding(c.strides, dims[0], c.stem_channels, pad_multiple=c.strides[0] * 2 ** (len(dims) - 1))
+    patch_embed = PatchEmbedding(
+        c.strides, dims[0], c.stem_channels, pad_multiple=c.strides[0] * 2 ** (len(dims) - 1), stem_blocks=c.stem_blocks
+    )
     assert isinstance(c.window_size, int)  # PoseHeadConfig requires it for this encoder
     encoder = SwinEncoder(
         dims[0],
@@ -296,7 +298,7 @@ def build_shifted_window(c: PoseHeadConfig) -> tuple[PatchEmbedding, nn.Module]:
 
 @register_encoder("deformable")
 def build_deformable(c: PoseHeadConfig) -> tuple[PatchEmbedding, nn.Module]:
-    patch_embed = PatchEmbedding(c.strides, c.d_model, c.stem_channels)
+    patch_embed = PatchEmbedding(c.strides, c.d_model, c.stem_channels, stem_blocks=c.stem_blocks)
     encoder = DeformableEncoder(
         c.d_model,
         c.n_heads,
@@ -312,7 +314,7 @@ def build_deformable(c: PoseHeadConfig) -> tuple[PatchEmbedding, nn.Module]:
 
 @register_encoder("early_fusion")
 def build_early_fusion(c: PoseHeadConfig) -> tuple[PatchEmbedding, nn.Module]:
-    patch_embed = PatchEmbedding(c.strides, c.d_model, c.stem_channels)
+    patch_embed = PatchEmbedding(c.strides, c.d_model, c.stem_channels, stem_blocks=c.stem_blocks)
     d = c.d_model
     return patch_embed, EarlyFusionEncoder(
         d, c.n_heads, c.encoder_layers, c.ffn_dim / d, c.window_size, c.impl_for("early_fusion")

@@ -21,6 +21,7 @@ from torch import nn
 
 from .box_readout import BoxReadout
 from .config import PoseHeadConfig
+from .embedding import StemBlock
 
 __all__ = [
     "ARCHITECTURE_FREE",
@@ -46,7 +47,7 @@ ARCHITECTURE_FREE = ("impl",)
 #: off load into a model with it on, and the modules it adds output zeros until trained (their
 #: last projection is zero-initialised), so the model starts out computing what the weights did.
 #: ``box_readout_source`` only matters once ``box_readout`` is on, so it may differ with it.
-GROWABLE = {"box_readout": 0, "box_readout_source": "memory"}
+GROWABLE = {"box_readout": 0, "box_readout_source": "memory", "stem_blocks": 0}
 
 
 def grown_keys(model: nn.Module) -> set[str]:
@@ -54,7 +55,7 @@ def grown_keys(model: nn.Module) -> set[str]:
     return {
         f"{name}.{key}"
         for name, module in model.named_modules()
-        if isinstance(module, BoxReadout)
+        if isinstance(module, (BoxReadout, StemBlock))
         for key in module.state_dict()
     }
 
