@@ -233,7 +233,9 @@ def load_initial_weights(model: nn.Module, source: str, preset: str, class_names
     of the classification head must mean the same object. The one exception: ``model`` may turn
     on a :data:`~posehead.models.pretrained.GROWABLE` field (``box_readout``) the weights were
     trained without; the modules it adds start at their zero-output initialisation, so the
-    warm-started model first computes what the weights computed (the record's ``"grown"``).
+    warm-started model first computes what the weights computed (the record's ``"grown"``); and
+    it may switch on a :data:`~posehead.models.pretrained.SWITCHABLE` field (``readout_class``),
+    which adds no parameters (the record's ``"switched"``).
 
     Raises:
         FileNotFoundError: ``source`` is neither a folder nor a file.
@@ -245,7 +247,7 @@ def load_initial_weights(model: nn.Module, source: str, preset: str, class_names
         _check_init_classes(source, (record.get("dataset") or {}).get("classes"), class_names)
         training = record.get("training") or {}
         return {
-            **({"grown": record["grown"]} if "grown" in record else {}),
+            **{k: record[k] for k in ("grown", "switched") if k in record},
             "source": source,
             "kind": "reference weights",
             "command": record.get("command"),

@@ -164,7 +164,13 @@ def format_markdown(report: dict) -> str:
             f"- **Training**: {budget}; "
             if s.get("pretrained")
             else f"- **Training budget**: {budget} per model, batch {s['batch_size']}, "
-            f"AdamW lr {s['lr']:g}, warm-up {s['warmup_steps']} steps, seed {s['seed']}; "
+            f"AdamW lr {s['lr']:g}, warm-up {s['warmup_steps']} steps, seed {s['seed']}"
+            + "".join(
+                f", {what} {json.dumps(s[key])}"
+                for key, what in (("loss_weights", "loss weights"), ("matcher_costs", "matcher costs"))
+                if s.get(key)
+            )
+            + "; "
         )
         + f"model overrides {json.dumps(s['model_overrides']) if s['model_overrides'] else 'none (paper sizes)'}.",
         f"- **CPU**: {env['device_name']}, {env['threads']} torch thread(s) of {env['cpu_count']} cores"

@@ -41,6 +41,11 @@ QUICK_TRAIN: dict[str, Any] = {
     "batch_size": 8,
     "lr": 1e-3,  # about a thousand steps: a high peak rate (clipped at norm 0.1) learns most
     "warmup_steps": 50,
+    # At about a thousand steps the class is what is learnt last, and the evaluation takes each
+    # object's pose from the top-scoring query of its class: a class head that reads the box
+    # readout too (the object's own pixels) took model_b from 8.5-16.1 to 27.4-28.2 AUC ADD-S over
+    # three training seeds (CHANGELOG, 2026-12-25). The reference weights were trained without it.
+    "model_overrides": {**QUICK["model_overrides"], "readout_class": True},
 }
 
 
@@ -62,6 +67,8 @@ class ReportSettings:
     batch_size: int = 8
     lr: float = 1e-4
     warmup_steps: int = 100
+    loss_weights: dict = dataclasses.field(default_factory=dict)  # posehead.losses.LossWeights overrides
+    matcher_costs: dict = dataclasses.field(default_factory=dict)  # HungarianMatcher cost overrides
     train_split: str = "auto"
     test_split: str = "test"
     eval_images: int | None = None
@@ -100,6 +107,8 @@ class ReportSettings:
                 "batch_size",
                 "lr",
                 "warmup_steps",
+                "loss_weights",
+                "matcher_costs",
                 "train_split",
                 "test_split",
                 "eval_images",

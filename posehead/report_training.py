@@ -87,6 +87,8 @@ def _train_config(spec: ModelSpec, s: ReportSettings, root: str) -> TrainConfig:
         batch_size=s.batch_size,
         lr=s.lr,
         warmup_steps=s.warmup_steps,
+        loss_weights=dict(s.loss_weights),
+        matcher_costs=dict(s.matcher_costs),
         compile=s.compile,
         device=s.device,
         seed=s.seed,

@@ -56,6 +56,10 @@ def train_command(job: TrainJob) -> list[str]:
         cmd += ["--image-size", f"{c.image_size[0]}x{c.image_size[1]}"]
     for key, value in c.model_overrides.items():
         cmd += ["--set", f"{key}={json.dumps(value)}"]
+    for key, value in c.loss_weights.items():
+        cmd += ["--loss-weight", f"{key}={json.dumps(value)}"]
+    for key, value in c.matcher_costs.items():
+        cmd += ["--matcher-cost", f"{key}={json.dumps(value)}"]
     if c.cache_images:
         cmd += ["--cache-images"]
     if not c.progress:

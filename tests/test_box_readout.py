@@ -118,3 +118,35 @@ def test_image_readout_config_errors():
         posehead.build_model("baseline", box_readout=6, box_readout_source="image")
     with pytest.raises(ValueError, match="multiple of 4"):
         BoxReadout(3, 8, grid=6, conv=True)
+
+
+@pytest.mark.parametrize("preset", PRESET_ORDER)
+def test_readout_class_moves_the_logits_and_only_the_logits(preset):
+    """``readout_class=True``: with the same weights (a readout that outputs something), the class
+    logits change and the box does not; the class loss then reaches the readout, which it does
+    not without the switch."""
+    torch.manual_seed(0)
+    plain = tiny(preset, box_readout=4).eval()
+    torch.nn.init.normal_(plain.heads.readout.proj.weight, std=0.5)
+    reading = tiny(preset, box_readout=4, readout_class=True).eval()
+    reading.load_state_dict(plain.state_dict())
+    images, K = inputs()
+    with torch.no_grad():
+        a, b = plain(images, K), reading(images, K)
+    torch.testing.assert_close(a["pred_boxes"], b["pred_boxes"], atol=0, rtol=0)
+    for key in ("pred_keypoints", "pred_rotation", "pred_translation"):
+        torch.testing.assert_close(a[key], b[key], atol=0, rtol=0)
+    assert (a["pred_logits"] - b["pred_logits"]).abs().max() > 1e-3
+    for model, reaches in ((plain, False), (reading, True)):
+        model.train().zero_grad()
+        out = model(images, K)
+        sum(o["pred_logits"].logsumexp(-1).sum() for o in [out, *out["aux_outputs"]]).backward()
+        grad = model.heads.readout.proj.weight.grad
+        assert (grad is not None and grad.abs().sum() > 0) == reaches
+
+
+def test_readout_class_config_errors():
+    with pytest.raises(ValueError, match="needs box_readout"):
+        posehead.build_model("baseline", readout_class=True)
+    with pytest.raises(ValueError, match="readout_class must be True or False"):
+        posehead.build_model("baseline", box_readout=4, readout_class=1)

@@ -305,3 +305,30 @@ def test_warm_start_may_grow_a_box_readout_and_computes_what_the_weights_did(wei
     record = load_initial_weights(grown2, str(ckpt), "model_b")
     assert record["grown"] == {"initialised modules": ["heads.readout.norm", "heads.readout.proj"]}
     assert record["steps"] == 3
+
+
+def test_warm_start_may_switch_the_class_head_onto_the_readout(weights_dir):
+    """``readout_class`` adds no parameters: a warm start from reference weights trained without
+    it loads every tensor as it is (the record's ``"switched"``) and the class logits then read the
+    box readout; loading the reference weights into such a model stays strict."""
+    from posehead.checkpoint import load_initial_weights
+
+    saved = _export("model_b", weights_dir)
+    torch.nn.init.normal_(saved.heads.readout.proj.weight, std=0.5)  # a readout that outputs something
+    pretrained_mod.save_pretrained(
+        saved, "model_b", {**pretrained_mod.pretrained_provenance("model_b", str(weights_dir))}, str(weights_dir)
+    )
+    switched = posehead.build_model("model_b", **{**BENCHMARK, "readout_class": True}).eval()
+    record = load_initial_weights(switched, str(weights_dir), "model_b", list("abcdefgh"))
+    assert record["switched"] == {"readout_class": {"weights": False, "model": True}} and "grown" not in record
+    plain = posehead.build_model("model_b", pretrained=True).eval()
+    for (k, a), b in zip(plain.state_dict().items(), switched.state_dict().values()):
+        assert torch.equal(a, b), k
+    images, K = plain.example_inputs(2)
+    images = images + torch.rand_like(images)
+    with torch.no_grad():
+        a, b = plain(images, K), switched(images, K)
+    torch.testing.assert_close(b["pred_boxes"], a["pred_boxes"], rtol=0, atol=0)
+    assert (a["pred_logits"] - b["pred_logits"]).abs().max() > 1e-3
+    with pytest.raises(ValueError, match="readout_class: weights False, model True"):
+        pretrained_mod.load_pretrained(switched, "model_b")

@@ -233,3 +233,27 @@ def test_presets_are_the_papers_four():
     from posehead.models import PRESET_ORDER
 
     assert set(PRESET_ORDER) == set(posehead.list_presets())
+
+
+def test_quick_train_settings_carry_the_recipe_and_a_loss_weight_overrides_it(tmp_path):
+    """``--quick --train`` trains with QUICK_TRAIN's recipe (the benchmark configuration with the
+    class head on the readout), and ``--loss-weight`` / ``--matcher-cost`` reach the settings."""
+    import argparse
+
+    from posehead.cli.report import add_arguments, settings_from_args
+    from posehead.report_settings import QUICK, QUICK_TRAIN
+
+    def settings(*extra: str):
+        p = argparse.ArgumentParser()
+        add_arguments(p)
+        return settings_from_args(p.parse_args(["--out", str(tmp_path / "r"), *extra]))
+
+    s = settings("--quick", "--train")
+    assert s.model_overrides == {**QUICK["model_overrides"], "readout_class": True}
+    assert s.steps_per_model == QUICK_TRAIN["steps_per_model"] and s.lr == QUICK_TRAIN["lr"]
+    assert s.loss_weights == {} and s.matcher_costs == {}
+    s = settings("--quick", "--train", "--loss-weight", "ce=3", "--matcher-cost", "class=2", "--set", "d_model=32")
+    assert s.loss_weights == {"ce": 3} and s.matcher_costs == {"class": 2}
+    assert s.model_overrides["d_model"] == 32 and s.model_overrides["readout_class"] is True
+    assert "readout_class" not in settings("--quick").model_overrides  # the reference weights' own config
+    assert "loss_weights" in s.signature() and "matcher_costs" in s.signature()

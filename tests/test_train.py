@@ -349,6 +349,8 @@ def test_side_by_side_jobs_pass_every_setting_on(tmp_path):
         seed=3,
         init_weights="w/last.pt",
         cache_images=True,
+        loss_weights={"ce": 2.0, "rotation": 5.0},
+        matcher_costs={"class": 3.0},
     )
     cmd = train_command(TrainJob("b", config))
     assert cmd[1:4] == ["-m", "posehead", "train"] and "--compile" in cmd
@@ -371,6 +373,7 @@ def test_side_by_side_jobs_pass_every_setting_on(tmp_path):
     ):
         assert getattr(parsed, field) == getattr(config, field), field
     assert parsed.model_overrides == config.model_overrides
+    assert parsed.loss_weights == {"ce": 2.0, "rotation": 5.0} and parsed.matcher_costs == {"class": 3.0}
 
 
 def test_warm_start_begins_from_the_given_weights_with_a_fresh_schedule(data, tmp_path):

@@ -29,6 +29,7 @@ __all__ = [
     "add_device_argument",
     "add_eval_images_argument",
     "add_image_size_argument",
+    "add_loss_arguments",
     "add_lr_argument",
     "add_min_visib_fract_argument",
     "add_out_argument",
@@ -123,6 +124,30 @@ def add_set_argument(p: argparse.ArgumentParser, help: str) -> None:
     """``--set KEY=VALUE`` (repeatable): model overrides, collected as ``args.overrides``."""
     p.add_argument(
         "--set", dest="overrides", type=parse_override, action="append", default=[], metavar="KEY=VALUE", help=help
+    )
+
+
+def add_loss_arguments(p: argparse.ArgumentParser, note: str = "") -> None:
+    """``--loss-weight NAME=VALUE`` and ``--matcher-cost NAME=VALUE`` (repeatable), into
+    ``loss_weights`` / ``matcher_costs`` lists of (name, value) pairs."""
+    p.add_argument(
+        "--loss-weight",
+        dest="loss_weights",
+        type=parse_override,
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="loss weight override, NAME a posehead.losses.LossWeights field "
+        f"(ce, bbox, giou, keypoints, cross_ratio, rotation, translation), e.g. --loss-weight ce=2{note}",
+    )
+    p.add_argument(
+        "--matcher-cost",
+        dest="matcher_costs",
+        type=parse_override,
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help=f"Hungarian matching cost override: class (default 1), bbox (5), giou (2), e.g. --matcher-cost class=5{note}",
     )
 
 

@@ -11,7 +11,7 @@ from ..engine import train
 from ..recipe import TrainConfig
 from ..run_folder import refuse_earlier_run
 from . import args as shared
-from .args import parse_override, positive_float, positive_int
+from .args import positive_float, positive_int
 
 __all__ = ["DESCRIPTION", "HELP", "add_arguments", "config_from_args", "run"]
 
@@ -41,25 +41,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="model override passed to build_model, VALUE as JSON "
         "(repeatable: --set d_model=64 --set num_decoder_layers=2)",
     )
-    p.add_argument(
-        "--loss-weight",
-        dest="loss_weights",
-        type=parse_override,
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="loss weight override, NAME a posehead.losses.LossWeights field "
-        "(ce, bbox, giou, keypoints, cross_ratio, rotation, translation), e.g. --loss-weight ce=2",
-    )
-    p.add_argument(
-        "--matcher-cost",
-        dest="matcher_costs",
-        type=parse_override,
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="Hungarian matching cost override: class (default 1), bbox (5), giou (2), e.g. --matcher-cost class=5",
-    )
+    shared.add_loss_arguments(p)
     shared.add_out_argument(p, help="output folder: last.pt, train_log.jsonl, config.json")
     budget = p.add_argument_group("budget (at least one; the run ends at the first reached)")
     budget.add_argument("--epochs", type=positive_int, default=None, help="number of passes over the training split")

@@ -55,6 +55,9 @@ class PoseHeadConfig:
         box_readout_source: what the readout samples: ``"memory"`` (the encoder's first level)
             or ``"image"`` (the normalised pixels, through a small crop CNN; ``k`` a multiple
             of 4).
+        readout_class: the class head reads the box readout too: each layer's class logits come
+            from its embedding plus the readout of its predicted box, as its keypoints, rotation
+            and translation do (needs ``box_readout``); False: from the embedding alone.
     """
 
     encoder: str = "global"
@@ -82,6 +85,7 @@ class PoseHeadConfig:
     normalize_input: bool = True
     box_readout: int = 0
     box_readout_source: str = "memory"
+    readout_class: bool = False
 
     def __post_init__(self) -> None:
         # One small check per topic, in this order (the first problem found is reported).
@@ -144,6 +148,10 @@ class PoseHeadConfig:
                 f"box_readout_source='image' reads a box_readout x box_readout crop through two stride-2 "
                 f"convolutions: box_readout must be a multiple of 4, got {self.box_readout}"
             )
+        if not isinstance(self.readout_class, bool):
+            raise ValueError(f"readout_class must be True or False, got {self.readout_class!r}")
+        if self.readout_class and not self.box_readout:
+            raise ValueError("readout_class=True makes the class head read the box readout: it needs box_readout > 0")
         if self.stem_channels < 0:
             raise ValueError(f"stem_channels must be >= 0, got {self.stem_channels}")
         if isinstance(self.stem_blocks, bool) or not isinstance(self.stem_blocks, int) or self.stem_blocks < 0:

@@ -166,14 +166,18 @@ class PoseHeads(nn.Module):
         refine: bool = False,
         anchored: bool = False,
         readout: BoxReadout | None = None,
+        readout_class: bool = False,
     ) -> None:
         super().__init__()
+        if readout_class and readout is None:
+            raise ValueError("readout_class=True needs a readout")
         self.num_layers, self.refine, self.anchored = num_layers, refine, anchored
         n_sets = num_layers if refine else 1
         self.sets = nn.ModuleList(
             PoseHeadSet(d_in, hidden, num_classes, delta=refine and i > 0, anchored=anchored) for i in range(n_sets)
         )
         self.readout = readout
+        self.readout_class = readout_class
 
     def forward(
         self,
@@ -190,9 +194,9 @@ class PoseHeads(nn.Module):
         object's reference point; predictions that are not refinement Δs are made relative to it.
 
         With a ``readout``, ``feature_map (B, d, H_f, W_f)`` (and ``valid``, see
-        :class:`BoxReadout`) is required: each layer's class and box come from its embedding,
-        its keypoints, rotation and translation from the embedding plus the readout of the
-        features inside that layer's box.
+        :class:`BoxReadout`) is required: each layer's box (and, unless ``readout_class``, its
+        class) comes from its embedding, its keypoints, rotation and translation from the
+        embedding plus the readout of the features inside that layer's box.
 
         The heads run in their parameters' dtype (float32 unless the model was cast) even
         under autocast: a bf16 log-depth or 6D vector would cost millimetres of translation
@@ -227,7 +231,8 @@ class PoseHeads(nn.Module):
                 if self.readout is not None and feature_map is not None:
                     x = x + self.readout(feature_map, raw["box"].sigmoid(), valid)
                     pose = finish(head(x))
-                    raw = {**pose, "logits": raw["logits"], "box": raw["box"]}
+                    kept = ("box",) if self.readout_class else ("logits", "box")
+                    raw = {**pose, **{k: raw[k] for k in kept}}
             previous = raw
             outputs.append(decode_predictions(raw, image_size, K))
         return outputs

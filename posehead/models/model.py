@@ -149,7 +149,14 @@ def build_from_config(config: PoseHeadConfig) -> PoseHeadModel:
         image = c.box_readout_source == "image"
         readout = BoxReadout(3 if image else d, aggregation.out_dim(d), c.box_readout, conv=image)
     heads = PoseHeads(
-        c.decoder_layers, aggregation.out_dim(d), d, c.num_classes, c.refine, anchored=anchored, readout=readout
+        c.decoder_layers,
+        aggregation.out_dim(d),
+        d,
+        c.num_classes,
+        c.refine,
+        anchored=anchored,
+        readout=readout,
+        readout_class=c.readout_class,
     )
     return PoseHeadModel(c, patch_embed, encoder, decoder, aggregation, heads)
 

@@ -26,6 +26,7 @@ from .embedding import StemBlock
 __all__ = [
     "ARCHITECTURE_FREE",
     "GROWABLE",
+    "SWITCHABLE",
     "WEIGHTS_DIR",
     "WEIGHTS_FORMAT",
     "check_classes",
@@ -48,6 +49,11 @@ ARCHITECTURE_FREE = ("impl",)
 #: last projection is zero-initialised), so the model starts out computing what the weights did.
 #: ``box_readout_source`` only matters once ``box_readout`` is on, so it may differ with it.
 GROWABLE = {"box_readout": 0, "box_readout_source": "memory", "stem_blocks": 0}
+
+#: Config fields a warm start may switch on that add no parameters but change what a head reads,
+#: with their "off" value: the weights load as they are and training adapts them (unlike a
+#: GROWABLE field, the warm-started model does not start out computing what the weights did).
+SWITCHABLE = {"readout_class": False}
 
 
 def grown_keys(model: nn.Module) -> set[str]:
@@ -128,7 +134,8 @@ def load_pretrained(
 
     ``grow=True`` (a warm start) also accepts a ``model`` that turns on :data:`GROWABLE` fields the
     weights were trained without; the modules they add keep their initial (zero-output) weights
-    and the returned record names them under ``"grown"``.
+    and the returned record names them under ``"grown"``. It accepts :data:`SWITCHABLE` fields
+    switched on too (the record's ``"switched"``).
 
     Raises:
         FileNotFoundError: no weights for ``preset``.
@@ -143,7 +150,8 @@ def load_pretrained(
     defaults = {k: list(v) if isinstance(v, tuple) else v for k, v in defaults.items()}
     diff = {k: (trained.get(k, defaults.get(k)), v) for k, v in given.items() if trained.get(k, defaults.get(k)) != v}
     grown = {k: d for k, d in diff.items() if grow and k in GROWABLE and d[0] == GROWABLE[k]}
-    diff = {k: d for k, d in diff.items() if k not in grown}
+    switched = {k: d for k, d in diff.items() if grow and k in SWITCHABLE and d[0] == SWITCHABLE[k]}
+    diff = {k: d for k, d in diff.items() if k not in grown and k not in switched}
     if diff:
         text = ", ".join(f"{k}: weights {a!r}, model {b!r}" for k, (a, b) in sorted(diff.items()))
         raise ValueError(
@@ -165,6 +173,8 @@ def load_pretrained(
         ) from None
     if grown:
         record = {**record, "grown": {k: {"weights": a, "model": b} for k, (a, b) in grown.items()}}
+    if switched:
+        record = {**record, "switched": {k: {"weights": a, "model": b} for k, (a, b) in switched.items()}}
     return record
 
 
