@@ -31,7 +31,7 @@ QUICK: dict[str, Any] = {
 }
 
 #: ``--quick --train``: retrain every preset for the same number of steps, two at a time (one
-#: CPU thread each), on 4000 training images; 12.7 minutes end to end on a 2-core CPU, rendering
+#: CPU thread each), on 4000 training images; 11.0 minutes end to end on a 2-core CPU, rendering
 #: included (1200 steps leave a margin under 15 for a slow day of a shared VM; CHANGELOG).
 QUICK_TRAIN: dict[str, Any] = {
     "pretrained": False,
