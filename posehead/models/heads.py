@@ -155,6 +155,9 @@ class PoseHeads(nn.Module):
         refine: False: one head set shared by all layers (DETR's auxiliary decoding); True:
             one set per layer, layer ``l > 0`` predicting a Δ on layer ``l − 1``.
         anchored: the forward pass gets ``anchors``; non-Δ heads then start at the anchor.
+        readout: the box readout the pose heads (keypoints, rotation, translation) add to the
+            embedding, or None.
+        readout_class: the class head reads it too (needs ``readout``).
     """
 
     def __init__(
