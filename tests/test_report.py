@@ -235,7 +235,7 @@ def test_presets_are_the_papers_four():
     assert set(PRESET_ORDER) == set(posehead.list_presets())
 
 
-def test_quick_train_settings_carry_the_recipe_and_a_loss_weight_overrides_it(tmp_path):
+def test_quick_train_settings_carry_the_recipe_and_the_loss_options(tmp_path):
     """``--quick --train`` trains with QUICK_TRAIN's recipe (the benchmark configuration with the
     class head on the readout), and ``--loss-weight`` / ``--matcher-cost`` reach the settings."""
     import argparse

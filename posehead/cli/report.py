@@ -35,6 +35,12 @@ DESCRIPTION = (
 )
 
 
+#: what ``--train`` changes in ``--quick``'s benchmark configuration (for its help text)
+_QUICK_TRAIN_SWITCHES = {
+    k: v for k, v in QUICK_TRAIN["model_overrides"].items() if QUICK["model_overrides"].get(k, object()) != v
+}
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     shared.add_out_argument(p, default="report", help="output folder (default ./report)")
     p.add_argument(
@@ -51,7 +57,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="with --quick: retrain every preset instead of loading the reference weights ("
         + ", ".join(f"{k}={v}" for k, v in QUICK_TRAIN.items() if k not in ("pretrained", "model_overrides"))
-        + ", the benchmark configuration with readout_class=true; about 15 min on a 2-core CPU)",
+        + ", the benchmark configuration with "
+        + ", ".join(f"{k}={json.dumps(v)}" for k, v in _QUICK_TRAIN_SWITCHES.items())
+        + "; about 15 min on a 2-core CPU)",
     )
     p.add_argument(
         "--pretrained",
@@ -133,7 +141,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     shared.add_batch_size_argument(p, help="training / evaluation batch (default 8)")
     shared.add_lr_argument(p, help="peak learning rate (default 1e-4; quick 1e-3)")
     shared.add_warmup_steps_argument(p, type=non_negative_int, help="linear warm-up steps")
-    shared.add_loss_arguments(p, note=" (every trained model; --train adds its own defaults, which these override)")
+    shared.add_loss_arguments(p, note=" (every model the report trains)")
     shared.add_eval_images_argument(p, help="evaluate on the first N test images")
     shared.add_test_split_argument(p, default="test", help="split to evaluate (default test)")
     shared.add_train_split_argument(p, default="auto", help="training split(s) (default: as posehead train)")
@@ -215,8 +223,8 @@ def settings_from_args(args: argparse.Namespace) -> ReportSettings:
         batch_size=pick("batch_size", 8),
         lr=pick("lr", 1e-4),
         warmup_steps=pick("warmup_steps", 100),
-        loss_weights={**q.get("loss_weights", {}), **dict(args.loss_weights)},
-        matcher_costs={**q.get("matcher_costs", {}), **dict(args.matcher_costs)},
+        loss_weights=dict(args.loss_weights),
+        matcher_costs=dict(args.matcher_costs),
         train_split=args.train_split,
         test_split=args.test_split,
         eval_images=pick("eval_images", None),

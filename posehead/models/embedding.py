@@ -176,11 +176,11 @@ class PatchEmbedding(nn.Module):
                 nn.GELU(),
             )
             base, channels = 4, stem_channels
-            if stem_blocks:  # a separate module, so weights trained without blocks keep their keys
-                self.stem_blocks = nn.Sequential(*(StemBlock(stem_channels) for _ in range(stem_blocks)))
         else:
             self.stem = nn.Identity()
             base, channels = 1, in_channels
+        # a separate module, so weights trained without blocks keep their keys (empty: no keys)
+        self.stem_blocks = nn.Sequential(*(StemBlock(stem_channels) for _ in range(stem_blocks)))
         self.base_stride = base
         self.proj = nn.ModuleList(
             nn.Conv2d(channels, d_out, kernel_size=s // base, stride=s // base) for s in self.strides
@@ -193,9 +193,7 @@ class PatchEmbedding(nn.Module):
         s_max = self.pad_multiple
         Hp, Wp = math.ceil(H / s_max) * s_max, math.ceil(W / s_max) * s_max
         x = F.pad(images, (0, Wp - W, 0, Hp - H)) if (Hp, Wp) != (H, W) else images
-        feats = self.stem(x)
-        if hasattr(self, "stem_blocks"):
-            feats = self.stem_blocks(feats)
+        feats = self.stem_blocks(self.stem(x))
         levels: list[Tensor] = []
         masks: list[Tensor | None] = []
         for s, proj, norm in zip(self.strides, self.proj, self.norms):
