@@ -400,7 +400,7 @@ def instance_errors(
         kept = torch.nonzero(keep.cpu()).squeeze(-1)
         match = match_by_class(labels[b].cpu()[kept], scores[b].cpu()[kept], gl)
         found = match >= 0
-        idx = kept[match.clamp_min(0)]
+        idx = kept[match.clamp_min(0)] if len(kept) else torch.zeros_like(match)  # nothing kept: all missing
         errs = {k: torch.full((n,), math.inf, dtype=torch.float64) for k in inf_keys}
         errs.update({k: torch.full((n,), math.nan, dtype=torch.float64) for k in nan_keys})
         if bool(found.any()):

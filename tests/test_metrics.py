@@ -294,3 +294,21 @@ def test_instance_errors_end_to_end():
     # and none of image 1 predicts class 1: both class-1 instances are missing
     assert math.isinf(res["add"][2].item()) and math.isinf(res["add_or_add_s"][3].item())
     assert math.isnan(res["score"][3].item()) and res["score"][0].item() > 0.9
+
+
+def test_instance_errors_with_nothing_above_the_threshold_marks_every_instance_missing():
+    """A score threshold above every prediction's score (or NaN scores from a diverged model)
+    keeps no prediction: every instance is missing (``inf`` errors, ``nan`` score), not an
+    IndexError."""
+    pts = torch.randn(2, 20, 3, generator=torch.Generator().manual_seed(2), dtype=torch.float64) * 0.05
+    R = rotations(3, 7)[None]
+    t = torch.tensor([[[0.0, 0.0, 1.0], [0.1, 0.0, 1.1], [0.0, 0.1, 0.9]]], dtype=torch.float64)
+    logits = torch.randn(1, 3, 3, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    tgt = [{"labels": torch.tensor([0, 1]), "rotation": R[0, :2], "translation": t[0, :2]}]
+    for out, threshold in (
+        ({"pred_logits": logits, "pred_rotation": R, "pred_translation": t}, 1.01),
+        ({"pred_logits": torch.full_like(logits, math.nan), "pred_rotation": R, "pred_translation": t}, 0.0),
+    ):
+        res = M.instance_errors(out, tgt, pts, symmetric=[False, True], score_threshold=threshold)
+        assert res["labels"].tolist() == [0, 1]
+        assert res["add"].isinf().all() and res["add_or_add_s"].isinf().all() and res["score"].isnan().all()
