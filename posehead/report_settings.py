@@ -91,6 +91,7 @@ class ReportSettings:
     train_jobs: int = 1
     holdout_seed: int | None = None
     export_weights: str | None = None
+    weight_storage: str = "float16"  # how export_weights stores them (posehead.models.WEIGHT_STORAGES)
     init_weights: str | None = None  # warm start every trained model from this reference-weights folder
     command: str | None = None  # the command line, for the exported weights' provenance
 

@@ -220,7 +220,7 @@ def export_weights(model: nn.Module, spec: ModelSpec, entry: dict, report: dict,
         },
     }
     assert s.export_weights is not None  # the report exports only when a folder is set
-    pt, meta = save_pretrained(model, spec.preset, provenance, s.export_weights)
+    pt, meta = save_pretrained(model, spec.preset, provenance, s.export_weights, storage=s.weight_storage)
     if s.progress:
         print(f"  exported {pt} and {meta}", flush=True)
     return {"weights": pt, "provenance": meta}

@@ -41,11 +41,11 @@ def weights_dir(tmp_path, monkeypatch):
 NO_READOUT = dict(box_readout=0, box_readout_source="memory")
 
 
-def _export(preset, weights_dir, **changes):
+def _export(preset, weights_dir, storage="float16", **changes):
     torch.manual_seed(0)
     model = posehead.build_model(preset, **{**BENCHMARK, **changes})
     prov = {"command": "test", "training": {"steps": 1, "minutes": 0.0}, "dataset": {"classes": list("abcdefgh")}}
-    pretrained_mod.save_pretrained(model, preset, prov, str(weights_dir))
+    pretrained_mod.save_pretrained(model, preset, prov, str(weights_dir), storage=storage)
     return model
 
 
@@ -63,6 +63,66 @@ def test_pretrained_round_trip_float16(weights_dir):
     torch.testing.assert_close(b["pred_translation"], a["pred_translation"], rtol=5e-2, atol=5e-2)
     # an implementation choice leaves the parameters alone, so it is allowed
     assert posehead.build_model("model_b", pretrained=True, impl="reference").config.impl == "reference"
+
+
+def test_pretrained_round_trip_int8(weights_dir):
+    """``storage="int8"``: every matrix and kernel as int8 with a float32 scale per output
+    channel (``max |w| / 127``), every weight within half its channel's scale of the original,
+    the other floating tensors as float16; the file about half the float16 one's size; the
+    record says so; a loaded model computes what the saved one did to the quantisation."""
+    torch.manual_seed(1)
+    saved = _export("model_b", weights_dir, storage="int8").eval()
+    with torch.no_grad():  # trained weights have no all-zero layers: give the zero-initialised ones values
+        for v in saved.state_dict().values():
+            if v.is_floating_point() and v.dim() >= 2 and not v.any():
+                v.normal_(0.0, 0.02)
+    pretrained_mod.save_pretrained(
+        saved,
+        "model_b",
+        {"command": "test", "training": {"steps": 1, "minutes": 0.0}},
+        str(weights_dir),
+        storage="int8",
+    )
+    int8_bytes = os.path.getsize(weights_dir / "model_b.pt")
+    loaded = posehead.build_model("model_b", pretrained=True).eval()
+    assert loaded.pretrained["storage"] == "int8"
+    state = torch.load(weights_dir / "model_b.pt", weights_only=True)
+    matrices = [k for k, v in saved.state_dict().items() if v.is_floating_point() and v.dim() >= 2]
+    assert matrices and all(state[k].dtype == torch.int8 for k in matrices)
+    for k, v in saved.state_dict().items():
+        got = loaded.state_dict()[k]
+        if k in matrices:
+            scale = v.reshape(v.shape[0], -1).abs().amax(1) / 127
+            assert (scale > 0).all(), k
+            err = (got - v).reshape(v.shape[0], -1).abs().amax(1)
+            assert (err <= scale * (0.5 + 1e-5)).all(), k  # half a step, and float32 rounding of the product
+            assert ((got - v).abs() > 0).any() or v.abs().max() == 0, k  # it was rounded, not kept
+        elif v.is_floating_point():
+            torch.testing.assert_close(got, v.half().float(), rtol=0, atol=0)
+        else:
+            assert torch.equal(got, v), k
+    images, K = saved.example_inputs(2)
+    with torch.no_grad():
+        a, b = saved(images, K), loaded(images, K)
+    for key in ("pred_logits", "pred_translation"):  # one int8 step a weight moves the outputs a little
+        assert ((b[key] - a[key]).norm() / a[key].norm()).item() < 0.05, key
+    pretrained_mod.save_pretrained(saved, "model_b", {"command": "test"}, str(weights_dir))
+    assert 0.45 < int8_bytes / os.path.getsize(weights_dir / "model_b.pt") < 0.6
+    with pytest.raises(ValueError, match="storage must be one of float16, int8, got 'int4'"):
+        pretrained_mod.save_pretrained(saved, "model_b", {}, str(weights_dir), storage="int4")
+
+
+def test_int8_weights_without_their_scales_or_of_an_unknown_storage_are_a_clear_error(weights_dir):
+    _export("model_b", weights_dir, storage="int8")
+    state = torch.load(weights_dir / "model_b.pt", weights_only=True)
+    key = next(k for k in state if k.endswith(".__int8_scale__"))
+    torch.save({k: v for k, v in state.items() if k != key}, weights_dir / "model_b.pt")
+    with pytest.raises(ValueError, match=r"int8 tensor .* has no per-channel scales"):
+        posehead.build_model("model_b", pretrained=True)
+    meta = json.loads((weights_dir / "model_b.json").read_text())
+    (weights_dir / "model_b.json").write_text(json.dumps({**meta, "storage": "int4"}))
+    with pytest.raises(ValueError, match="unknown weight storage 'int4' \\(expected one of float16, int8\\)"):
+        posehead.build_model("model_b", pretrained=True)
 
 
 def test_pretrained_errors_say_what_is_wrong(weights_dir):
@@ -167,9 +227,15 @@ def test_side_by_side_training_export_and_pretrained_rows(tiny_data, tmp_path, m
     # a warm start from those weights trains on top of them and its export counts both runs' steps
     warm, weights2 = tmp_path / "warm", tmp_path / "weights2"
     warm_args = ["--steps-per-model", "3", "--init-weights", str(weights), "--export-weights", str(weights2)]
-    assert posehead_main(["report", "--out", str(warm), *warm_args, *common]) == 0
+    assert posehead_main(["report", "--out", str(warm), *warm_args, "--weight-storage", "int8", *common]) == 0
     for preset in ("baseline", "model_c"):
-        tr = json.loads((weights2 / f"{preset}.json").read_text())["training"]
+        meta = json.loads((weights2 / f"{preset}.json").read_text())
+        assert (
+            meta["storage"] == "int8" and json.loads((weights / f"{preset}.json").read_text())["storage"] == "float16"
+        )
+        state = torch.load(weights2 / f"{preset}.pt", weights_only=True)
+        assert any(v.dtype == torch.int8 for v in state.values())
+        tr = meta["training"]
         assert tr["steps"] == 3 and tr["total_steps"] == 5
         assert tr["total_minutes"] == pytest.approx(tr["minutes"] + tr["initialised_from"]["minutes"])
         assert tr["initialised_from"]["source"] == str(weights) and tr["initialised_from"]["steps"] == 2
@@ -186,6 +252,9 @@ def test_side_by_side_training_export_and_pretrained_rows(tiny_data, tmp_path, m
         == 2
     )
     assert posehead_main(["report", "--out", str(tmp_path / "y"), "--train", *common]) == 2
+    capsys.readouterr()
+    assert posehead_main(["report", "--out", str(tmp_path / "v"), "--weight-storage", "int8", *common]) == 2
+    assert "add --export-weights DIR" in capsys.readouterr().err
     # --train-seed renders the embedded benchmark: with --data it would do nothing, so it is refused
     capsys.readouterr()
     assert posehead_main(["report", "--out", str(tmp_path / "w"), "--train-seed", "5", *common]) == 2

@@ -19,7 +19,7 @@ from typing import Any
 
 from ..checkpoint import CheckpointError
 from ..data import BOPFormatError
-from ..models import PRESET_ORDER, list_presets
+from ..models import PRESET_ORDER, WEIGHT_STORAGES, list_presets
 from ..report import model_specs, run_report
 from ..report_settings import QUICK, QUICK_TRAIN, ReportSettings
 from . import args as shared
@@ -95,8 +95,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--export-weights",
         default=None,
         metavar="DIR",
-        help="write every trained preset as reference weights (DIR/PRESET.pt, float16, and "
-        "DIR/PRESET.json, its provenance); posehead/weights is where build_model(pretrained=True) reads",
+        help="write every trained preset as reference weights (DIR/PRESET.pt, float16 or --weight-storage, "
+        "and DIR/PRESET.json, its provenance); posehead/weights is where build_model(pretrained=True) reads",
+    )
+    p.add_argument(
+        "--weight-storage",
+        choices=WEIGHT_STORAGES,
+        default="float16",
+        help="how --export-weights stores them: float16 (default), or int8 matrices with a float32 scale per "
+        "output channel (half the bytes; the reference weights lost at most 0.3 points of AUC that way)",
     )
     p.add_argument(
         "--init-weights",
@@ -247,6 +254,7 @@ def settings_from_args(args: argparse.Namespace) -> ReportSettings:
         train_jobs=pick("train_jobs", 1),
         holdout_seed=pick("holdout_seed", None),
         export_weights=args.export_weights,
+        weight_storage=args.weight_storage,
         init_weights=args.init_weights,
         command=getattr(args, "command_line", None),
     )
@@ -258,6 +266,10 @@ def settings_from_args(args: argparse.Namespace) -> ReportSettings:
         raise ValueError(
             "--init-weights warm-starts the models the report trains; the reference weights are evaluated "
             "as they are (--quick without --train, or --pretrained): add --train"
+        )
+    if s.weight_storage != "float16" and not s.export_weights:
+        raise ValueError(
+            f"--weight-storage {s.weight_storage} says how --export-weights stores weights: add --export-weights DIR"
         )
     if s.export_weights and s.pretrained:
         raise ValueError(

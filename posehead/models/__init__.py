@@ -15,6 +15,7 @@ from .heads import PoseHeads, PoseHeadSet, decode_predictions
 from .model import PoseHeadModel, build_from_config, build_model
 from .presets import BENCHMARK, FAMILY_PRESET, PRESET_ORDER, PRESETS, get_config, list_presets
 from .pretrained import (
+    WEIGHT_STORAGES,
     check_classes,
     list_pretrained,
     load_pretrained,
@@ -50,6 +51,7 @@ __all__ = [
     "load_pretrained",
     "pretrained_provenance",
     "save_pretrained",
+    "WEIGHT_STORAGES",
     "weights_path",
     "register_encoder",
 ]

@@ -1,9 +1,11 @@
 """Reference weights: ``build_model(preset, pretrained=True)`` (timm's ``pretrained=True``).
 
 The weights of each preset at the :data:`~posehead.models.presets.BENCHMARK` configuration live
-in ``posehead/weights/<preset>.pt`` (a float16 ``state_dict``, loaded with
-``weights_only=True``), each beside ``<preset>.json``, its provenance: the exact command, commit,
-device, training steps and minutes, the metrics it reached and the config it was trained at.
+in ``posehead/weights/<preset>.pt`` (a ``state_dict`` loaded with ``weights_only=True``; its
+floating tensors stored as float16, or with ``storage="int8"`` its matrices and kernels as int8
+with one float32 scale per output channel, half the bytes), each beside ``<preset>.json``, its
+provenance: the exact command, commit, device, training steps and minutes, the metrics it
+reached, the config it was trained at and the storage.
 Both are written by ``posehead report --export-weights DIR`` (see the README) and can be
 reproduced by anyone with that command.
 """
@@ -29,6 +31,7 @@ __all__ = [
     "SWITCHABLE",
     "WEIGHTS_DIR",
     "WEIGHTS_FORMAT",
+    "WEIGHT_STORAGES",
     "check_classes",
     "list_pretrained",
     "load_pretrained",
@@ -40,6 +43,11 @@ __all__ = [
 #: Where the reference weights ship: the ``posehead/weights`` package folder.
 WEIGHTS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "weights")
 WEIGHTS_FORMAT = "posehead-weights-v1"
+#: How ``save_pretrained`` may store the floating tensors (the record's ``"storage"``; a record
+#: without one is float16).
+WEIGHT_STORAGES = ("float16", "int8")
+#: the suffix of an int8 tensor's per-output-channel scales in the stored ``state_dict``
+_SCALE_SUFFIX = ".__int8_scale__"
 
 #: Config fields that do not change the parameters: a pretrained model may set these.
 ARCHITECTURE_FREE = ("impl",)
@@ -159,6 +167,7 @@ def load_pretrained(
             f"build the model with posehead.build_model({preset!r}, pretrained=True)"
         )
     state = torch.load(weights_path(preset, weights_dir), map_location="cpu", weights_only=True)
+    state = dequantised(state, record.get("storage", "float16"), weights_path(preset, weights_dir))
     reference = model.state_dict()
     state = {k: v.to(reference[k].dtype) if k in reference else v for k, v in state.items()}
     if grown:  # the added modules keep their own initial weights
@@ -178,19 +187,72 @@ def load_pretrained(
     return record
 
 
-def save_pretrained(model: nn.Module, preset: str, provenance: dict[str, Any], weights_dir: str) -> tuple[str, str]:
-    """Write ``model``'s weights (floating tensors as float16) and ``provenance`` as ``preset``'s
-    reference weights in ``weights_dir``. Each file is written to a temporary name first and
-    renamed into place, so an interrupted export never leaves half a file. Returns both paths."""
+def quantised(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """``state`` with each floating tensor of two or more dimensions (linear and convolution
+    weights, embeddings) as int8 ``round(w / scale)`` and its float32 scales ``(C_out,)``,
+    ``max |w| / 127`` over each output channel (dim 0), under ``key + ".__int8_scale__"``; the
+    other floating tensors (biases, norms) as float16. Each weight is then within half its
+    channel's scale of the original (:func:`dequantised` reverses it)."""
+    out: dict[str, torch.Tensor] = {}
+    for k, v in state.items():
+        v = v.detach().cpu()
+        if not v.is_floating_point():
+            out[k] = v.contiguous()
+        elif v.dim() < 2:
+            out[k] = v.half().contiguous()
+        else:
+            flat = v.float().reshape(v.shape[0], -1)
+            scale = flat.abs().amax(dim=1) / 127.0
+            scale = torch.where(scale > 0, scale, torch.ones_like(scale))  # an all-zero channel stays zero
+            out[k] = torch.round(flat / scale[:, None]).clamp(-127, 127).to(torch.int8).reshape(v.shape)
+            out[k + _SCALE_SUFFIX] = scale
+    return out
+
+
+def dequantised(state: dict[str, torch.Tensor], storage: str, where: str) -> dict[str, torch.Tensor]:
+    """The floating ``state_dict`` of weights stored as ``storage`` (:data:`WEIGHT_STORAGES`):
+    int8 tensors times their channel scales (float32); float16 tensors as they are."""
+    if storage not in WEIGHT_STORAGES:
+        raise ValueError(f"{where}: unknown weight storage {storage!r} (expected one of {', '.join(WEIGHT_STORAGES)})")
+    if storage == "float16":
+        return state
+    out = {}
+    for k, v in state.items():
+        if k.endswith(_SCALE_SUFFIX):
+            continue
+        scale = state.get(k + _SCALE_SUFFIX)
+        if v.dtype == torch.int8:
+            if scale is None or scale.shape != v.shape[:1]:
+                raise ValueError(f"{where}: int8 tensor {k!r} has no per-channel scales of shape {tuple(v.shape[:1])}")
+            v = v.float() * scale.float().reshape(-1, *([1] * (v.dim() - 1)))
+        out[k] = v
+    return out
+
+
+def save_pretrained(
+    model: nn.Module, preset: str, provenance: dict[str, Any], weights_dir: str, *, storage: str = "float16"
+) -> tuple[str, str]:
+    """Write ``model``'s weights and ``provenance`` as ``preset``'s reference weights in
+    ``weights_dir``, the floating tensors as float16 or, with ``storage="int8"``, the matrices
+    and kernels as int8 with per-channel scales (:func:`quantised`). Each file is written to a
+    temporary name first and renamed into place, so an interrupted export never leaves half a
+    file. Returns both paths."""
+    if storage not in WEIGHT_STORAGES:
+        raise ValueError(f"storage must be one of {', '.join(WEIGHT_STORAGES)}, got {storage!r}")
     os.makedirs(weights_dir, exist_ok=True)
     pt, meta = _paths(preset, weights_dir)
-    state = {
-        k: (v.half() if v.is_floating_point() else v).detach().cpu().contiguous() for k, v in model.state_dict().items()
-    }
+    if storage == "int8":
+        state = quantised(model.state_dict())
+    else:
+        state = {
+            k: (v.half() if v.is_floating_point() else v).detach().cpu().contiguous()
+            for k, v in model.state_dict().items()
+        }
     record = {
         "format": WEIGHTS_FORMAT,
         "preset": preset,
         "config": architecture(cast(PoseHeadConfig, model.config)),
+        "storage": storage,
         **provenance,
     }
     for path, write in (
