@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from test_model import inputs, tiny
+from test_model import C, inputs, tiny
 
 import posehead
 from posehead.models.box_readout import BoxReadout
@@ -150,3 +150,17 @@ def test_readout_class_config_errors():
         posehead.build_model("baseline", readout_class=True)
     with pytest.raises(ValueError, match="readout_class must be True or False"):
         posehead.build_model("baseline", box_readout=4, readout_class=1)
+
+
+@pytest.mark.parametrize("source", ["memory", "image"])
+def test_an_empty_batch_runs_with_a_readout(source):
+    # B = 0: grid_sample's output has no elements, so a view with an inferred (-1) size is ambiguous
+    model = tiny("baseline", box_readout=4, box_readout_source=source).eval()
+    images, K = inputs(B=2)
+    with torch.no_grad():
+        out = model(images[:0], K[:0])
+    assert out["pred_rotation"].shape == (0, 5, 3, 3) and out["pred_logits"].shape == (0, 5, C + 1)
+    for conv in (False, True):
+        readout = BoxReadout(3, 8, grid=4, conv=conv)
+        assert readout(torch.rand(0, 3, 8, 8), torch.rand(0, 2, 4)).shape == (0, 2, 8)
+        assert readout(torch.rand(1, 3, 8, 8), torch.rand(1, 0, 4)).shape == (1, 0, 8)

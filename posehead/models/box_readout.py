@@ -71,7 +71,7 @@ class BoxReadout(nn.Module):
             B, N, _, d = samples.shape
             k = self.grid
             crops = samples.reshape(B * N, k, k, d).permute(0, 3, 1, 2)  # [B·N, d, k, k]
-            samples = self.conv(crops).reshape(B, N, -1)
+            samples = self.conv(crops).reshape(B, N, self.proj.in_features)  # no -1: B or N may be 0
         return self.proj(self.norm(samples.flatten(2)))
 
     def sample(self, feature_map: Tensor, boxes: Tensor, valid: tuple[float, float] = (1.0, 1.0)) -> Tensor:
@@ -99,7 +99,8 @@ class BoxReadout(nn.Module):
         )  # [B, N, k (row), k (column), 2] as (x, y)
         grid = grid.reshape(B, N * k, k, 2) * 2 - 1  # grid_sample's [-1, 1]
         sampled = F.grid_sample(feature_map, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-        return sampled.view(B, -1, N, k * k).permute(0, 2, 3, 1)  # [B, N, k·k, d] in row-major cell order
+        d = feature_map.shape[1]  # not -1: an empty batch (B = 0) leaves it ambiguous
+        return sampled.view(B, d, N, k * k).permute(0, 2, 3, 1)  # [B, N, k·k, d] in row-major cell order
 
     def extra_repr(self) -> str:
         return f"grid={self.grid}, conv={self.conv is not None}"
