@@ -262,6 +262,37 @@ def test_side_by_side_training_export_and_pretrained_rows(tiny_data, tmp_path, m
     assert not (tmp_path / "w").exists()
 
 
+def test_sigterm_stops_side_by_side_training_and_writes_the_partial_report(tiny_data, tmp_path):
+    """SIGTERM to ``posehead report`` (a scheduler's time limit) does what Ctrl-C does: every
+    training job finishes its step and checkpoints, the report waits for them, writes what it
+    has and says how to resume; no training process is left running."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "report"
+    sets = set_args({k: v for k, v in TINY.items() if k != "num_classes"})
+    cmd = [sys.executable, "-m", "posehead", "report", "--out", str(out), "--data", tiny_data]
+    cmd += ["--presets", "baseline,model_c", "--train-jobs", "2", "--steps-per-model", "100000"]
+    cmd += ["--minutes-per-model", "5", *FAST_REPORT, "--no-onnxruntime", *sets]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    logs = [out / "checkpoints" / p / "train_log.jsonl" for p in ("baseline", "model_c")]
+    deadline = time.monotonic() + 120
+    while not all(f.is_file() and f.stat().st_size for f in logs):  # both jobs are stepping
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.5)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert "terminated (SIGTERM): partial report" in err and "--resume" in err
+    assert json.loads((out / "report.json").read_text())["models"] == []  # none got past training
+    for p in ("baseline", "model_c"):  # what --resume continues from
+        assert torch.load(out / "checkpoints" / p / "last.pt", weights_only=True)["reason"] == "interrupted"
+    left = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout.split()
+    assert not left, left
+
+
 def test_weights_of_other_classes_are_a_clear_error():
     record = {"preset": "model_b", "dataset": {"classes": ["mug", "can"]}}
     pretrained_mod.check_classes(record, ["mug", "can"], "here")  # same classes, same order: fine

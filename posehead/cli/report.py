@@ -11,10 +11,13 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import signal
 import sys
 import time
+from collections.abc import Iterator
 from typing import Any
 
 from ..checkpoint import CheckpointError
@@ -283,7 +286,30 @@ def _needs_budget(s: ReportSettings) -> bool:
     return s.minutes_per_model is None and s.steps_per_model is None
 
 
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[list[int]]:
+    """SIGTERM (a scheduler's time limit, ``timeout``) stops the report as Ctrl-C does: the
+    side-by-side training jobs are asked to finish their step and checkpoint, they are waited
+    for, and the partial report is written. Yields a list that holds the signal once it came."""
+    came: list[int] = []
+
+    def handler(signum: int, frame: Any) -> None:
+        came.append(signum)
+        raise KeyboardInterrupt
+
+    try:
+        old = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread: no handler
+        yield came
+        return
+    try:
+        yield came
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
 def run(args: argparse.Namespace) -> int:
+    terminated: list[int] = []  # the SIGTERM, once it came
     try:
         s = settings_from_args(args)
         specs, _ = model_specs(s.presets, s.operators, s.checkpoints, s.model_overrides, s.plugins, s.pretrained)
@@ -296,14 +322,16 @@ def run(args: argparse.Namespace) -> int:
                 "--minutes-per-model (or --quick, --pretrained, or --checkpoint MODEL=PATH)"
             )
         start = time.perf_counter()
-        report = run_report(s)
+        with _sigterm_as_interrupt() as terminated:
+            report = run_report(s)
     except KeyboardInterrupt:
+        name = "terminated (SIGTERM)" if terminated else "interrupted"
         print(
-            f"\ninterrupted: partial report in {os.path.join(args.out, 'report.md')}; "
+            f"\n{name}: partial report in {os.path.join(args.out, 'report.md')}; "
             "continue with the same command plus --resume",
             file=sys.stderr,
         )
-        return 130
+        return 128 + signal.SIGTERM if terminated else 130
     except (ValueError, FileNotFoundError, BOPFormatError, CheckpointError) as e:
         print(f"posehead report: error: {e}", file=sys.stderr)
         return 2
