@@ -41,7 +41,7 @@ from .geometry import (
     cross_ratio,
     elementwise_generalized_box_iou,
 )
-from .matcher import HungarianMatcher, check_detection_outputs, check_targets
+from .matcher import HungarianMatcher, check_detection_outputs, check_targets, check_weight
 
 __all__ = ["HungarianPoseLoss", "LossWeights", "SetCriterion", "LOSS_GROUPS"]
 
@@ -69,6 +69,10 @@ class LossWeights:
     cross_ratio: float = 1.0
     rotation: float = 10.0
     translation: float = 10.0
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            object.__setattr__(self, f.name, check_weight(f"loss weight {f.name}", getattr(self, f.name)))
 
     def as_dict(self) -> dict[str, float]:
         return {f"loss_{f.name}": getattr(self, f.name) for f in dataclasses.fields(self)}

@@ -10,6 +10,8 @@ Matching uses class and box only, as in YOLOPose; the pose terms enter the loss,
 
 from __future__ import annotations
 
+import math
+import numbers
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -53,6 +55,15 @@ def check_targets(targets: Sequence[Mapping[str, Tensor]], batch_size: int, keys
                 raise ValueError(f"targets[{i}][{k!r}] must have shape {layout} = {want}, got {tuple(t[k].shape)}")
 
 
+def check_weight(name: str, value: object) -> float:
+    """``value`` as a float if it is a finite real number >= 0 (a cost or a loss weight), else
+    ``ValueError`` naming it: a string or NaN reaching the cost matrix or the loss fails steps later
+    without saying which setting it was, and a negative one silently inverts what is optimised."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value) or value < 0:
+        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+    return float(value)
+
+
 class HungarianMatcher(nn.Module):
     """One-to-one assignment between predictions and targets, per image.
 
@@ -66,6 +77,10 @@ class HungarianMatcher(nn.Module):
 
     def __init__(self, cost_class: float = 1.0, cost_bbox: float = 5.0, cost_giou: float = 2.0) -> None:
         super().__init__()
+        cost_class, cost_bbox, cost_giou = (
+            check_weight(name, v)
+            for name, v in (("cost_class", cost_class), ("cost_bbox", cost_bbox), ("cost_giou", cost_giou))
+        )
         if cost_class == 0 and cost_bbox == 0 and cost_giou == 0:
             raise ValueError(
                 "all matcher costs are 0; at least one of cost_class, cost_bbox, cost_giou must be non-zero"

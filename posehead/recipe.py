@@ -220,10 +220,10 @@ def build_criterion(
     matcher = None
     if costs:
         defaults = HungarianMatcher()
-        matcher = HungarianMatcher(
-            float(costs.get("class", defaults.cost_class)),
-            float(costs.get("bbox", defaults.cost_bbox)),
-            float(costs.get("giou", defaults.cost_giou)),
+        matcher = HungarianMatcher(  # checks the values (a finite number >= 0 each)
+            costs.get("class", defaults.cost_class),
+            costs.get("bbox", defaults.cost_bbox),
+            costs.get("giou", defaults.cost_giou),
         )
     return HungarianPoseLoss(
         len(objects),

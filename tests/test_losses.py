@@ -298,3 +298,14 @@ def test_bad_inputs_raise_value_error():
         criterion(weights={"boxes": 1.0})
     with pytest.raises(ValueError, match="unknown loss groups"):
         criterion(losses=("labels", "masks"))
+
+
+@pytest.mark.parametrize("bad", [-1.0, float("nan"), "abc", [1.0], True])
+def test_a_loss_weight_that_is_not_a_finite_number_at_least_zero_is_named(bad):
+    # a string failed in the middle of a training step ("only integer tensors of a single element
+    # can be converted to an index"), a negative weight silently maximised its term
+    with pytest.raises(ValueError, match="loss weight ce must be a finite number >= 0"):
+        LossWeights(ce=bad)
+    with pytest.raises(ValueError, match="loss weight rotation must be a finite number >= 0"):
+        criterion(weights={"rotation": bad})
+    assert LossWeights(ce=0, bbox=2).ce == 0.0  # an int is a number, 0 turns the term off

@@ -125,3 +125,12 @@ def test_bad_inputs_raise_value_error():
         m(outputs, [{"labels": t["labels"], "boxes": t["boxes"][:, :3]} for t in targets])
     with pytest.raises(ValueError, match="non-zero"):
         HungarianMatcher(0, 0, 0)
+
+
+@pytest.mark.parametrize("bad", [-1.0, float("nan"), float("inf"), "2", [1.0], True, None])
+def test_a_cost_that_is_not_a_finite_number_at_least_zero_is_named(bad):
+    # a string used to fail deep in the cost matrix, NaN in scipy's assignment ("matrix contains
+    # invalid numeric entries"), and a negative cost was accepted (it inverts the matching)
+    for name in ("cost_class", "cost_bbox", "cost_giou"):
+        with pytest.raises(ValueError, match=f"{name} must be a finite number >= 0"):
+            HungarianMatcher(**{name: bad})
