@@ -299,3 +299,36 @@ def test_deformable_decoder_predictions_are_anchored_to_reference_points(aggrega
     torch.testing.assert_close(out["pred_keypoints"], anchors[:, :, None].expand(-1, -1, 32, -1), atol=1e-6, rtol=0)
     uv = G.project(out["pred_translation"][:, :, None], K[:, None])[:, :, 0] / torch.tensor([96.0, 64.0])
     torch.testing.assert_close(uv, anchors, atol=1e-4, rtol=0)
+
+
+@pytest.mark.parametrize(
+    "field, bad, match",
+    [
+        # the CLI's --set refine=False arrives as the string "False" (not JSON): it was truthy
+        ("refine", "False", "refine must be True or False"),
+        ("refine", 1, "refine must be True or False"),
+        ("normalize_input", "no", "normalize_input must be True or False"),
+        # a float or a string failed deep in the builders ("'<' not supported", "out_channels
+        # must be divisible by groups", "'float' object cannot be interpreted as an integer")
+        ("encoder_layers", 1.5, "encoder_layers must be an int"),
+        ("encoder_layers", "2", "encoder_layers must be an int"),
+        ("stem_channels", 2.5, "stem_channels must be an int >= 0"),
+        ("stem_channels", "8", "stem_channels must be an int >= 0"),
+        ("dropout", "x", r"dropout must be a number in \[0, 1\)"),
+        ("dropout", 1.0, r"dropout must be a number in \[0, 1\)"),
+        ("dropout", float("nan"), r"dropout must be a number in \[0, 1\)"),
+        # image_size was not checked at all, and broke example_inputs, FLOP counts and export later
+        ("image_size", (96,), r"image_size must be \(H, W\)"),
+        ("image_size", "ab", r"image_size must be \(H, W\)"),
+        ("image_size", (0, 0), r"image_size must be \(H, W\)"),
+        ("image_size", (96.0, 128), r"image_size must be \(H, W\)"),
+    ],
+)
+def test_config_fields_of_the_wrong_type_are_named(field, bad, match):
+    with pytest.raises(ValueError, match=match):
+        posehead.get_config("baseline", **{field: bad})
+
+
+def test_config_accepts_the_json_forms_of_valid_values():
+    cfg = posehead.get_config("baseline", image_size=[32, 48], dropout=0, refine=False, encoder_layers=0)
+    assert cfg.image_size == (32, 48) and cfg.dropout == 0 and cfg.refine is False

@@ -8,6 +8,7 @@ registered encoders, valid cross-attentions the decoder's.
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from collections.abc import Mapping
 
 import attnops
@@ -90,6 +91,7 @@ class PoseHeadConfig:
     def __post_init__(self) -> None:
         # One small check per topic, in this order (the first problem found is reported).
         self._check_positive_ints()
+        self._check_kinds()
         self._check_operators()
         self._check_encoder_layers()
         self._check_width()
@@ -112,6 +114,28 @@ class PoseHeadConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
                 raise ValueError(f"{name} must be a positive int, got {v!r}")
+
+    def _check_kinds(self) -> None:
+        # what the builders read without checking: a str from the CLI's --set (a value that is not
+        # JSON, e.g. refine=False) would be truthy, and a float fails deep inside a layer
+        for name in ("refine", "normalize_input"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        for name, least in (("encoder_layers", None), ("stem_channels", 0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or (least is not None and v < least):
+                raise ValueError(f"{name} must be an int{'' if least is None else f' >= {least}'}, got {v!r}")
+        d = self.dropout
+        if isinstance(d, bool) or not isinstance(d, numbers.Real) or not (0 <= d < 1):
+            raise ValueError(f"dropout must be a number in [0, 1), got {d!r}")
+        size = self.image_size
+        if (
+            isinstance(size, str)
+            or not isinstance(size, (tuple, list))
+            or len(size) != 2
+            or any(isinstance(v, bool) or not isinstance(v, int) or v <= 0 for v in size)
+        ):
+            raise ValueError(f"image_size must be (H, W), two positive ints, got {size!r}")
 
     def _check_operators(self) -> None:
         encoders = list_encoders()
