@@ -77,7 +77,10 @@ REPORT_FORMAT = "posehead-report-v1"
 def _train_device(setting: str) -> torch.device:
     if setting == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(setting)
+    device = torch.device(setting)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {setting}: CUDA is not available here (torch {torch.__version__})")
+    return device
 
 
 def _train_split_name(train_set) -> str:

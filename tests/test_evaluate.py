@@ -269,3 +269,24 @@ def test_a_checkpoint_whose_settings_do_not_fit_its_weights_is_a_clear_error(dat
     assert posehead_main(["evaluate", "--checkpoint", str(tmp_path / "edited.pt"), "--out", str(tmp_path / "e")]) == 2
     err = capsys.readouterr().err
     assert "do not fit" in err and "Traceback" not in err and len(err.splitlines()) < 8
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message of a machine without CUDA")
+def test_cli_device_that_cannot_be_used_is_a_clear_error(data, tmp_path, capsys):
+    # --device tpu ended in torch.device's RuntimeError traceback, and evaluate --device cuda on a
+    # machine without CUDA in an AssertionError ("Torch not compiled with CUDA enabled")
+    from posehead.cli import main as posehead_main
+
+    args = ["evaluate", "--mean-pose-baseline", "--data", data, "--quiet"]
+    with pytest.raises(SystemExit):
+        posehead_main([*args, "--out", str(tmp_path / "a"), "--device", "tpu"])
+    assert "argument --device: expected auto, cpu, cuda or cuda:N, got 'tpu'" in capsys.readouterr().err
+    assert posehead_main([*args, "--out", str(tmp_path / "b"), "--device", "cuda"]) == 2
+    assert "--device cuda: CUDA is not available here" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        posehead_main(["train", "--data", data, "--out", str(tmp_path / "c"), "--max-steps", "1", "--device", "gpu"])
+    assert "argument --device: expected auto, cpu, cuda or cuda:N, got 'gpu'" in capsys.readouterr().err
+    from posehead.report import _train_device  # posehead report's training and evaluation device
+
+    with pytest.raises(ValueError, match="--device cuda: CUDA is not available here"):
+        _train_device("cuda")

@@ -18,6 +18,8 @@ import json
 from collections.abc import Callable
 from typing import Any
 
+import torch
+
 from ..recipe import COMPILE_MODES
 
 __all__ = [
@@ -42,6 +44,7 @@ __all__ = [
     "add_workers_argument",
     "non_negative_int",
     "parse_checkpoint",
+    "parse_device",
     "parse_override",
     "parse_size",
     "positive_float",
@@ -151,9 +154,20 @@ def add_loss_arguments(p: argparse.ArgumentParser, note: str = "") -> None:
     )
 
 
+def parse_device(text: str) -> str:
+    """``--device``'s text, checked to be ``auto`` or a device torch names (``cpu``, ``cuda``,
+    ``cuda:1``, ...): ``torch.device("tpu")`` raises RuntimeError where the command uses it."""
+    if text != "auto":
+        try:
+            torch.device(text)
+        except (RuntimeError, ValueError):
+            raise argparse.ArgumentTypeError(f"expected auto, cpu, cuda or cuda:N, got {text!r}") from None
+    return text
+
+
 def add_device_argument(p: argparse.ArgumentParser, help: str, default: str | None = "auto") -> None:
     """``--device``: auto, cpu, cuda, cuda:N."""
-    p.add_argument("--device", default=default, help=help)
+    p.add_argument("--device", type=parse_device, default=default, help=help)
 
 
 def add_amp_argument(p: argparse.ArgumentParser, help: str, default: str | None = "auto") -> None:

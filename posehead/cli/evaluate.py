@@ -91,6 +91,8 @@ def run(args: argparse.Namespace) -> int:
             if args.device == "auto"
             else torch.device(args.device)
         )
+        if device.type == "cuda" and not torch.cuda.is_available():
+            raise ValueError(f"--device {args.device}: CUDA is not available here (torch {torch.__version__})")
         ckpt = load_checkpoint(args.checkpoint) if args.checkpoint else None
         cfg = ckpt["config"] if ckpt else {}
         data = args.data or cfg.get("data") or ensure_default_dataset(progress=not args.quiet)
