@@ -64,6 +64,8 @@ def _flatten_pose_inputs(
     if not isinstance(points, Tensor) or points.dim() < 2 or points.shape[-1] != 3:
         shape = tuple(points.shape) if isinstance(points, Tensor) else type(points).__name__
         raise ValueError(f"points must have shape (P, 3) or (..., P, 3), got {shape}")
+    if points.shape[-2] == 0:
+        raise ValueError(f"points must hold at least one point (P >= 1), got shape {tuple(points.shape)}")
     try:
         lead = torch.broadcast_shapes(
             R_gt.shape[:-2], R_pred.shape[:-2], t_gt.shape[:-1], t_pred.shape[:-1], points.shape[:-2]

@@ -312,3 +312,11 @@ def test_instance_errors_with_nothing_above_the_threshold_marks_every_instance_m
         res = M.instance_errors(out, tgt, pts, symmetric=[False, True], score_threshold=threshold)
         assert res["labels"].tolist() == [0, 1]
         assert res["add"].isinf().all() and res["add_or_add_s"].isinf().all() and res["score"].isnan().all()
+
+
+def test_pose_errors_need_at_least_one_model_point():
+    # P = 0 raised RuntimeError "cannot reshape tensor of 0 elements"; the mean over no points is undefined
+    R, t = rotations(2, 1), torch.zeros(2, 3, dtype=torch.float64)
+    for fn in (M.add, M.add_s):
+        with pytest.raises(ValueError, match=r"points must hold at least one point \(P >= 1\)"):
+            fn(R, t, R, t, torch.zeros(0, 3, dtype=torch.float64))
