@@ -279,6 +279,8 @@ def per_class_table(
         raise ValueError(f"class_names must have {C} entries (one per diameter), got {len(names)}")
     if symmetric is not None:
         sym = np.asarray(symmetric.detach().cpu() if isinstance(symmetric, Tensor) else symmetric, dtype=bool)
+        if sym.shape != (C,):
+            raise ValueError(f"symmetric must have {C} entries (one per diameter), got shape {sym.shape}")
         names = [n + "*" if s else n for n, s in zip(names, sym)]
     rows = []
     for c in np.unique(lab):

@@ -320,3 +320,11 @@ def test_pose_errors_need_at_least_one_model_point():
     for fn in (M.add, M.add_s):
         with pytest.raises(ValueError, match=r"points must hold at least one point \(P >= 1\)"):
             fn(R, t, R, t, torch.zeros(0, 3, dtype=torch.float64))
+
+
+def test_per_class_table_rejects_a_symmetric_flag_per_class_of_the_wrong_length():
+    # one flag short cut the class names short (zip) and raised IndexError
+    args = ([0, 1, 1], [0.01, 0.02, 0.5], [0.01, 0.02, 0.5], [0.1, 0.2])
+    for sym in ([True], [True, False, True]):
+        with pytest.raises(ValueError, match=r"symmetric must have 2 entries \(one per diameter\), got"):
+            M.per_class_table(*args, symmetric=sym)
