@@ -394,12 +394,28 @@ def instance_errors(
     symmetric = torch.as_tensor(symmetric, dtype=torch.bool)
     if len(targets) != logits.shape[0]:
         raise ValueError(f"expected one target dict per image ({logits.shape[0]}), got {len(targets)}")
+    C = logits.shape[-1] - 1
+    if model_points.dim() != 3 or model_points.shape[0] != C or model_points.shape[2] != 3:
+        raise ValueError(
+            f"model_points must have shape (C, P, 3) = ({C}, P, 3) for pred_logits' C + 1 = {C + 1} classes, "
+            f"got {tuple(model_points.shape)}"
+        )
+    if tuple(symmetric.shape) != (C,):
+        raise ValueError(f"symmetric must have shape (C,) = ({C},), got {tuple(symmetric.shape)}")
     inf_keys = ("add", "add_s", "add_or_add_s", "add_or_add_s_true_rotation", "add_or_add_s_true_translation")
     nan_keys = ("rotation_deg", "translation_xy", "translation_z")
     rows: dict[str, list[Tensor]] = {k: [] for k in ("labels", "image", "score", *inf_keys, *nan_keys)}
     for b, t in enumerate(targets):
         gl = t["labels"].cpu().long()
         n = len(gl)
+        if n and (int(gl.min()) < 0 or int(gl.max()) >= C):
+            raise ValueError(f"targets[{b}]['labels'] must be class ids in [0, {C}), got {gl.tolist()}")
+        for key, tail in (("rotation", (3, 3)), ("translation", (3,))):
+            if tuple(t[key].shape) != (n, *tail):
+                layout = ", ".join(("n", *map(str, tail)))
+                raise ValueError(
+                    f"targets[{b}][{key!r}] must have shape ({layout}) = {(n, *tail)}, got {tuple(t[key].shape)}"
+                )
         keep = scores[b] >= score_threshold
         kept = torch.nonzero(keep.cpu()).squeeze(-1)
         match = match_by_class(labels[b].cpu()[kept], scores[b].cpu()[kept], gl)

@@ -328,3 +328,31 @@ def test_per_class_table_rejects_a_symmetric_flag_per_class_of_the_wrong_length(
     for sym in ([True], [True, False, True]):
         with pytest.raises(ValueError, match=r"symmetric must have 2 entries \(one per diameter\), got"):
             M.per_class_table(*args, symmetric=sym)
+
+
+def _one_image_problem(C=3, N=4, n=2):
+    gen = torch.Generator().manual_seed(4)
+    R, t = rotations(N, 9)[None], torch.randn(1, N, 3, generator=gen, dtype=torch.float64)
+    out = {"pred_logits": torch.randn(1, N, C + 1, generator=gen), "pred_rotation": R, "pred_translation": t}
+    tgt = [{"labels": torch.arange(n), "rotation": R[0, :n], "translation": t[0, :n]}]
+    return out, tgt, torch.randn(C, 20, 3, generator=gen, dtype=torch.float64), [False, True, False][:C]
+
+
+def test_instance_errors_rejects_inputs_that_do_not_fit_together():
+    out, tgt, pts, sym = _one_image_problem()
+    M.instance_errors(out, tgt, pts, sym)  # fits
+    # (P, 3) points used to index points as classes: a silently wrong error per instance
+    with pytest.raises(ValueError, match=r"model_points must have shape \(C, P, 3\) = \(3, P, 3\)"):
+        M.instance_errors(out, tgt, pts[0], sym)
+    with pytest.raises(ValueError, match=r"model_points must have shape \(C, P, 3\) = \(3, P, 3\)"):
+        M.instance_errors(out, tgt, pts[:2], sym)
+    with pytest.raises(ValueError, match=r"symmetric must have shape \(C,\) = \(3,\)"):  # was an IndexError
+        M.instance_errors(out, tgt, pts, sym[:1])
+    # a label outside [0, C) was silently a missing detection
+    for bad in (3, -1):
+        with pytest.raises(ValueError, match=r"targets\[0\]\['labels'\] must be class ids in \[0, 3\)"):
+            M.instance_errors(out, [dict(tgt[0], labels=torch.tensor([0, bad]))], pts, sym)
+    with pytest.raises(ValueError, match=r"targets\[0\]\['rotation'\] must have shape \(n, 3, 3\) = \(2, 3, 3\)"):
+        M.instance_errors(out, [dict(tgt[0], rotation=tgt[0]["rotation"][:1])], pts, sym)  # was an IndexError
+    with pytest.raises(ValueError, match=r"targets\[0\]\['translation'\] must have shape \(n, 3\) = \(2, 3\)"):
+        M.instance_errors(out, [dict(tgt[0], translation=tgt[0]["translation"][:, :2])], pts, sym)
