@@ -147,3 +147,16 @@ def test_module_exports_with_a_cpu_level_start_index():
     torch.testing.assert_close(program.module()(query, ref, x, starts), m(query, ref, x, shapes, starts))
     with pytest.raises(ValueError, match="level_start_index must be each level's first token"):
         m(query, ref, x, shapes, starts + 1)
+
+
+def test_module_rejects_spatial_shapes_that_are_not_a_list_of_levels():
+    # a 1-D tensor (the (H, W) of one level) raised IndexError while the offsets were normalised,
+    # an int TypeError "object of type 'int' has no len()"
+    query, ref, x, shapes, starts = _module_inputs(2)
+    m = MSDeformAttn(d_model=12, n_levels=2, n_heads=3, n_points=2).double()
+    for bad in (torch.tensor([5, 6]), torch.tensor([[5, 6, 1], [3, 3, 1]])):
+        with pytest.raises(ValueError, match=r"input_spatial_shapes must be an \(L, 2\) integer tensor"):
+            m(query, ref, x, bad, None)
+    for bad in (30, "56"):
+        with pytest.raises(ValueError, match=r"input_spatial_shapes must be an \(L, 2\) integer tensor or a list"):
+            m(query, ref, x, bad, None)

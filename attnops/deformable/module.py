@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import torch
 from torch import nn
@@ -125,6 +126,17 @@ class MSDeformAttn(nn.Module):
             raise ValueError(
                 f"reference_points must have shape (N, Len_q, n_levels, 2 or 4) = "
                 f"({N}, {Len_q}, {self.n_levels}, 2 or 4), got {tuple(reference_points.shape)}"
+            )
+        if isinstance(input_spatial_shapes, torch.Tensor):
+            if input_spatial_shapes.dim() != 2 or input_spatial_shapes.shape[1] != 2:
+                raise ValueError(
+                    "input_spatial_shapes must be an (L, 2) integer tensor of (H, W) per level, "
+                    f"got shape {tuple(input_spatial_shapes.shape)}"
+                )
+        elif isinstance(input_spatial_shapes, (str, bytes)) or not isinstance(input_spatial_shapes, Sequence):
+            raise ValueError(
+                "input_spatial_shapes must be an (L, 2) integer tensor or a list of (H, W) pairs, "
+                f"got {input_spatial_shapes!r}"
             )
         n_given = len(input_spatial_shapes)
         if n_given != self.n_levels:
