@@ -332,3 +332,20 @@ def test_config_fields_of_the_wrong_type_are_named(field, bad, match):
 def test_config_accepts_the_json_forms_of_valid_values():
     cfg = posehead.get_config("baseline", image_size=[32, 48], dropout=0, refine=False, encoder_layers=0)
     assert cfg.image_size == (32, 48) and cfg.dropout == 0 and cfg.refine is False
+
+
+def test_images_without_pixels_are_named_and_another_float_dtype_runs():
+    model = tiny("baseline").eval()
+    images, K = inputs(B=1)
+    # an image of height or width 0 raised RuntimeError deep in the stem ("Kernel size can't be
+    # greater than actual input size")
+    for bad in (images[:, :, :0], images[:, :, :, :0]):
+        with pytest.raises(ValueError, match=r"images must have H, W >= 1"):
+            model(bad, K)
+    # float64 (or float16) images into a float32 model raised "expected scalar type Double but found Float"
+    with torch.no_grad():
+        want = model(images, K)["pred_translation"]
+        for dtype in (torch.float64, torch.float16):
+            got = model(images.to(dtype), K)["pred_translation"]
+            assert got.dtype == torch.float32
+            torch.testing.assert_close(got, want, atol=1e-2 if dtype == torch.float16 else 1e-5, rtol=1e-2)

@@ -87,6 +87,10 @@ class PoseHeadModel(nn.Module):
         if not images.is_floating_point():
             raise ValueError(f"images must be floating point in [0, 1], got {images.dtype}")
         B, _, H, W = images.shape
+        if H == 0 or W == 0:
+            raise ValueError(f"images must have H, W >= 1 pixels, got shape {tuple(images.shape)}")
+        if images.dtype != self.pixel_mean.dtype:  # the model's float dtype (float64 images into float32 layers fail)
+            images = images.to(self.pixel_mean.dtype)
         if not isinstance(K, Tensor) or tuple(K.shape) != (B, 3, 3):
             raise ValueError(
                 f"K must have shape (B, 3, 3) = ({B}, 3, 3), got {tuple(K.shape) if isinstance(K, Tensor) else type(K).__name__}"
