@@ -309,7 +309,7 @@ class Registry:
     def implementation(self, name: str, impl: str) -> Implementation:
         """The implementation ``impl`` of operator ``name``."""
         op = self.get(name)
-        found = op.implementations.get(impl)
+        found = op.implementations.get(impl) if isinstance(impl, str) else None  # a list is unhashable
         if found is None:
             raise UnknownImplementationError(
                 f"unknown implementation {impl!r} for operator {name!r}; "

@@ -249,3 +249,18 @@ def test_inputs_read_as_a_mapping_of_their_own_fields_per_class():
 
     assert TwoAndMore(x, 5).keys() == ("x", "y", "z") and TwoAndMore(x, 5).kwargs()["z"] == 0.5
     assert Two.FIELDS == ("x", "y")
+
+
+@pytest.mark.parametrize("impl", [["torch"], {"impl": "torch"}])
+def test_an_implementation_name_that_is_not_a_string_says_what_is_known(impl):
+    # an unhashable name raised TypeError "unhashable type: 'list'" from the registry's dict (and,
+    # for the deformable family, from its call cache's) instead of naming the known implementations
+    with pytest.raises(UnknownImplementationError, match=r"unknown implementation .*known: 'auto'"):
+        attnops.registry.implementation("global", impl)
+    value = torch.randn(1, 4, 1, 2)
+    with pytest.raises(UnknownImplementationError, match=r"unknown implementation .*known: 'auto'"):
+        attnops.ms_deform_attn(
+            value, [(2, 2)], None, torch.rand(1, 1, 1, 1, 1, 2), torch.rand(1, 1, 1, 1, 1), impl=impl
+        )
+    with pytest.raises(UnknownImplementationError, match=r"unknown implementation .*known: 'auto'"):
+        attnops.MSDeformAttn(8, 1, 2, 1, impl=impl)

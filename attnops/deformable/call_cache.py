@@ -92,8 +92,8 @@ def signature(
     value: Any, spatial_shapes: Any, level_start_index: Any, sampling_locations: Any, attention_weights: Any, impl: str
 ) -> tuple | None:
     """The call's key (module docstring), or None where it must be validated every time."""
-    if not _REMEMBER.enabled or torch.compiler.is_compiling():
-        return None
+    if not _REMEMBER.enabled or torch.compiler.is_compiling() or type(impl) is not str:
+        return None  # an impl that is not a str (a list is unhashable) is validated, and refused by name
     if type(spatial_shapes) in (list, tuple):
         shapes_key: tuple | None = _pairs_key(spatial_shapes)
     elif isinstance(spatial_shapes, torch.Tensor) and spatial_shapes.device.type != "cpu":
