@@ -260,6 +260,8 @@ def evaluate_model(
 ) -> EvaluationResult:
     """Run ``model`` (``model(images, K)`` → the loss's output dict) on ``dataset`` (a
     ``BOPDataset``) and score it. ``objects`` defaults to ``dataset.objects``."""
+    if max_images is not None and (isinstance(max_images, bool) or not isinstance(max_images, int) or max_images < 0):
+        raise ValueError(f"max_images must be None or an int >= 0, got {max_images!r}")
     objects = objects if objects is not None else dataset.objects
     device = torch.device(device)
     amp_dtype = None

@@ -290,3 +290,13 @@ def test_cli_device_that_cannot_be_used_is_a_clear_error(data, tmp_path, capsys)
 
     with pytest.raises(ValueError, match="--device cuda: CUDA is not available here"):
         _train_device("cuda")
+
+
+def test_evaluate_model_takes_zero_images_and_refuses_a_negative_count(data):
+    test = BOPDataset(data, "test")
+    model = Oracle(test)
+    empty = evaluate_model(model, test, max_images=0, progress=False)
+    assert empty.images == 0 and empty.labels.size == 0 and math.isnan(empty.summary()["auc_add_s"])
+    # max_images=-1 was range(-1): silently no image at all
+    with pytest.raises(ValueError, match="max_images must be None or an int >= 0, got -1"):
+        evaluate_model(model, test, max_images=-1, progress=False)
