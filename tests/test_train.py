@@ -408,3 +408,17 @@ def test_warm_start_begins_from_the_given_weights_with_a_fresh_schedule(data, tm
     names = list(load_checkpoint(first.checkpoint)["dataset"]["names"])
     with pytest.raises(ValueError, match="a warm start needs the same classes in the same order"):
         load_initial_weights(warm.model, first.checkpoint, "baseline", names[::-1])
+
+
+def test_the_set_help_examples_are_config_fields():
+    # the help suggested --set num_decoder_layers=2, which build_model refuses (unknown override)
+    import dataclasses
+    import re
+
+    from posehead.models import PoseHeadConfig
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    (action,) = [a for a in p._actions if "--set" in a.option_strings]
+    examples = re.findall(r"--set (\w+)=", action.help)
+    assert examples and set(examples) <= {f.name for f in dataclasses.fields(PoseHeadConfig)}, examples

@@ -39,7 +39,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     shared.add_set_argument(
         p,
         help="model override passed to build_model, VALUE as JSON "
-        "(repeatable: --set d_model=64 --set num_decoder_layers=2)",
+        "(repeatable: --set d_model=64 --set decoder_layers=2)",
     )
     shared.add_loss_arguments(p)
     shared.add_out_argument(p, help="output folder: last.pt, train_log.jsonl, config.json")
