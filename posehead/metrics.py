@@ -172,7 +172,11 @@ def add_or_add_s(
 def _errors_numpy(errors: Tensor | np.ndarray | Sequence[float]) -> np.ndarray:
     if isinstance(errors, Tensor):
         errors = errors.detach().cpu().double().numpy()
+    if errors is None:
+        raise TypeError("errors must be a tensor, an array or a sequence of distances, got None")
     e = np.asarray(errors, dtype=np.float64).reshape(-1)
+    if (e < 0).any():  # distances: a negative one is a bug upstream, and would score above 1
+        raise ValueError(f"errors are distances and must be >= 0, got {e[e < 0][:3].tolist()} among them")
     return np.where(np.isnan(e), np.inf, e)  # a NaN error is a failure, like a missing one
 
 
@@ -188,8 +192,8 @@ def auc(errors: Tensor | np.ndarray | Sequence[float], max_threshold: float = 0.
 
     Returns ``nan`` for an empty list.
     """
-    if not max_threshold > 0:
-        raise ValueError(f"max_threshold must be > 0, got {max_threshold!r}")
+    if not 0 < max_threshold < math.inf:
+        raise ValueError(f"max_threshold must be a finite number > 0, got {max_threshold!r}")
     e = _errors_numpy(errors)
     n = e.size
     if n == 0:

@@ -356,3 +356,15 @@ def test_instance_errors_rejects_inputs_that_do_not_fit_together():
         M.instance_errors(out, [dict(tgt[0], rotation=tgt[0]["rotation"][:1])], pts, sym)  # was an IndexError
     with pytest.raises(ValueError, match=r"targets\[0\]\['translation'\] must have shape \(n, 3\) = \(2, 3\)"):
         M.instance_errors(out, [dict(tgt[0], translation=tgt[0]["translation"][:, :2])], pts, sym)
+
+
+def test_auc_refuses_negative_errors_none_and_an_infinite_threshold():
+    """Errors are distances: a negative one (a bug upstream) would score above 1. ``None`` is not
+    an empty list, and an infinite threshold has no area to normalise by."""
+    assert M.auc([0.01, 0.05]) == pytest.approx(M.auc(torch.tensor([0.01, 0.05])))
+    with pytest.raises(ValueError, match=r"must be >= 0, got \[-0\.5\]"):
+        M.auc([0.01, -0.5])
+    with pytest.raises(TypeError, match="got None"):
+        M.auc(None)
+    with pytest.raises(ValueError, match="finite number > 0"):
+        M.auc([0.01], max_threshold=math.inf)
