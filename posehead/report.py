@@ -281,7 +281,16 @@ def run_report(s: ReportSettings) -> dict[str, Any]:
         if holdout_set is not None:
             report["floor"]["holdout"] = _evaluate(floor_model, holdout_set, objects, s)
         save()
-        trained_elsewhere = train_side_by_side(specs, s, root, prev_models) if s.train_jobs > 1 else {}
+        try:
+            trained_elsewhere = train_side_by_side(specs, s, root, prev_models) if s.train_jobs > 1 else {}
+        except KeyboardInterrupt:  # the jobs checkpointed: record them so that --resume continues them
+            for spec in specs:
+                prev = prev_models.get(spec.key)
+                if prev is not None and prev.get("status") == "done":
+                    report["models"].append(prev)
+                elif not (spec.checkpoint or spec.pretrained):
+                    report["models"].append({"key": spec.key, "preset": spec.preset, "status": "interrupted"})
+            raise
         for i, spec in enumerate(specs, 1):
             prev = prev_models.get(spec.key)
             if prev is not None and prev.get("status") == "done" and prev.get("checkpoint_given") == spec.checkpoint:

@@ -265,7 +265,8 @@ def test_side_by_side_training_export_and_pretrained_rows(tiny_data, tmp_path, m
 def test_sigterm_stops_side_by_side_training_and_writes_the_partial_report(tiny_data, tmp_path):
     """SIGTERM to ``posehead report`` (a scheduler's time limit) does what Ctrl-C does: every
     training job finishes its step and checkpoints, the report waits for them, writes what it
-    has and says how to resume; no training process is left running."""
+    has and says how to resume; no training process is left running, and ``--resume`` continues
+    both jobs from their checkpoints."""
     import signal
     import subprocess
     import sys
@@ -275,7 +276,7 @@ def test_sigterm_stops_side_by_side_training_and_writes_the_partial_report(tiny_
     sets = set_args({k: v for k, v in TINY.items() if k != "num_classes"})
     cmd = [sys.executable, "-m", "posehead", "report", "--out", str(out), "--data", tiny_data]
     cmd += ["--presets", "baseline,model_c", "--train-jobs", "2", "--steps-per-model", "100000"]
-    cmd += ["--minutes-per-model", "5", *FAST_REPORT, "--no-onnxruntime", *sets]
+    cmd += ["--minutes-per-model", "0.4", *FAST_REPORT, "--no-onnxruntime", *sets]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     logs = [out / "checkpoints" / p / "train_log.jsonl" for p in ("baseline", "model_c")]
     deadline = time.monotonic() + 120
@@ -286,11 +287,23 @@ def test_sigterm_stops_side_by_side_training_and_writes_the_partial_report(tiny_
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 128 + signal.SIGTERM, err
     assert "terminated (SIGTERM): partial report" in err and "--resume" in err
-    assert json.loads((out / "report.json").read_text())["models"] == []  # none got past training
+    models = json.loads((out / "report.json").read_text())["models"]
+    assert {m["key"]: m["status"] for m in models} == {"baseline": "interrupted", "model_c": "interrupted"}
+    stopped_at = {}
     for p in ("baseline", "model_c"):  # what --resume continues from
-        assert torch.load(out / "checkpoints" / p / "last.pt", weights_only=True)["reason"] == "interrupted"
+        ckpt = torch.load(out / "checkpoints" / p / "last.pt", weights_only=True)
+        assert ckpt["reason"] == "interrupted"
+        stopped_at[p] = ckpt["step"]
     left = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout.split()
     assert not left, left
+    # the same command with --resume continues both jobs from their checkpoints, not afresh
+    first_lines = {p: (out / "checkpoints" / p / "train_log.jsonl").read_text().splitlines()[0] for p in stopped_at}
+    done = subprocess.run([*cmd, "--resume"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    for p, step in stopped_at.items():
+        log = (out / "checkpoints" / p / "train_log.jsonl").read_text().splitlines()
+        assert log[0] == first_lines[p]  # the interrupted run's log, continued
+        assert torch.load(out / "checkpoints" / p / "last.pt", weights_only=True)["step"] > step
 
 
 def test_weights_of_other_classes_are_a_clear_error():
