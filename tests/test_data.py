@@ -400,3 +400,27 @@ def test_ensure_default_dataset_generates_once(tmp_path):
     with pytest.raises(FileExistsError, match="not a complete"):
         ensure_default_dataset(partial, cfg, progress=False)
     assert not [p for p in os.listdir(tmp_path) if p.startswith(".tmp-synth-")]
+
+
+def test_sigterm_stops_posehead_synth_and_its_render_workers(tmp_path):
+    """SIGTERM to ``posehead synth`` (a scheduler's time limit) ends it with exit code 143 and a
+    line, and its render workers with it: none is left running orphaned."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "synth"
+    cmd = [sys.executable, "-m", "posehead", "synth", "--out", str(out), "--images", "5000", "--workers", "2"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while not any(out.glob("*/*/rgb/*.png")):  # the workers are rendering
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + signal.SIGTERM, err[-2000:]
+    assert "posehead synth: terminated (SIGTERM)" in err
+    time.sleep(0.5)
+    left = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout.split()
+    assert not left, left

@@ -12,9 +12,11 @@ from __future__ import annotations
 
 import argparse
 import shlex
+import signal
 import sys
 
 from . import evaluate, export, report, synth, train
+from .signals import sigterm_as_interrupt
 
 __all__ = ["COMMANDS", "build_parser", "main"]
 
@@ -37,7 +39,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; Ctrl-C or SIGTERM (:mod:`.signals`) ends it with a line, not a traceback,
+    and exit code 130 or 143, after it has cleaned up (a command may say more itself)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     args.command_line = "posehead " + shlex.join(sys.argv[1:] if argv is None else argv)  # for provenance records
-    return int(args.func(args) or 0)
+    with sigterm_as_interrupt() as terminated:
+        try:
+            return int(args.func(args) or 0)
+        except KeyboardInterrupt:
+            print(
+                f"\nposehead {args.command}: {'terminated (SIGTERM)' if terminated else 'interrupted'}", file=sys.stderr
+            )
+            return 128 + signal.SIGTERM if terminated else 130

@@ -11,13 +11,11 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import signal
 import sys
 import time
-from collections.abc import Iterator
 from typing import Any
 
 from ..checkpoint import CheckpointError
@@ -27,6 +25,7 @@ from ..report import model_specs, run_report
 from ..report_settings import QUICK, QUICK_TRAIN, ReportSettings
 from . import args as shared
 from .args import non_negative_int, parse_checkpoint, positive_float, positive_int
+from .signals import sigterm_as_interrupt
 
 __all__ = ["DESCRIPTION", "HELP", "add_arguments", "run", "settings_from_args"]
 
@@ -286,28 +285,6 @@ def _needs_budget(s: ReportSettings) -> bool:
     return s.minutes_per_model is None and s.steps_per_model is None
 
 
-@contextlib.contextmanager
-def _sigterm_as_interrupt() -> Iterator[list[int]]:
-    """SIGTERM (a scheduler's time limit, ``timeout``) stops the report as Ctrl-C does: the
-    side-by-side training jobs are asked to finish their step and checkpoint, they are waited
-    for, and the partial report is written. Yields a list that holds the signal once it came."""
-    came: list[int] = []
-
-    def handler(signum: int, frame: Any) -> None:
-        came.append(signum)
-        raise KeyboardInterrupt
-
-    try:
-        old = signal.signal(signal.SIGTERM, handler)
-    except ValueError:  # not the main thread: no handler
-        yield came
-        return
-    try:
-        yield came
-    finally:
-        signal.signal(signal.SIGTERM, old)
-
-
 def run(args: argparse.Namespace) -> int:
     terminated: list[int] = []  # the SIGTERM, once it came
     try:
@@ -322,7 +299,7 @@ def run(args: argparse.Namespace) -> int:
                 "--minutes-per-model (or --quick, --pretrained, or --checkpoint MODEL=PATH)"
             )
         start = time.perf_counter()
-        with _sigterm_as_interrupt() as terminated:
+        with sigterm_as_interrupt() as terminated:
             report = run_report(s)
     except KeyboardInterrupt:
         name = "terminated (SIGTERM)" if terminated else "interrupted"

@@ -16,11 +16,11 @@ byte-identical for a seed whatever the number of worker processes.
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import shutil
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -152,8 +152,8 @@ def generate_dataset(
             scenes[(split, scene)] = ({}, {}, {})
         args.append((s, h, w, config.objects_per_image, os.path.join(rgb_dir, f"{im_id:06d}.png")))
     workers = workers if workers is not None else (os.cpu_count() or 1)
-    pool = ProcessPoolExecutor(workers) if workers > 1 and len(jobs) >= 32 else None
-    results = pool.map(_render_job, args, chunksize=8) if pool else map(_render_job, args)
+    pool = multiprocessing.Pool(workers) if workers > 1 and len(jobs) >= 32 else None
+    results = pool.imap(_render_job, args, chunksize=8) if pool else map(_render_job, args)
     try:
         for (split, scene, im_id, _), (gt, gt_info) in tqdm(
             zip(jobs, results), total=len(jobs), desc=f"synth {os.path.basename(out)}", disable=not progress
@@ -162,9 +162,14 @@ def generate_dataset(
             cam[str(im_id)] = {"cam_K": K.reshape(-1).tolist(), "depth_scale": 1.0}
             gts[str(im_id)] = gt
             infos[str(im_id)] = gt_info
+    except BaseException:  # Ctrl-C, SIGTERM (posehead.cli.signals), a failed render: stop the workers now
+        if pool:
+            pool.terminate()
+        raise
     finally:
         if pool:
-            pool.shutdown()
+            pool.close()
+            pool.join()
     targets = []
     for (split, scene), (cam, gts, infos) in scenes.items():
         d = os.path.join(out, split, f"{scene:06d}")
