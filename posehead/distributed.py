@@ -15,7 +15,7 @@ import time
 import torch
 import torch.distributed as dist
 
-__all__ = ["DistInfo", "init_distributed", "synced_seconds"]
+__all__ = ["DistInfo", "init_distributed", "resolve_device", "synced_seconds"]
 
 
 @dataclasses.dataclass
@@ -52,13 +52,20 @@ def init_distributed(device_arg: str) -> tuple[DistInfo, torch.device]:
             if info.main:
                 print(f"distributed: {dist.get_backend()} backend, {world} process(es)", file=sys.stderr, flush=True)
         device = torch.device("cuda", info.local_rank) if use_cuda else torch.device("cpu")
-    elif device_arg == "auto":
-        device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     else:
-        device = torch.device(device_arg)
-        if device.type == "cuda" and not torch.cuda.is_available():
-            raise ValueError(f"--device {device_arg}: CUDA is not available here (torch {torch.__version__})")
+        device = resolve_device(device_arg)
     return info, device
+
+
+def resolve_device(setting: str) -> torch.device:
+    """The device of a ``--device`` setting for one process: ``auto`` is CUDA where there is one,
+    else the CPU. ``ValueError`` for a CUDA device on a machine without CUDA."""
+    if setting == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(setting)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {setting}: CUDA is not available here (torch {torch.__version__})")
+    return device
 
 
 def synced_seconds(t0: float, device: torch.device, dinfo: DistInfo) -> float:

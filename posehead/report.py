@@ -48,6 +48,7 @@ from torch import nn
 from attnops.timing import environment
 
 from .data import DEFAULT_CONFIG, BOPDataset, SynthConfig, collate, ensure_default_dataset
+from .distributed import resolve_device
 from .evaluation import MeanPoseBaseline, evaluate_model
 from .export import onnxruntime_version
 from .measure import (
@@ -74,15 +75,6 @@ REPORT_FORMAT = "posehead-report-v1"
 # ----------------------------------------------------------------------------- one model
 
 
-def _train_device(setting: str) -> torch.device:
-    if setting == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(setting)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"--device {setting}: CUDA is not available here (torch {torch.__version__})")
-    return device
-
-
 def _train_split_name(train_set) -> str:
     parts = getattr(train_set, "datasets", [train_set])
     return ",".join(str(getattr(p, "split", "?")) for p in parts)
@@ -94,7 +86,7 @@ def _example_batch(dataset, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def _evaluate(model: nn.Module, test_set, objects, s: ReportSettings) -> dict[str, Any]:
-    device = _train_device(s.device)
+    device = resolve_device(s.device)
     model.to(device)
     result = evaluate_model(
         model, test_set, objects, device=device, batch_size=s.batch_size, max_images=s.eval_images, progress=s.progress
@@ -248,7 +240,7 @@ def run_report(s: ReportSettings) -> dict[str, Any]:
                     "test_images": len(holdout_set),
                 },
             },
-            "train_device": _train_device(s.device).type,
+            "train_device": resolve_device(s.device).type,
             "notes": notes,
         },
         "models": [],

@@ -286,10 +286,10 @@ def test_cli_device_that_cannot_be_used_is_a_clear_error(data, tmp_path, capsys)
     with pytest.raises(SystemExit):
         posehead_main(["train", "--data", data, "--out", str(tmp_path / "c"), "--max-steps", "1", "--device", "gpu"])
     assert "argument --device: expected auto, cpu, cuda or cuda:N, got 'gpu'" in capsys.readouterr().err
-    from posehead.report import _train_device  # posehead report's training and evaluation device
+    from posehead.distributed import resolve_device  # posehead report's training and evaluation device
 
     with pytest.raises(ValueError, match="--device cuda: CUDA is not available here"):
-        _train_device("cuda")
+        resolve_device("cuda")
 
 
 def test_evaluate_model_takes_zero_images_and_refuses_a_negative_count(data):

@@ -9,11 +9,11 @@ from __future__ import annotations
 import argparse
 import sys
 
-import torch
 from torch import nn
 
 from ..checkpoint import CheckpointError, build_model_from_checkpoint, load_checkpoint
 from ..data import BOPDataset, BOPFormatError, ensure_default_dataset
+from ..distributed import resolve_device
 from ..evaluation import MeanPoseBaseline, evaluate_model, write_evaluation
 from ..models import build_model, check_classes, list_presets, weights_path
 from ..recipe import TrainConfig, open_datasets
@@ -86,13 +86,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     try:
         refuse_earlier_run(args.out, "evaluate", resume=False, overwrite=args.overwrite)
-        device = (
-            torch.device("cuda" if torch.cuda.is_available() else "cpu")
-            if args.device == "auto"
-            else torch.device(args.device)
-        )
-        if device.type == "cuda" and not torch.cuda.is_available():
-            raise ValueError(f"--device {args.device}: CUDA is not available here (torch {torch.__version__})")
+        device = resolve_device(args.device)
         ckpt = load_checkpoint(args.checkpoint) if args.checkpoint else None
         cfg = ckpt["config"] if ckpt else {}
         data = args.data or cfg.get("data") or ensure_default_dataset(progress=not args.quiet)
