@@ -12,11 +12,10 @@ from __future__ import annotations
 
 import argparse
 import shlex
-import signal
 import sys
 
 from . import evaluate, export, report, synth, train
-from .signals import sigterm_as_interrupt
+from .signals import exit_code, interruption_name, sigterm_as_interrupt
 
 __all__ = ["COMMANDS", "build_parser", "main"]
 
@@ -44,11 +43,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     args.command_line = "posehead " + shlex.join(sys.argv[1:] if argv is None else argv)  # for provenance records
-    with sigterm_as_interrupt() as terminated:
+    with sigterm_as_interrupt():
         try:
             return int(args.func(args) or 0)
-        except KeyboardInterrupt:
-            print(
-                f"\nposehead {args.command}: {'terminated (SIGTERM)' if terminated else 'interrupted'}", file=sys.stderr
-            )
-            return 128 + signal.SIGTERM if terminated else 130
+        except KeyboardInterrupt as e:
+            print(f"\nposehead {args.command}: {interruption_name(e)}", file=sys.stderr)
+            return exit_code(e)

@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import sys
 import time
 from typing import Any
@@ -25,7 +24,7 @@ from ..report import model_specs, run_report
 from ..report_settings import QUICK, QUICK_TRAIN, ReportSettings
 from . import args as shared
 from .args import non_negative_int, parse_checkpoint, positive_float, positive_int
-from .signals import sigterm_as_interrupt
+from .signals import exit_code, interruption_name
 
 __all__ = ["DESCRIPTION", "HELP", "add_arguments", "run", "settings_from_args"]
 
@@ -286,7 +285,6 @@ def _needs_budget(s: ReportSettings) -> bool:
 
 
 def run(args: argparse.Namespace) -> int:
-    terminated: list[int] = []  # the SIGTERM, once it came
     try:
         s = settings_from_args(args)
         specs, _ = model_specs(s.presets, s.operators, s.checkpoints, s.model_overrides, s.plugins, s.pretrained)
@@ -299,16 +297,14 @@ def run(args: argparse.Namespace) -> int:
                 "--minutes-per-model (or --quick, --pretrained, or --checkpoint MODEL=PATH)"
             )
         start = time.perf_counter()
-        with sigterm_as_interrupt() as terminated:
-            report = run_report(s)
-    except KeyboardInterrupt:
-        name = "terminated (SIGTERM)" if terminated else "interrupted"
+        report = run_report(s)
+    except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM under posehead.cli.main
         print(
-            f"\n{name}: partial report in {os.path.join(args.out, 'report.md')}; "
+            f"\n{interruption_name(e)}: partial report in {os.path.join(args.out, 'report.md')}; "
             "continue with the same command plus --resume",
             file=sys.stderr,
         )
-        return 128 + signal.SIGTERM if terminated else 130
+        return exit_code(e)
     except (ValueError, FileNotFoundError, BOPFormatError, CheckpointError) as e:
         print(f"posehead report: error: {e}", file=sys.stderr)
         return 2
