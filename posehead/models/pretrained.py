@@ -187,18 +187,19 @@ def load_pretrained(
     return record
 
 
-def quantised(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """``state`` with each floating tensor of two or more dimensions (linear and convolution
-    weights, embeddings) as int8 ``round(w / scale)`` and its float32 scales ``(C_out,)``,
-    ``max |w| / 127`` over each output channel (dim 0), under ``key + ".__int8_scale__"``; the
-    other floating tensors (biases, norms) as float16. Each weight is then within half its
-    channel's scale of the original (:func:`dequantised` reverses it)."""
+def stored(state: dict[str, torch.Tensor], storage: str = "float16") -> dict[str, torch.Tensor]:
+    """``state`` as ``save_pretrained`` writes it: floating tensors as float16; with
+    ``storage="int8"``, each floating tensor of two or more dimensions (linear and convolution
+    weights, embeddings) as int8 ``round(w / scale)`` instead, with its float32 scales
+    ``(C_out,)``, ``max |w| / 127`` over each output channel (dim 0), under
+    ``key + ".__int8_scale__"``. Each such weight is then within half its channel's scale of the
+    original (:func:`dequantised` reverses it)."""
     out: dict[str, torch.Tensor] = {}
     for k, v in state.items():
         v = v.detach().cpu()
         if not v.is_floating_point():
             out[k] = v.contiguous()
-        elif v.dim() < 2:
+        elif storage == "float16" or v.dim() < 2:
             out[k] = v.half().contiguous()
         else:
             flat = v.float().reshape(v.shape[0], -1)
@@ -234,20 +235,14 @@ def save_pretrained(
 ) -> tuple[str, str]:
     """Write ``model``'s weights and ``provenance`` as ``preset``'s reference weights in
     ``weights_dir``, the floating tensors as float16 or, with ``storage="int8"``, the matrices
-    and kernels as int8 with per-channel scales (:func:`quantised`). Each file is written to a
+    and kernels as int8 with per-channel scales (:func:`stored`). Each file is written to a
     temporary name first and renamed into place, so an interrupted export never leaves half a
     file. Returns both paths."""
     if storage not in WEIGHT_STORAGES:
         raise ValueError(f"storage must be one of {', '.join(WEIGHT_STORAGES)}, got {storage!r}")
     os.makedirs(weights_dir, exist_ok=True)
     pt, meta = _paths(preset, weights_dir)
-    if storage == "int8":
-        state = quantised(model.state_dict())
-    else:
-        state = {
-            k: (v.half() if v.is_floating_point() else v).detach().cpu().contiguous()
-            for k, v in model.state_dict().items()
-        }
+    state = stored(model.state_dict(), storage)
     record = {
         "format": WEIGHTS_FORMAT,
         "preset": preset,
