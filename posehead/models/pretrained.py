@@ -194,6 +194,8 @@ def stored(state: dict[str, torch.Tensor], storage: str = "float16") -> dict[str
     ``(C_out,)``, ``max |w| / 127`` over each output channel (dim 0), under
     ``key + ".__int8_scale__"``. Each such weight is then within half its channel's scale of the
     original (:func:`dequantised` reverses it)."""
+    if storage not in WEIGHT_STORAGES:
+        raise ValueError(f"storage must be one of {', '.join(WEIGHT_STORAGES)}, got {storage!r}")
     out: dict[str, torch.Tensor] = {}
     for k, v in state.items():
         v = v.detach().cpu()
@@ -238,11 +240,9 @@ def save_pretrained(
     and kernels as int8 with per-channel scales (:func:`stored`). Each file is written to a
     temporary name first and renamed into place, so an interrupted export never leaves half a
     file. Returns both paths."""
-    if storage not in WEIGHT_STORAGES:
-        raise ValueError(f"storage must be one of {', '.join(WEIGHT_STORAGES)}, got {storage!r}")
+    state = stored(model.state_dict(), storage)  # checks storage before anything is written
     os.makedirs(weights_dir, exist_ok=True)
     pt, meta = _paths(preset, weights_dir)
-    state = stored(model.state_dict(), storage)
     record = {
         "format": WEIGHTS_FORMAT,
         "preset": preset,
