@@ -176,8 +176,6 @@ class PoseHeadConfig:
             raise ValueError(f"readout_class must be True or False, got {self.readout_class!r}")
         if self.readout_class and not self.box_readout:
             raise ValueError("readout_class=True makes the class head read the box readout: it needs box_readout > 0")
-        if self.stem_channels < 0:
-            raise ValueError(f"stem_channels must be >= 0, got {self.stem_channels}")
         if isinstance(self.stem_blocks, bool) or not isinstance(self.stem_blocks, int) or self.stem_blocks < 0:
             raise ValueError(f"stem_blocks must be an int >= 0 (0 = none), got {self.stem_blocks!r}")
         if self.stem_blocks and not self.stem_channels:
